@@ -1,0 +1,49 @@
+"""fftorch: batched frame-field (cross-field) design experiments in PyTorch.
+
+The public API, in the order a study uses it::
+
+    mesh = fftorch.load_mesh("duck.obj")            # validated, CCW, file order kept
+    graph = fftorch.build_graph(mesh, "dual")        # index tensors, built once
+    theta = fftorch.initial_field(graph, "random", seeds=range(16))   # [B, N]
+    loss = fftorch.energy(theta, graph)              # [B], differentiable
+    result = fftorch.solve(graph, "lbfgs", "random", seeds=range(16))
+    sing = fftorch.singularities(result.theta, graph)  # per-seed counts and indices
+"""
+
+__version__ = "0.1.0"
+
+from .dedicated import DedicatedResult, solve_dedicated
+from .energy import FrameFieldEnergy, energy, energy_and_grad
+from .graph import Graph, build_graph
+from .init import front_field, initial_field
+from .mesh import Mesh, MeshError, load_mesh, mesh_from_arrays
+from .optim import LBFGSOptions, OptimizeResult, field_objective, torch_lbfgs
+from .solve import SolveResult, solve
+from .topology import Singularities, singularities, twist, wrap
+
+__all__ = [
+    "__version__",
+    "Mesh",
+    "MeshError",
+    "load_mesh",
+    "mesh_from_arrays",
+    "Graph",
+    "build_graph",
+    "energy",
+    "energy_and_grad",
+    "FrameFieldEnergy",
+    "solve_dedicated",
+    "DedicatedResult",
+    "initial_field",
+    "front_field",
+    "LBFGSOptions",
+    "OptimizeResult",
+    "field_objective",
+    "torch_lbfgs",
+    "solve",
+    "SolveResult",
+    "singularities",
+    "Singularities",
+    "twist",
+    "wrap",
+]

@@ -1,0 +1,103 @@
+"""The dedicated solver (MATH.md section 6): relax to unit vectors, one linear solve, normalise.
+
+With ``v_i = (cos 4 theta_i, sin 4 theta_i)`` the energy is ``v^T L v`` (``L`` the graph Laplacian).
+Dropping ``|v_i| = 1`` leaves the linear system ``L_II v_I = -L_IB v_B`` (free nodes ``I``, fixed
+nodes ``B``), solved here by a sparse LU factorisation (SciPy's SuperLU) in float64 with the two
+components as two right-hand sides. Then ``theta_i = atan2(v_i) / 4``; no division by ``|v_i|`` is
+made, so nodes where the relaxed vector nearly vanishes (at singularities) keep a well-defined
+angle (``atan2(0, 0) = 0``), and ``norm`` reports ``|v_i|`` so callers can see them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .graph import Graph
+
+__all__ = ["DedicatedResult", "solve_dedicated"]
+
+
+@dataclass(frozen=True)
+class DedicatedResult:
+    """Result of :func:`solve_dedicated`.
+
+    Attributes:
+        theta: ``[N]`` angles in the graph's dtype and device (boundary nodes at their fixed angle).
+        vector: ``[N, 2]`` the relaxed (non-unit) vectors ``v`` (boundary rows are unit vectors).
+        norm: ``[N]`` ``|v|``; near 0 at singularities.
+        residual: relative residual ``|L_II v_I + L_IB v_B| / |L_IB v_B|`` of the solve (float64).
+    """
+
+    theta: torch.Tensor
+    vector: torch.Tensor
+    norm: torch.Tensor
+    residual: float
+
+
+def _laplacian_blocks(graph: Graph):
+    from scipy.sparse import coo_matrix
+
+    n = graph.n_nodes
+    i, j = graph.edge_index.cpu().numpy()
+    fixed = graph.boundary.cpu().numpy()
+    w = np.ones(i.size)
+    adj = coo_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
+    deg = np.asarray(adj.sum(axis=1)).reshape(-1)
+    free = np.flatnonzero(~fixed)
+    bnd = np.flatnonzero(fixed)
+    a_ii = adj[free][:, free]
+    a_ib = adj[free][:, bnd]
+    return free, bnd, deg[free], a_ii, a_ib
+
+
+def _check_free_components_touch_boundary(graph: Graph, free, a_ii, a_ib) -> None:
+    from scipy.sparse.csgraph import connected_components
+
+    n_comp, label = connected_components(a_ii, directed=False)
+    touches = np.zeros(n_comp, dtype=bool)
+    touching_nodes = np.asarray(a_ib.sum(axis=1)).reshape(-1) > 0
+    touches[label[touching_nodes]] = True
+    if not touches.all():
+        raise ValueError(
+            f"{graph.kind} graph: {int((~touches).sum())} groups of free nodes touch no boundary node; "
+            "the dedicated system is singular"
+        )
+
+
+def solve_dedicated(graph: Graph) -> DedicatedResult:
+    """Solve the relaxed problem on ``graph`` (CPU, float64) and return the normalised field.
+
+    The result comes back in the graph's dtype and on its device. Raises ``ValueError`` when a group
+    of free nodes is not connected to any fixed node (the system would be singular).
+    """
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import splu
+
+    free, bnd, deg, a_ii, a_ib = _laplacian_blocks(graph)
+    theta_b = graph.boundary_angle.detach().cpu().double().numpy()[bnd]
+    v_b = np.stack([np.cos(4 * theta_b), np.sin(4 * theta_b)], axis=1)  # [nb, 2]
+    n = graph.n_nodes
+    vec = np.zeros((n, 2))
+    vec[bnd] = v_b
+    residual = 0.0
+    if free.size:
+        _check_free_components_touch_boundary(graph, free, a_ii, a_ib)
+        l_ii = (diags(deg) - a_ii).tocsc()  # [nf, nf], SPD
+        rhs = a_ib @ v_b  # -L_IB v_B = A_IB v_B, [nf, 2]
+        lu = splu(l_ii)
+        v_i = lu.solve(rhs)
+        scale = np.linalg.norm(rhs)
+        residual = float(np.linalg.norm(l_ii @ v_i - rhs) / scale) if scale > 0 else float(np.linalg.norm(l_ii @ v_i))
+        vec[free] = v_i
+    theta = np.arctan2(vec[:, 1], vec[:, 0]) / 4.0
+    theta[bnd] = theta_b  # exactly the fixed angles
+    to = dict(dtype=graph.dtype, device=graph.device)
+    return DedicatedResult(
+        theta=torch.from_numpy(theta).to(**to),
+        vector=torch.from_numpy(vec).to(**to),
+        norm=torch.from_numpy(np.hypot(vec[:, 0], vec[:, 1])).to(**to),
+        residual=residual,
+    )

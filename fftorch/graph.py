@@ -1,0 +1,381 @@
+"""Primal and dual graphs of a planar triangle mesh, as index tensors.
+
+Build once, solve many: everything topological is computed here, once; energies, solvers and
+topology functions take the graph as an argument.
+
+================  ==================  =========================================================
+field             shape / dtype       meaning
+================  ==================  =========================================================
+kind              str                 ``"primal"`` (vertices/edges) or ``"dual"`` (triangles/
+                                      dual edges)
+n_nodes           int N               primal: the mesh vertices in file order; dual: the faces
+                                      in file order
+edge_index        long ``[2, E]``     each undirected edge once, ``edge_index[0] < [1]``, sorted
+pos               float ``[N, 2]``    node positions (vertices, or triangle centroids)
+boundary          bool ``[N]``        fixed nodes (primal: vertices on a boundary edge;
+                                      dual: triangles with a boundary edge)
+boundary_angle    float ``[N]``       fixed angle of boundary nodes (4-fold, length-weighted
+                                      average of their boundary edges' outward normals),
+                                      0 on free nodes
+cycles            long ``[C, K]``     oriented (counter-clockwise) cycles whose index gives the
+                                      singularities, padded with -1 (primal: the triangles,
+                                      K = 3; dual: the ring of triangles around each interior
+                                      vertex, K = max valence)
+cycle_len         long ``[C]``        number of nodes of each cycle
+cycle_pos         float ``[C, 2]``    where a singularity of that cycle is drawn (primal:
+                                      triangle centroid; dual: the interior vertex)
+cycle_src/dst     long ``[M]``        the cycles' directed edges, flattened (M = sum cycle_len)
+cycle_of          long ``[M]``        the cycle each directed edge belongs to
+loops             list of long ``[n]`` boundary nodes of each boundary loop (outer first, then
+                                      holes), in boundary order
+twist_paths       list of long ``[k]`` one node path per hole, from a node on the hole to a node
+                                      on the outer boundary (see :func:`fftorch.twist`)
+================  ==================  =========================================================
+
+Tensors live on one device; float tensors share one dtype (``graph.to(device, dtype)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .mesh import Mesh
+
+__all__ = ["Graph", "build_graph", "GRAPH_KINDS"]
+
+GRAPH_KINDS = ("primal", "dual")
+
+
+@dataclass(frozen=True, eq=False)
+class Graph:
+    """A frame-field graph; see the module docstring for the table of fields."""
+
+    kind: str
+    n_nodes: int
+    edge_index: torch.Tensor
+    pos: torch.Tensor
+    boundary: torch.Tensor
+    boundary_angle: torch.Tensor
+    cycles: torch.Tensor
+    cycle_len: torch.Tensor
+    cycle_pos: torch.Tensor
+    cycle_src: torch.Tensor
+    cycle_dst: torch.Tensor
+    cycle_of: torch.Tensor
+    loops: tuple
+    twist_paths: tuple
+    mesh: Mesh | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edge_index.shape[1])
+
+    @property
+    def n_cycles(self) -> int:
+        return int(self.cycles.shape[0])
+
+    @property
+    def n_holes(self) -> int:
+        return len(self.loops) - 1
+
+    @property
+    def device(self) -> torch.device:
+        return self.edge_index.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.pos.dtype
+
+    @property
+    def free(self) -> torch.Tensor:
+        """bool ``[N]``: the nodes an optimiser may change."""
+        return ~self.boundary
+
+    @property
+    def free_index(self) -> torch.Tensor:
+        """long ``[n_free]``: indices of the free nodes, increasing."""
+        return self._cached("free_index", lambda: torch.nonzero(~self.boundary).reshape(-1))
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free_index.shape[0])
+
+    def _cached(self, key, make):
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
+    def to(self, device=None, dtype: torch.dtype | None = None) -> "Graph":
+        """A copy on ``device`` with float tensors in ``dtype`` (either may be None: unchanged)."""
+        if dtype is not None and not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating point dtype, got {dtype}")
+        changes = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, torch.Tensor):
+                changes[f.name] = value.to(device=device, dtype=dtype if value.is_floating_point() else None)
+            elif f.name in ("loops", "twist_paths"):
+                changes[f.name] = tuple(t.to(device=device) for t in value)
+        changes["_cache"] = {}
+        return dataclasses.replace(self, **changes)
+
+    def __repr__(self) -> str:
+        return (
+            f"Graph(kind={self.kind!r}, nodes={self.n_nodes}, edges={self.n_edges}, "
+            f"free={self.n_free}, cycles={self.n_cycles}, holes={self.n_holes}, "
+            f"dtype={self.dtype}, device={self.device})"
+        )
+
+
+def build_graph(mesh: Mesh, kind: str, *, dtype: torch.dtype = torch.float64, device="cpu") -> Graph:
+    """Build the ``"primal"`` or ``"dual"`` graph of a validated mesh (vectorised, no per-face loop)."""
+    if kind not in GRAPH_KINDS:
+        raise ValueError(f'Invalid graph kind "{kind}". Must be one of {set(GRAPH_KINDS)}')
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh must be a fftorch.Mesh (use fftorch.load_mesh), got {type(mesh).__name__}")
+    topo = _HalfEdges(mesh)
+    parts = _primal(mesh, topo) if kind == "primal" else _dual(mesh, topo)
+    parts["loops"], parts["twist_paths"] = _loops_and_paths(mesh, topo, kind, parts)
+    g = Graph(mesh=mesh, **_tensors(parts))
+    return g.to(device=device, dtype=dtype)
+
+
+def _tensors(parts: dict) -> dict:
+    out = {}
+    for key, value in parts.items():
+        if isinstance(value, np.ndarray):
+            out[key] = torch.from_numpy(np.ascontiguousarray(value))
+        elif key in ("loops", "twist_paths"):
+            out[key] = tuple(torch.from_numpy(np.ascontiguousarray(x, dtype=np.int64)) for x in value)
+        else:
+            out[key] = value
+    return out
+
+
+class _HalfEdges:
+    """Corner / half-edge tables of a CCW mesh (numpy, built once per graph construction).
+
+    Corner ``c = 3 * f + k`` sits at vertex ``faces[f, k]`` and starts the half-edge
+    ``faces[f, k] -> faces[f, (k + 1) % 3]``.
+    """
+
+    def __init__(self, mesh: Mesh):
+        f = mesh.faces
+        nv = mesh.n_vertices
+        self.nv = nv
+        self.src = f.reshape(-1)  # [3F]
+        self.dst = f[:, [1, 2, 0]].reshape(-1)  # [3F]
+        self.face = np.repeat(np.arange(f.shape[0]), 3)  # [3F]
+        key = self.src * nv + self.dst
+        order = np.argsort(key, kind="stable")
+        self._sorted_key = key[order]
+        self._order = order
+        self.twin = self.find(self.dst, self.src)  # [3F], -1 on the boundary
+        self.is_boundary = self.twin < 0  # [3F]
+        self.boundary_vertex = np.zeros(nv, dtype=bool)
+        self.boundary_vertex[self.src[self.is_boundary]] = True
+
+    def find(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Corner index of half-edge ``a -> b`` for each pair, -1 where absent."""
+        key = a * self.nv + b
+        pos = np.searchsorted(self._sorted_key, key)
+        pos = np.minimum(pos, self._sorted_key.size - 1)
+        hit = self._sorted_key[pos] == key
+        return np.where(hit, self._order[pos], -1)
+
+
+def _outward_normal_terms(mesh: Mesh, topo: _HalfEdges):
+    """For boundary half-edges: (corner ids, length * exp(4i phi)) with phi the outward normal angle."""
+    corners = np.flatnonzero(topo.is_boundary)
+    d = mesh.vertices[topo.dst[corners]] - mesh.vertices[topo.src[corners]]  # [nb, 2]
+    length = np.hypot(d[:, 0], d[:, 1])
+    phi = np.arctan2(-d[:, 0], d[:, 1])  # CCW triangles: interior on the left, outward = (dy, -dx)
+    return corners, length * np.exp(4j * phi)
+
+
+def _angle_from_sum(z: np.ndarray) -> np.ndarray:
+    return np.angle(z) / 4.0
+
+
+def _primal(mesh: Mesh, topo: _HalfEdges) -> dict:
+    nv, f = mesh.n_vertices, mesh.faces
+    a, b = np.minimum(topo.src, topo.dst), np.maximum(topo.src, topo.dst)
+    keys = np.unique(a * nv + b)
+    edge_index = np.stack([keys // nv, keys % nv])
+    corners, w = _outward_normal_terms(mesh, topo)
+    z = np.zeros(nv, dtype=np.complex128)
+    np.add.at(z, topo.src[corners], w)  # the boundary edge leaving the vertex
+    np.add.at(z, topo.dst[corners], w)  # the boundary edge entering it
+    boundary = topo.boundary_vertex.copy()
+    angle = np.where(boundary, _angle_from_sum(z), 0.0)
+    cycles = f.copy()
+    nc = f.shape[0]
+    return dict(
+        kind="primal",
+        n_nodes=nv,
+        edge_index=edge_index,
+        pos=mesh.vertices.copy(),
+        boundary=boundary,
+        boundary_angle=angle,
+        cycles=cycles,
+        cycle_len=np.full(nc, 3, dtype=np.int64),
+        cycle_pos=mesh.vertices[f].mean(axis=1),
+        cycle_src=topo.src.copy(),
+        cycle_dst=topo.dst.copy(),
+        cycle_of=topo.face.copy(),
+    )
+
+
+def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
+    nf = mesh.n_faces
+    interior = ~topo.is_boundary & (topo.face < topo.face[np.maximum(topo.twin, 0)])
+    edge_index = np.stack([topo.face[interior], topo.face[topo.twin[interior]]])  # f1 < f2
+    order = np.lexsort((edge_index[1], edge_index[0]))
+    edge_index = edge_index[:, order]
+    corners, w = _outward_normal_terms(mesh, topo)
+    z = np.zeros(nf, dtype=np.complex128)
+    np.add.at(z, topo.face[corners], w)
+    boundary = np.zeros(nf, dtype=bool)
+    boundary[topo.face[corners]] = True
+    angle = np.where(boundary, _angle_from_sum(z), 0.0)
+    cycles, cycle_len, centre = _vertex_rings(mesh, topo)
+    valid = cycles >= 0
+    nxt = np.roll(cycles, -1, axis=1)
+    # the last valid entry of each ring wraps to its first
+    last = cycle_len - 1
+    rows = np.arange(cycles.shape[0])
+    if rows.size:
+        nxt[rows, last] = cycles[:, 0]
+    return dict(
+        kind="dual",
+        n_nodes=nf,
+        edge_index=edge_index,
+        pos=mesh.vertices[mesh.faces].mean(axis=1),
+        boundary=boundary,
+        boundary_angle=angle,
+        cycles=cycles,
+        cycle_len=cycle_len,
+        cycle_pos=mesh.vertices[centre],
+        cycle_src=cycles[valid],
+        cycle_dst=nxt[valid],
+        cycle_of=np.broadcast_to(rows[:, None], cycles.shape)[valid],
+    )
+
+
+def _vertex_rings(mesh: Mesh, topo: _HalfEdges):
+    """Counter-clockwise rings of faces around interior vertices: (cycles [C, K], len [C], vertex [C])."""
+    f = mesh.faces
+    # Corner c at vertex v of face (v, p, q): the next face CCW around v holds half-edge v -> q.
+    prev_vertex = f[:, [2, 0, 1]].reshape(-1)  # [3F]
+    next_corner = topo.find(topo.src, prev_vertex)  # [3F]
+    centre = np.flatnonzero(~topo.boundary_vertex)  # interior vertices, increasing
+    valence = np.bincount(topo.src, minlength=topo.nv)
+    corners = np.arange(topo.src.size)
+    first = np.full(topo.nv, topo.src.size, dtype=np.int64)
+    np.minimum.at(first, topo.src, corners)  # lowest corner at each vertex
+    cur = first[centre]  # [C]
+    length = valence[centre]  # [C]
+    width = int(length.max()) if centre.size else 3
+    cycles = np.full((centre.size, width), -1, dtype=np.int64)
+    for t in range(width):  # loop over ring positions (<= max valence), vectorised over rings
+        live = t < length
+        cycles[live, t] = topo.face[cur[live]]
+        cur = np.where(live, next_corner[cur], cur)
+    return cycles, length.astype(np.int64), centre
+
+
+def _loop_labels(mesh: Mesh, topo: _HalfEdges):
+    """Boundary loops of the mesh: ordered vertex arrays, outer loop first (then by lowest vertex)."""
+    nv = topo.nv
+    bc = np.flatnonzero(topo.is_boundary)
+    succ = np.full(nv, -1, dtype=np.int64)
+    succ[topo.src[bc]] = topo.dst[bc]
+    bverts = np.flatnonzero(succ >= 0)
+    # label each loop by its lowest vertex (min over the cycle via pointer doubling)
+    label = np.arange(nv)
+    jump = succ.copy()
+    lab = label.copy()
+    for _ in range(int(np.ceil(np.log2(max(bverts.size, 2)))) + 1):
+        lab[bverts] = np.minimum(lab[bverts], lab[jump[bverts]])
+        jump[bverts] = jump[jump[bverts]]
+    # rank along each loop from its lowest vertex (list ranking on the cycle cut before its start)
+    nxt = succ.copy()
+    starts = np.unique(lab[bverts])
+    pred = np.full(nv, -1, dtype=np.int64)
+    pred[succ[bverts]] = bverts
+    nxt[pred[starts]] = -1
+    dist = np.where(nxt >= 0, 1, 0)
+    for _ in range(int(np.ceil(np.log2(max(bverts.size, 2)))) + 1):
+        ok = bverts[nxt[bverts] >= 0]
+        dist[ok] = dist[ok] + dist[nxt[ok]]
+        nxt[ok] = nxt[nxt[ok]]
+    order = bverts[np.lexsort((-dist[bverts], lab[bverts]))]
+    labels_sorted = lab[order]
+    cuts = np.flatnonzero(np.diff(labels_sorted)) + 1
+    loops = np.split(order, cuts)
+    # shoelace area per loop: positive for the outer loop (CCW), negative for holes
+    p = mesh.vertices
+    areas = [0.5 * float(np.sum(p[l, 0] * p[np.roll(l, -1), 1] - p[np.roll(l, -1), 0] * p[l, 1])) for l in loops]
+    outer = int(np.argmax(areas))
+    loops = [loops[outer]] + [l for i, l in enumerate(loops) if i != outer]
+    return loops
+
+
+def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
+    vloops = _loop_labels(mesh, topo)
+    if kind == "primal":
+        loops = vloops
+    else:
+        # boundary triangles along each loop, in loop order, each once
+        bc = np.flatnonzero(topo.is_boundary)
+        face_of_edge_from = np.full(topo.nv, -1, dtype=np.int64)
+        face_of_edge_from[topo.src[bc]] = topo.face[bc]
+        loops = []
+        for vl in vloops:  # loop over boundary loops (a handful)
+            faces = face_of_edge_from[vl]
+            keep = np.ones(faces.size, dtype=bool)
+            keep[1:] = faces[1:] != faces[:-1]
+            faces = faces[keep]
+            _, first = np.unique(faces, return_index=True)
+            loops.append(faces[np.sort(first)])
+    paths = [_shortest_path(parts, src=loops[h], dst=loops[0]) for h in range(1, len(loops))]
+    return loops, paths
+
+
+def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Euclidean shortest path from any node of ``src`` to any node of ``dst`` through free nodes.
+
+    Deterministic: Dijkstra from all of ``src`` at once; the end is the nearest ``dst`` node (lowest
+    index among ties). Falls back to paths through fixed nodes when free nodes do not connect.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    n = parts["n_nodes"]
+    i, j = parts["edge_index"]
+    pos = parts["pos"]
+    w = np.hypot(*(pos[i] - pos[j]).T)
+    ok_node = ~parts["boundary"]
+    for restrict in (True, False):
+        allowed = ok_node.copy()
+        allowed[src] = True
+        allowed[dst] = True
+        keep = (allowed[i] & allowed[j]) if restrict else np.ones(i.size, dtype=bool)
+        if restrict:
+            # fixed nodes are only end points: no edge between two nodes of the same loop
+            keep &= ~((np.isin(i, src) & np.isin(j, src)) | (np.isin(i, dst) & np.isin(j, dst)))
+        adj = coo_matrix((w[keep], (i[keep], j[keep])), shape=(n, n)).tocsr()
+        dist, pred, _ = dijkstra(adj, directed=False, indices=src, min_only=True, return_predecessors=True)
+        reach = dist[dst]
+        if np.isfinite(reach).any():
+            end = int(dst[np.argmin(reach)])
+            path = [end]
+            while pred[path[-1]] >= 0:  # walk back along the path (length ~ sqrt(N))
+                path.append(int(pred[path[-1]]))
+            return np.array(path[::-1], dtype=np.int64)
+    raise ValueError("boundary loops are not connected in the graph")

@@ -1,0 +1,83 @@
+"""Initial fields ``[B, N]`` with the boundary fixed: ``random``, ``front``, ``zero``, ``dedicated``.
+
+* ``random``: free nodes uniform in ``[0, pi/2)``; seed ``s`` draws from its own
+  ``torch.Generator`` seeded with ``s`` (float64, on the CPU), so seed ``s`` gives the same field
+  whatever batch it is in and whatever device the field goes to.
+* ``front``: the advancing front of MATH.md section 7, by breadth-first layers from the boundary:
+  every node of a new layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its
+  neighbours set in earlier layers.
+* ``zero``: free nodes at 0.
+* ``dedicated``: the dedicated solver's field (:func:`fftorch.solve_dedicated`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable
+
+import torch
+
+from .dedicated import solve_dedicated
+from .graph import Graph
+
+__all__ = ["INITS", "initial_field", "front_field"]
+
+INITS = ("random", "front", "zero", "dedicated")
+
+
+def _seeds_list(seeds) -> list[int]:
+    if isinstance(seeds, int):
+        seeds = [seeds]
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    if any(s < 0 for s in seeds):
+        raise ValueError(f"seeds must be non-negative integers, got {seeds}")
+    return seeds
+
+
+def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> torch.Tensor:
+    """Initial angles ``[B, N]`` (``B = len(seeds)``) in the graph's dtype and device.
+
+    Boundary nodes hold ``graph.boundary_angle``. Only ``random`` depends on the seeds.
+    """
+    if init not in INITS:
+        raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
+    seeds = _seeds_list(seeds)
+    b = len(seeds)
+    if init == "random":
+        free = graph.free_index.cpu()
+        theta = graph.boundary_angle.detach().cpu().double().repeat(b, 1)  # [B, N]
+        draws = []
+        for s in seeds:  # one generator per seed: not a hot path (B draws of n_free numbers)
+            gen = torch.Generator(device="cpu").manual_seed(s)
+            draws.append(torch.rand(free.numel(), generator=gen, dtype=torch.float64))
+        theta[:, free] = torch.stack(draws) * (math.pi / 2)
+        return theta.to(dtype=graph.dtype, device=graph.device)
+    if init == "zero":
+        base = torch.where(graph.boundary, graph.boundary_angle, torch.zeros_like(graph.boundary_angle))
+    elif init == "front":
+        base = front_field(graph)
+    else:
+        base = solve_dedicated(graph).theta
+    return base.unsqueeze(0).repeat(b, 1)
+
+
+def front_field(graph: Graph) -> torch.Tensor:
+    """Advancing-front field ``[N]`` (breadth-first layers from the boundary, vectorised per layer)."""
+    i, j = graph.edge_index
+    theta = torch.where(graph.boundary, graph.boundary_angle, torch.zeros_like(graph.boundary_angle))
+    done = graph.boundary.clone()
+    src = torch.cat([i, j])  # both directions: [2E]
+    dst = torch.cat([j, i])
+    while not bool(done.all()):  # one pass per breadth-first layer
+        use = done[src] & ~done[dst]  # edges from a set node to an unset one
+        if not bool(use.any()):
+            raise ValueError(f"{graph.kind} graph: {int((~done).sum())} free nodes are not connected to the boundary")
+        c = torch.zeros_like(theta).index_add_(0, dst[use], torch.cos(4 * theta[src[use]]))
+        s = torch.zeros_like(theta).index_add_(0, dst[use], torch.sin(4 * theta[src[use]]))
+        layer = torch.zeros_like(done)
+        layer[dst[use]] = True
+        theta = torch.where(layer, torch.atan2(s, c) / 4, theta)
+        done = done | layer
+    return theta

@@ -1,0 +1,269 @@
+"""Planar triangle meshes: loading and validation.
+
+A :class:`Mesh` holds ``vertices`` as float64 ``[V, 2]`` and ``faces`` as int64 ``[F, 3]``
+(numpy arrays, one row per triangle, counter-clockwise). Vertex and face order are the file's:
+primal graph nodes are the vertices in file order, dual graph nodes the faces in file order.
+
+Every validation failure raises :class:`MeshError` (a ``ValueError``) whose message names the
+source and the problem, e.g. ``"part.obj: mesh is not planar (z spans 0.3, tolerance 1e-06)"``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Mesh", "MeshError", "load_mesh", "mesh_from_arrays", "subdivide"]
+
+SUPPORTED_SUFFIXES = (".obj", ".off", ".ply", ".stl")
+
+# Tolerances relative to the mesh size (bounding-box diagonal L).
+PLANAR_RTOL = 1e-6  # |z - z_mean| <= PLANAR_RTOL * L
+AREA_RTOL = 1e-12  # a triangle is degenerate when |area| <= AREA_RTOL * L**2
+
+
+class MeshError(ValueError):
+    """A mesh file or array that cannot be used (the message names the source and the problem)."""
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A validated planar triangle mesh.
+
+    Attributes:
+        vertices: float64 ``[V, 2]`` xy coordinates, in file order.
+        faces: int64 ``[F, 3]`` vertex indices, counter-clockwise, in file order.
+        source: where the mesh came from (file path or a label), used in messages.
+        flipped: bool ``[F]``, True where the input triangle was clockwise and was reversed.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    source: str = "<arrays>"
+    flipped: np.ndarray | None = None
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def size(self) -> float:
+        """Bounding-box diagonal, the length scale used by tolerances."""
+        return _bbox_diagonal(self.vertices)
+
+    def __repr__(self) -> str:
+        return f"Mesh({self.source!r}, V={self.n_vertices}, F={self.n_faces})"
+
+
+def _bbox_diagonal(xy: np.ndarray) -> float:
+    return float(np.linalg.norm(xy.max(axis=0) - xy.min(axis=0)))
+
+
+def signed_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Signed area of each triangle, float64 ``[F]`` (positive when counter-clockwise)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))  # [F, 2] each
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+
+def load_mesh(path: str | os.PathLike) -> Mesh:
+    """Read a planar triangle mesh (OBJ, OFF, PLY or STL) and validate it.
+
+    The file is read with trimesh and ``process=False`` (OBJ with ``maintain_order=True``), so the
+    vertex and face order of the file is kept. STL stores no shared vertices: its coincident
+    vertices are merged. Triangles are oriented counter-clockwise.
+
+    Raises:
+        MeshError: the file is missing, unreadable, empty, or fails a check of
+            :func:`mesh_from_arrays`; the message starts with the path.
+    """
+    path = os.fspath(path)
+    name = path
+    if not os.path.exists(path):
+        raise MeshError(f"{name}: no such file")
+    if os.path.isdir(path):
+        raise MeshError(f"{name}: is a directory, expected a mesh file")
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise MeshError(f"{name}: unsupported format {suffix or '(none)'!r}, expected one of {', '.join(SUPPORTED_SUFFIXES)}")
+    if os.path.getsize(path) == 0:
+        raise MeshError(f"{name}: file is empty")
+
+    import trimesh  # imported here: it is slow to import and only needed for files
+
+    kwargs = {"process": False, "force": "mesh"}
+    if suffix == ".obj":
+        kwargs["maintain_order"] = True
+        _check_obj_face_indices(path)
+    try:
+        tm = trimesh.load(path, **kwargs)
+    except IndexError as exc:
+        raise MeshError(f"{name}: face indices out of range ({exc})") from None
+    except Exception as exc:  # trimesh raises many types on malformed files
+        raise MeshError(f"{name}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    vertices = np.asarray(getattr(tm, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(tm, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if vertices.size == 0 or faces.size == 0:
+        raise MeshError(f"{name}: no triangles found (empty or unreadable mesh)")
+    if suffix == ".stl":
+        vertices, faces = _merge_coincident(vertices, faces)
+    return mesh_from_arrays(vertices, faces, source=name)
+
+
+def _check_obj_face_indices(path: str) -> None:
+    """OBJ indices are 1-based (negative: relative); trimesh silently reads a 0 as vertex 1."""
+    try:
+        with open(path, "rb") as fh:
+            for number, line in enumerate(fh, 1):
+                if line.startswith(b"f ") or line.startswith(b"f\t"):
+                    for token in line.split()[1:]:
+                        if token.split(b"/")[0] == b"0":
+                            raise MeshError(f"{path}: face indices out of range (line {number} uses index 0; OBJ indices start at 1)")
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def _merge_coincident(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge exactly coincident vertices (first occurrence order), for STL triangle soups."""
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # unique rows in order of first appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return vertices[first[order]], rank[inverse.reshape(-1)][faces]
+
+
+def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
+    """Validate vertex and face arrays and build a :class:`Mesh`.
+
+    Args:
+        vertices: ``[V, 2]`` or ``[V, 3]`` coordinates (z must be constant).
+        faces: ``[F, 3]`` integer vertex indices, any winding.
+        source: label used in error messages (usually the file path).
+
+    Checks, in order: shapes, finite coordinates, indices in range, unreferenced vertices,
+    planarity, degenerate triangles, non-manifold edges, folds (not an embedding), non-manifold
+    vertices, existence of a boundary, a single connected component.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] not in (2, 3) or v.shape[0] == 0:
+        raise MeshError(f"{source}: vertices must be [V, 2] or [V, 3] with V > 0, got {list(v.shape)}")
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise MeshError(f"{source}: faces must be triangles [F, 3] with F > 0, got {list(f.shape)}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise MeshError(f"{source}: face indices must be integers, got {f.dtype}")
+    f = f.astype(np.int64)
+    if not np.isfinite(v).all():
+        bad = int((~np.isfinite(v)).any(axis=1).sum())
+        raise MeshError(f"{source}: {bad} vertices have non-finite coordinates")
+    nv = v.shape[0]
+    if f.min() < 0 or f.max() >= nv:
+        raise MeshError(f"{source}: face indices out of range (found {f.min()}..{f.max()}, {nv} vertices)")
+    used = np.zeros(nv, dtype=bool)
+    used[f.reshape(-1)] = True
+    if not used.all():
+        raise MeshError(f"{source}: {int((~used).sum())} unreferenced vertices (first: {int(np.flatnonzero(~used)[0])})")
+    size = _bbox_diagonal(v[:, :2]) if v.shape[1] == 2 else _bbox_diagonal(v)
+    if size == 0:
+        raise MeshError(f"{source}: all vertices coincide")
+    if v.shape[1] == 3:
+        z = v[:, 2]
+        span = float(z.max() - z.min())
+        if span > PLANAR_RTOL * size:
+            raise MeshError(f"{source}: mesh is not planar (z spans {span:.3g}, tolerance {PLANAR_RTOL * size:.3g})")
+        v = v[:, :2]
+    v = np.ascontiguousarray(v)
+    area = signed_areas(v, f)
+    degenerate = np.abs(area) <= AREA_RTOL * size * size
+    if degenerate.any():
+        raise MeshError(f"{source}: {int(degenerate.sum())} degenerate (zero-area) triangles (first: face {int(np.flatnonzero(degenerate)[0])})")
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+    if repeated.any():  # unreachable with non-zero area, kept as a guard for the edge logic below
+        raise MeshError(f"{source}: triangles with a repeated vertex")
+
+    # Normalise the winding: every triangle counter-clockwise.
+    flipped = area < 0
+    f = f.copy()
+    f[flipped] = f[flipped][:, [0, 2, 1]]
+
+    # Half-edges a -> b of every CCW triangle; undirected and directed multiplicities.
+    a = f.reshape(-1)  # [3F]
+    b = f[:, [1, 2, 0]].reshape(-1)  # [3F]
+    undirected = np.minimum(a, b) * nv + np.maximum(a, b)
+    ukeys, ucount = np.unique(undirected, return_counts=True)
+    if (ucount > 2).any():
+        k = int(ukeys[np.argmax(ucount > 2)])
+        raise MeshError(f"{source}: {int((ucount > 2).sum())} non-manifold edges (first: {k // nv}-{k % nv}, in {int(ucount.max())} triangles)")
+    dkeys, dcount = np.unique(a * nv + b, return_counts=True)
+    if (dcount > 1).any():
+        raise MeshError(
+            f"{source}: folded mesh, {int((dcount > 1).sum())} edges have both triangles on the same side "
+            "(not an embedding of the plane)"
+        )
+    # Boundary half-edges: those whose twin b -> a is absent.
+    twin = np.isin(b * nv + a, dkeys, assume_unique=False)
+    boundary = ~twin  # [3F]
+    if not boundary.any():
+        raise MeshError(f"{source}: mesh has no boundary (closed surface)")
+    # Vertex manifoldness: a boundary vertex starts exactly one boundary half-edge and ends one,
+    # and the angles around an interior vertex sum to 2*pi (4*pi would be a double cover).
+    starts = np.bincount(a[boundary], minlength=nv)
+    if (starts > 1).any():
+        raise MeshError(f"{source}: {int((starts > 1).sum())} non-manifold vertices (first: {int(np.argmax(starts > 1))}, where several boundary loops touch)")
+    angle_sum = np.bincount(f.reshape(-1), weights=_corner_angles(v, f).reshape(-1), minlength=nv)
+    interior = starts == 0
+    off = interior & (np.abs(angle_sum - 2 * np.pi) > 1e-6)
+    if off.any():
+        raise MeshError(f"{source}: folded mesh, angles around {int(off.sum())} interior vertices do not sum to 2*pi (first: {int(np.argmax(off))})")
+    over = ~interior & (angle_sum >= 2 * np.pi - 1e-9)
+    if over.any():
+        raise MeshError(f"{source}: folded mesh, triangles around {int(over.sum())} boundary vertices overlap (angles sum to 2*pi or more; first: {int(np.argmax(over))})")
+    n_comp = _count_components(nv, np.stack([a, b]))
+    if n_comp > 1:
+        raise MeshError(f"{source}: mesh has {n_comp} connected components, expected one")
+    return Mesh(vertices=v, faces=f, source=source, flipped=flipped)
+
+
+def _corner_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Interior angle at each corner of each triangle, float64 ``[F, 3]``."""
+    p = v[f]  # [F, 3, 2]
+    e1 = np.roll(p, -1, axis=1) - p  # to next corner
+    e2 = np.roll(p, 1, axis=1) - p  # to previous corner
+    cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    dot = (e1 * e2).sum(-1)
+    return np.arctan2(np.abs(cross), dot)
+
+
+def _count_components(n: int, edges: np.ndarray) -> int:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    adj = coo_matrix((np.ones(edges.shape[1]), (edges[0], edges[1])), shape=(n, n))
+    return int(connected_components(adj, directed=False)[0])
+
+
+def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:
+    """Midpoint subdivision (each triangle into four), ``levels`` times; vertex 0..V-1 kept first.
+
+    New vertices (edge midpoints) follow the original ones in the order of their sorted edge keys,
+    and each face ``(a, b, c)`` becomes ``(a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)``
+    in face order, so the result is deterministic and counter-clockwise.
+    """
+    if levels < 0:
+        raise ValueError(f"levels must be >= 0, got {levels}")
+    v, f = mesh.vertices, mesh.faces
+    for _ in range(levels):
+        nv = v.shape[0]
+        a, b, c = f[:, 0], f[:, 1], f[:, 2]
+        keys = np.stack([np.minimum(x, y) * nv + np.maximum(x, y) for x, y in ((a, b), (b, c), (c, a))], axis=1)
+        uniq, inv = np.unique(keys.reshape(-1), return_inverse=True)
+        mid = nv + inv.reshape(-1, 3)  # [F, 3] vertex ids of ab, bc, ca
+        ab, bc, ca = mid[:, 0], mid[:, 1], mid[:, 2]
+        v = np.concatenate([v, 0.5 * (v[uniq // nv] + v[uniq % nv])])
+        f = np.stack([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1).reshape(-1, 3)
+    return mesh_from_arrays(v, f, source=f"{mesh.source} (subdivided x{levels})" if levels else mesh.source)

@@ -1,0 +1,109 @@
+"""Field topology: singularities (with their indices) and the twist of the field around holes.
+
+Conventions (MATH.md sections 4 and 5): ``wrap`` maps an angle difference into ``[-pi/4, pi/4)``;
+the index of an oriented cycle ``n_0 .. n_{k-1}`` is ``sum_t step(n_t -> n_{t+1}) / (2 pi)``, a
+multiple of 1/4, reported here as an integer number of quarter turns. ``step`` is ``wrap`` of the
+angle difference made exactly antisymmetric at the tie (see :func:`edge_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .energy import _check_theta
+from .graph import Graph
+
+__all__ = ["wrap", "Singularities", "singularities", "twist"]
+
+QUARTER = math.pi / 2
+
+
+def wrap(x: torch.Tensor) -> torch.Tensor:
+    """Map angles to the representative in ``[-pi/4, pi/4)`` modulo ``pi/2``."""
+    return x - QUARTER * torch.floor((x + math.pi / 4) / QUARTER)
+
+
+@dataclass(frozen=True)
+class Singularities:
+    """Singularities of a batch of fields on one graph.
+
+    Attributes:
+        index: long ``[B, C]``, each cycle's index in quarter turns (+1 is a +1/4 singularity).
+        count: long ``[B]``, number of singular cycles (index != 0).
+        n_positive: long ``[B]``, cycles with index > 0.
+        n_negative: long ``[B]``, cycles with index < 0.
+        index_sum: long ``[B]``, sum of all indices in quarter turns.
+        cycle_pos: float ``[C, 2]``, where each cycle's singularity sits (shared by all seeds).
+    """
+
+    index: torch.Tensor
+    count: torch.Tensor
+    n_positive: torch.Tensor
+    n_negative: torch.Tensor
+    index_sum: torch.Tensor
+    cycle_pos: torch.Tensor
+
+    def of_seed(self, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Positions ``[k, 2]`` and indices ``[k]`` (quarter turns) of seed ``b``'s singularities."""
+        sel = self.index[b] != 0
+        return self.cycle_pos[sel], self.index[b][sel]
+
+
+def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """``wrap(theta[dst] - theta[src])`` per directed edge ``[B, M]``, exactly antisymmetric.
+
+    The step is computed on the edge's canonical direction (lower node index first) and negated
+    for the other one, so ``step(a -> b) == -step(b -> a)`` holds even at the tie ``+-pi/4``
+    (plain ``wrap`` gives ``-pi/4`` both ways there). Ties do occur: the zero initialisation next
+    to a boundary angle of exactly ``pi/4``. With this rule the index-sum identity of MATH.md
+    section 4 is exact for every field.
+    """
+    sign = torch.where(src < dst, 1.0, -1.0).to(theta.dtype)  # [M]
+    return sign * wrap(sign * (theta[:, dst] - theta[:, src]))
+
+
+def cycle_rotation(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """Rotation of the field around every cycle, float ``[B, C]`` (radians, a multiple of pi/2)."""
+    t, _ = _check_theta(theta, graph)
+    d = edge_step(t, graph.cycle_src, graph.cycle_dst)  # [B, M]
+    out = torch.zeros(t.shape[0], graph.n_cycles, dtype=t.dtype, device=t.device)
+    return out.index_add_(1, graph.cycle_of, d)
+
+
+def singularities(theta: torch.Tensor, graph: Graph) -> Singularities:
+    """Singularities of fields ``theta`` (``[N]`` or ``[B, N]``), vectorised over seeds and cycles."""
+    with torch.no_grad():
+        rot = cycle_rotation(theta, graph)  # [B, C]
+        index = torch.round(rot / QUARTER).to(torch.int64)  # [B, C]
+    return Singularities(
+        index=index,
+        count=(index != 0).sum(dim=1),
+        n_positive=(index > 0).sum(dim=1),
+        n_negative=(index < 0).sum(dim=1),
+        index_sum=index.sum(dim=1),
+        cycle_pos=graph.cycle_pos,
+    )
+
+
+def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """Per-hole twist, long ``[B, H]`` (integers; ``H = graph.n_holes``, possibly 0).
+
+    Along the graph's fixed path ``n_0 .. n_k`` for hole ``h`` (``graph.twist_paths[h]``, a shortest
+    Euclidean path through free nodes from the hole to the outer boundary, built deterministically),
+    ``R = sum_t wrap(theta[n_{t+1}] - theta[n_t])`` and ``twist = (R - wrap(theta[n_k] - theta[n_0]))
+    / (pi/2)``. Both ends are fixed nodes, so two fields with equal twists and equal singularities
+    between the loops have the same global topology there; a different twist is a different topology.
+    """
+    t, _ = _check_theta(theta, graph)
+    with torch.no_grad():
+        cols = []
+        for path in graph.twist_paths:  # loop over holes (a handful)
+            d = edge_step(t, path[:-1], path[1:]).sum(dim=1)  # [B]
+            ends = wrap(t[:, path[-1]] - t[:, path[0]])  # [B]
+            cols.append(torch.round((d - ends) / QUARTER).to(torch.int64))
+        if not cols:
+            return torch.zeros(t.shape[0], 0, dtype=torch.int64, device=t.device)
+        return torch.stack(cols, dim=1)

@@ -1,0 +1,58 @@
+"""Small synthetic meshes for tests, built independently of the package's own generators."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import Delaunay
+
+import fftorch
+
+
+def grid(nx: int = 4, ny: int = 4) -> fftorch.Mesh:
+    """Unit square split into ``nx * ny`` cells, two triangles each (some clockwise on purpose)."""
+    xs, ys = np.meshgrid(np.linspace(0, 1, nx + 1), np.linspace(0, 1, ny + 1), indexing="xy")
+    v = np.stack([xs.ravel(), ys.ravel()], axis=1)
+    idx = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
+    faces = []
+    for r in range(ny):
+        for c in range(nx):
+            a, b, d, e = idx[r, c], idx[r, c + 1], idx[r + 1, c], idx[r + 1, c + 1]
+            faces += [[a, b, e], [a, d, e]]  # the second one is clockwise
+    return fftorch.mesh_from_arrays(v, np.array(faces), source="grid")
+
+
+def fan(k: int = 6) -> fftorch.Mesh:
+    """One interior vertex (index 0) surrounded by ``k`` triangles."""
+    ang = 2 * math.pi * np.arange(k) / k
+    v = np.concatenate([[[0.0, 0.0]], np.stack([np.cos(ang), np.sin(ang)], axis=1)])
+    faces = [[0, 1 + t, 1 + (t + 1) % k] for t in range(k)]
+    return fftorch.mesh_from_arrays(v, np.array(faces), source="fan")
+
+
+def _rings(radii, spacing):
+    pts = []
+    for r in radii:
+        n = max(6, int(round(2 * math.pi * r / spacing))) if r > 0 else 1
+        a = 2 * math.pi * (np.arange(n) + 0.5 * (len(pts) % 2)) / n
+        pts.append(np.stack([r * np.cos(a), r * np.sin(a)], axis=1) if r > 0 else np.zeros((1, 2)))
+    return np.concatenate(pts)
+
+
+def disk(n_rings: int = 8) -> fftorch.Mesh:
+    """Unit disk: concentric rings of points, Delaunay triangulated (convex, so the hull is the disk)."""
+    h = 1.0 / n_rings
+    p = _rings(np.linspace(0, 1, n_rings + 1), h)
+    tri = Delaunay(p).simplices
+    return fftorch.mesh_from_arrays(p, tri, source="disk")
+
+
+def annulus(n_rings: int = 6, r_in: float = 0.5) -> fftorch.Mesh:
+    """Annulus ``r_in <= r <= 1``: Delaunay of ring points, triangles inside the hole removed."""
+    h = (1 - r_in) / n_rings
+    p = _rings(np.linspace(r_in, 1, n_rings + 1), h)
+    tri = Delaunay(p).simplices
+    c = p[tri].mean(axis=1)
+    keep = np.hypot(c[:, 0], c[:, 1]) > r_in
+    return fftorch.mesh_from_arrays(p, tri[keep], source="annulus")

@@ -1,0 +1,76 @@
+"""Shared fixtures: devices (cuda only when present), dtypes, and the real meshes beside the project."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return request.param
+
+
+@pytest.fixture(params=[torch.float64, torch.float32], ids=["float64", "float32"])
+def dtype(request):
+    return request.param
+
+
+@pytest.fixture
+def shared_meshes():
+    """Path of ../shared/meshes, or skip when the folder is not there."""
+    if not SHARED_MESHES.is_dir():
+        pytest.skip(f"{SHARED_MESHES} not found")
+    return SHARED_MESHES
+
+
+def _write_mesh(path: Path, vertices, faces) -> None:
+    """Write ``vertices [V, 2|3]`` and ``faces [F, 3]`` (0-based, order kept) in the format of ``path``'s suffix."""
+    import numpy as np
+
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.shape[1] == 2:
+        v = np.concatenate([v, np.zeros((len(v), 1))], axis=1)
+    f = np.asarray(faces, dtype=np.int64)
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f.tolist()]
+        path.write_text("\n".join(lines) + "\n")
+    elif suffix == ".off":
+        lines = ["OFF", f"{len(v)} {len(f)} 0"]
+        lines += [f"{x!r} {y!r} {z!r}" for x, y, z in v.tolist()]
+        lines += [f"3 {a} {b} {c}" for a, b, c in f.tolist()]
+        path.write_text("\n".join(lines) + "\n")
+    elif suffix in (".ply", ".stl"):
+        import trimesh
+
+        trimesh.Trimesh(vertices=v, faces=f, process=False).export(str(path))
+    else:
+        raise ValueError(f"tmp_mesh: no writer for {suffix!r}")
+
+
+@pytest.fixture
+def tmp_mesh(tmp_path):
+    """Factory writing a small mesh file into ``tmp_path`` and returning its path.
+
+    ``tmp_mesh("a.obj", "v 0 0 0\\n...")`` writes the text as is (a ``bytes`` value is written raw);
+    ``tmp_mesh("a.off", vertices, faces)`` writes the arrays in the format of the suffix
+    (OBJ and OFF by hand, keeping order; PLY and STL with trimesh ``export``).
+    """
+
+    def make(name, content, faces=None):
+        path = tmp_path / name
+        if faces is not None:
+            _write_mesh(path, content, faces)
+        elif isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+        return path
+
+    return make

@@ -1,0 +1,390 @@
+"""The command line: ``fftorch solve``, ``info`` and ``mesh``, called in-process through
+``fftorch.cli.main`` (one subprocess test checks the real exit code and stderr).
+
+Solves use ``../shared/meshes/duck.obj`` (skipped when that folder is absent) with few L-BFGS
+iterations; error paths use tiny meshes written to ``tmp_path``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import fftorch
+from fftorch.cli import main
+
+SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+DUCK_V, DUCK_F = 1082, 1991
+SQUARE_OBJ = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n"
+BAD_OBJ = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 9\n"  # face index 9 of 4 vertices
+
+EXPECTED_KEYS = {"theta", "seeds", "energy", "n_singularities", "iterations", "converged", "graph"}
+
+
+def run(argv):
+    """``main(argv)`` with stdout and stderr captured: ``(exit code, stdout, stderr)``."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+def load_npz(path):
+    with np.load(path) as d:
+        return {k: d[k] for k in d.files}
+
+
+def boundary_loops(faces, n_vertices):
+    """Components of the graph of undirected edges used by exactly one face."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    b = uniq[cnt == 1]
+    adj = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n_vertices, n_vertices))
+    labels = connected_components(adj, directed=False)[1]
+    return len(np.unique(labels[np.unique(b)]))
+
+
+def assert_one_error_line(rc, out, err, pattern):
+    assert rc == 2, (rc, out, err)
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    assert re.search(pattern, lines[0]), (pattern, lines[0])
+
+
+# --------------------------------------------------------------------------------------------
+# fixtures: the duck, and solves cached for the module
+
+
+@pytest.fixture(scope="module")
+def duck():
+    path = SHARED_MESHES / "duck.obj"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    return path
+
+
+@pytest.fixture(scope="module")
+def graphs(duck):
+    mesh = fftorch.load_mesh(duck)
+    cache = {}
+
+    def get(kind, dtype=torch.float64):
+        if (kind, dtype) not in cache:
+            cache[kind, dtype] = fftorch.build_graph(mesh, kind, dtype=dtype)
+        return cache[kind, dtype]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def solved(duck, tmp_path_factory):
+    """``solved(*args)``: run ``fftorch solve duck.obj *args --out F.npz`` once, return (arrays, stdout)."""
+    folder = tmp_path_factory.mktemp("solves")
+    cache = {}
+
+    def get(*args):
+        if args not in cache:
+            out = folder / f"run{len(cache)}.npz"
+            rc, stdout, stderr = run(["solve", duck, *args, "--out", out])
+            assert rc == 0, stderr
+            assert stderr == ""
+            cache[args] = (load_npz(out), stdout, out)
+        return cache[args]
+
+    return get
+
+
+LBFGS_ARGS = ("--method", "lbfgs", "--batch", "2", "--max-iter", "30", "--seed", "3")
+DEDICATED_ARGS = ("--method", "dedicated", "--batch", "2", "--seed", "5")
+
+
+# --------------------------------------------------------------------------------------------
+# solve: the npz
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+@pytest.mark.parametrize("method", ["dedicated", "lbfgs"])
+def test_solve_npz(solved, graphs, method, kind):
+    base = DEDICATED_ARGS if method == "dedicated" else LBFGS_ARGS
+    first = 5 if method == "dedicated" else 3
+    d, stdout, out = solved(*base, "--graph", kind)
+    assert EXPECTED_KEYS <= set(d)
+    n = DUCK_V if kind == "primal" else DUCK_F
+    b = 2
+    assert d["theta"].shape == (b, n) and d["theta"].dtype == np.float64
+    assert np.isfinite(d["theta"]).all()
+    assert d["seeds"].shape == (b,) and np.issubdtype(d["seeds"].dtype, np.integer)
+    np.testing.assert_array_equal(d["seeds"], [first, first + 1])
+    assert d["energy"].shape == (b,) and d["energy"].dtype == np.float64
+    assert d["n_singularities"].shape == (b,) and np.issubdtype(d["n_singularities"].dtype, np.integer)
+    assert d["iterations"].shape == (b,) and np.issubdtype(d["iterations"].dtype, np.integer)
+    assert d["converged"].shape == (b,) and d["converged"].dtype == np.bool_
+    assert d["graph"].shape == () and str(d["graph"]) == kind
+
+    graph = graphs(kind)
+    theta = torch.from_numpy(d["theta"])
+    np.testing.assert_allclose(d["energy"], fftorch.energy(theta, graph).numpy(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(d["n_singularities"], fftorch.singularities(theta, graph).count.numpy())
+
+    if method == "dedicated":  # one solution, repeated for each seed
+        np.testing.assert_array_equal(d["theta"][0], d["theta"][1])
+        np.testing.assert_array_equal(d["iterations"], [0, 0])
+        assert d["converged"].all()
+    else:
+        assert (d["iterations"] >= 1).all() and (d["iterations"] <= 30).all()
+        assert not np.array_equal(d["theta"][0], d["theta"][1])  # different random starts
+
+    assert f"wrote {out}" in stdout
+    assert f"{kind} graph, {n} nodes" in stdout
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_seed_result_does_not_depend_on_batch(solved, kind):
+    """``--seed 3 --batch 2`` rows equal ``--seed 3 --batch 1`` and ``--seed 4 --batch 1``."""
+    both = solved(*LBFGS_ARGS, "--graph", kind)[0]
+    for row, seed in enumerate((3, 4)):
+        one = solved("--method", "lbfgs", "--batch", "1", "--max-iter", "30", "--seed", str(seed), "--graph", kind)[0]
+        assert one["theta"].shape == (1, both["theta"].shape[1])
+        np.testing.assert_array_equal(one["seeds"], [seed])
+        np.testing.assert_allclose(one["theta"][0], both["theta"][row], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(one["energy"][0], both["energy"][row], rtol=1e-12)
+        assert one["n_singularities"][0] == both["n_singularities"][row]
+        assert one["iterations"][0] == both["iterations"][row]
+
+
+@pytest.mark.parametrize(
+    "kind, args",
+    [
+        ("primal", ("--method", "lbfgs", "--max-iter", "10")),
+        ("dual", ("--method", "dedicated")),
+    ],
+)
+def test_solve_float32(solved, graphs, kind, args):
+    d = solved(*args, "--graph", kind, "--dtype", "float32")[0]
+    assert d["theta"].dtype == np.float32
+    assert d["theta"].shape == (1, DUCK_V if kind == "primal" else DUCK_F)
+    assert str(d["dtype"]) == "float32"
+    graph = graphs(kind, torch.float32)
+    theta = torch.from_numpy(d["theta"])
+    np.testing.assert_allclose(d["energy"], fftorch.energy(theta, graph).numpy(), rtol=1e-5)
+    np.testing.assert_array_equal(d["n_singularities"], fftorch.singularities(theta, graph).count.numpy())
+
+
+def test_solve_quiet_prints_nothing(tmp_path, tmp_mesh):
+    mesh = tmp_mesh("square.obj", SQUARE_OBJ)
+    out = tmp_path / "q.npz"
+    rc, stdout, stderr = run(["solve", mesh, "--method", "dedicated", "--quiet", "--out", out])
+    assert (rc, stdout, stderr) == (0, "", "")
+    d = load_npz(out)
+    assert d["theta"].shape == (1, 4)
+    assert sorted(os.listdir(tmp_path)) == ["q.npz", "square.obj"]  # no temporary file left
+
+
+def test_solve_overwrites_existing_output_on_success(tmp_path, tmp_mesh):
+    mesh = tmp_mesh("square.obj", SQUARE_OBJ)
+    out = tmp_path / "old.npz"
+    out.write_bytes(b"old contents")
+    rc, _, stderr = run(["solve", mesh, "--method", "dedicated", "--quiet", "--out", out])
+    assert rc == 0, stderr
+    assert load_npz(out)["theta"].shape == (1, 4)
+
+
+@pytest.mark.parametrize("command", ["info", "solve"])
+def test_mesh_without_interior_vertex_dual_graph(tmp_path, tmp_mesh, command):
+    mesh = tmp_mesh("square.obj", SQUARE_OBJ)
+    out = tmp_path / "sq.npz"
+    argv = ["info", mesh] if command == "info" else ["solve", mesh, "--graph", "dual", "--method", "dedicated", "--out", out]
+    rc, stdout, err = run(argv)
+    assert (rc, err) == (0, "")
+    if command == "info":
+        assert re.search(r"dual: 2 nodes", stdout)
+    else:
+        assert load_npz(out)["theta"].shape == (1, 2)
+
+
+# --------------------------------------------------------------------------------------------
+# solve: user errors (exit 2, one 'error: ' line, no output file)
+
+
+def _error_cases():
+    cuda_skip = pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
+    return [
+        pytest.param(lambda t: ["solve", t / "nosuch.obj", "--out", t / "o.npz"], r"nosuch\.obj: no such file", id="missing-mesh"),
+        pytest.param(lambda t: ["solve", "nosuch_model", "--out", t / "o.npz"], r"nosuch_model: no such file", id="missing-model-name"),
+        pytest.param(lambda t: ["solve", t / "bad.obj", "--out", t / "o.npz"], r"bad\.obj: face indices out of range", id="bad-mesh"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--graph", "tree", "--out", t / "o.npz"], r"--graph: invalid choice: 'tree'", id="unknown-graph"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--method", "newton", "--out", t / "o.npz"], r"--method: invalid choice: 'newton'", id="unknown-method"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--batch", "0", "--out", t / "o.npz"], r"--batch: expected a positive integer, got '0'", id="batch-0"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--batch", "two", "--out", t / "o.npz"], r"--batch: expected a positive integer", id="batch-text"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--seed", "-1", "--out", t / "o.npz"], r"--seed: expected a non-negative integer", id="seed-negative"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--max-iter", "0", "--out", t / "o.npz"], r"--max-iter: expected a positive integer", id="max-iter-0"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--dtype", "float16", "--out", t / "o.npz"], r"--dtype: invalid choice", id="dtype"),
+        pytest.param(
+            lambda t: ["solve", t / "sq.obj", "--device", "cuda", "--out", t / "o.npz"],
+            r"--device cuda requested but CUDA is not available",
+            id="cuda-unavailable",
+            marks=cuda_skip,
+        ),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--device", "tpu9", "--out", t / "o.npz"], r"invalid --device 'tpu9'", id="bad-device"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--out", t / "missing" / "o.npz"], r"folder .*missing does not exist", id="out-missing-folder"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--out", t / "o.txt"], r"o\.txt: expected a \.npz file name", id="out-no-npz"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--out", t / "o"], r"expected a \.npz file name", id="out-no-suffix"),
+        pytest.param(lambda t: ["solve", t / "sq.obj"], r"required: --out", id="out-missing"),
+        pytest.param(lambda t: ["solve", "--out", t / "o.npz"], r"required: MESH", id="mesh-missing"),
+        pytest.param(lambda t: ["frobnicate"], r"invalid choice: 'frobnicate'", id="unknown-command"),
+    ]
+
+
+@pytest.mark.parametrize("make_argv, pattern", _error_cases())
+def test_solve_errors(tmp_path, tmp_mesh, make_argv, pattern):
+    tmp_mesh("sq.obj", SQUARE_OBJ)
+    tmp_mesh("bad.obj", BAD_OBJ)
+    before = sorted(os.listdir(tmp_path))
+    rc, out, err = run(make_argv(tmp_path))
+    assert_one_error_line(rc, out, err, pattern)
+    assert sorted(os.listdir(tmp_path)) == before  # no output (nor temporary) file
+
+
+def test_out_is_a_directory(tmp_path, tmp_mesh):
+    mesh = tmp_mesh("sq.obj", SQUARE_OBJ)
+    (tmp_path / "d.npz").mkdir()
+    rc, out, err = run(["solve", mesh, "--out", tmp_path / "d.npz"])
+    assert_one_error_line(rc, out, err, r"d\.npz: is a directory")
+    assert os.listdir(tmp_path / "d.npz") == []
+
+
+@pytest.mark.parametrize(
+    "args, pattern",
+    [
+        (["bad.obj"], r"face indices out of range"),
+        (["nosuch.obj"], r"no such file"),
+        (["sq.obj", "--batch", "0"], r"--batch"),
+        (["sq.obj", "--graph", "tree"], r"--graph"),
+    ],
+)
+def test_failed_run_leaves_existing_output_untouched(tmp_path, tmp_mesh, args, pattern):
+    tmp_mesh("sq.obj", SQUARE_OBJ)
+    tmp_mesh("bad.obj", BAD_OBJ)
+    out = tmp_path / "keep.npz"
+    out.write_bytes(b"previous result")
+    stat = out.stat()
+    before = sorted(os.listdir(tmp_path))
+    rc, stdout, err = run(["solve", tmp_path / args[0], *args[1:], "--out", out])
+    assert_one_error_line(rc, stdout, err, pattern)
+    assert out.read_bytes() == b"previous result"
+    assert out.stat().st_mtime_ns == stat.st_mtime_ns
+    assert sorted(os.listdir(tmp_path)) == before
+
+
+def test_subprocess_exit_code_and_stderr(tmp_path, tmp_mesh):
+    mesh = tmp_mesh("bad.obj", BAD_OBJ)
+    out = tmp_path / "out.npz"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fftorch", "solve", str(mesh), "--out", str(out)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == ""
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ")
+    assert "bad.obj: face indices out of range" in lines[0]
+    assert proc.stderr.endswith("\n")
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------------
+# info and mesh
+
+
+def test_info_duck(duck):
+    rc, out, err = run(["info", duck])
+    assert rc == 0 and err == ""
+    lines = out.splitlines()
+    assert lines[0].startswith(f"{duck}: {DUCK_V} vertices, {DUCK_F} triangles")
+    assert f"({DUCK_F} re-oriented)" in lines[0]  # duck.obj is clockwise
+    assert any(re.match(rf"\s+primal: {DUCK_V} nodes", line) for line in lines)
+    assert any(re.match(rf"\s+dual: {DUCK_F} nodes", line) for line in lines)
+
+
+def test_info_shipped_model_name(monkeypatch, tmp_path):
+    """A bare name (no suffix, no folder) is looked up in the package's meshes/ folder."""
+    shipped = Path(fftorch.__file__).resolve().parents[1] / "meshes" / "duck_coarse.obj"
+    if not shipped.is_file():
+        pytest.skip(f"{shipped} not shipped")
+    monkeypatch.chdir(tmp_path)  # resolution must not depend on the working directory
+    rc, out, err = run(["info", "duck_coarse"])
+    assert rc == 0, err
+    mesh = fftorch.load_mesh(shipped)
+    assert out.splitlines()[0].startswith(f"{shipped}: {mesh.n_vertices} vertices, {mesh.n_faces} triangles")
+
+
+def test_info_bad_mesh(tmp_mesh):
+    mesh = tmp_mesh("bad.obj", BAD_OBJ)
+    rc, out, err = run(["info", mesh])
+    assert_one_error_line(rc, out, err, r"bad\.obj: face indices out of range")
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"fftorch {fftorch.__version__}"
+
+
+def test_mesh_ring(tmp_path):
+    pytest.importorskip("fftorch.shapes")
+    out = tmp_path / "X.obj"
+    rc, stdout, err = run(["mesh", "ring", "--edge-length", "0.1", "--out", out])
+    assert rc == 0, err
+    assert err == ""
+    mesh = fftorch.load_mesh(out)
+    assert boundary_loops(mesh.faces, mesh.n_vertices) == 2
+    assert f"ring: {mesh.n_vertices} vertices, {mesh.n_faces} triangles" in stdout
+
+
+def test_mesh_unknown_name(tmp_path):
+    shapes = pytest.importorskip("fftorch.shapes")
+    out = tmp_path / "X.obj"
+    rc, stdout, err = run(["mesh", "nosuch", "--edge-length", "0.1", "--out", out])
+    assert_one_error_line(rc, stdout, err, r'unknown model "nosuch"')
+    for name in shapes.SHAPES:
+        assert name in err
+    assert "ring" in err
+    assert not out.exists()
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    "args, pattern",
+    [
+        (["--edge-length", "0", "--out", "X.obj"], r"--edge-length: expected a positive number"),
+        (["--edge-length", "inf", "--out", "X.obj"], r"--edge-length: expected a positive number"),
+        (["--edge-length", "0.1", "--out", "X.npz"], r"expected a \.obj file name"),
+    ],
+)
+def test_mesh_argument_errors(tmp_path, monkeypatch, args, pattern):
+    pytest.importorskip("fftorch.shapes")
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, err = run(["mesh", "ring", *args])
+    assert_one_error_line(rc, stdout, err, pattern)
+    assert os.listdir(tmp_path) == []

@@ -1,0 +1,188 @@
+"""Graph construction against naive (dictionary and loop) reference versions."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import fftorch
+from _meshes import annulus, disk, fan, grid
+
+
+def naive_primal(mesh):
+    """Edges, boundary vertices and 4-fold boundary angles with plain Python loops."""
+    count = {}
+    directed = {}
+    for f in mesh.faces.tolist():
+        for k in range(3):
+            a, b = f[k], f[(k + 1) % 3]
+            count[(min(a, b), max(a, b))] = count.get((min(a, b), max(a, b)), 0) + 1
+            directed[(a, b)] = True
+    edges = sorted(count)
+    z = {}
+    for (a, b) in directed:
+        if (b, a) in directed:
+            continue
+        dx, dy = mesh.vertices[b] - mesh.vertices[a]
+        length = math.hypot(dx, dy)
+        normal = math.atan2(-dx, dy)  # interior on the left of a -> b
+        for v in (a, b):
+            z[v] = z.get(v, 0) + length * complex(math.cos(4 * normal), math.sin(4 * normal))
+    angles = {v: math.atan2(w.imag, w.real) / 4 for v, w in z.items()}
+    return edges, angles
+
+
+def naive_dual(mesh):
+    owner = {}
+    for fi, f in enumerate(mesh.faces.tolist()):
+        for k in range(3):
+            owner[(f[k], f[(k + 1) % 3])] = fi
+    edges = sorted({(min(fi, owner[(b, a)]), max(fi, owner[(b, a)])) for (a, b), fi in owner.items() if (b, a) in owner})
+    z = {}
+    for (a, b), fi in owner.items():
+        if (b, a) in owner:
+            continue
+        dx, dy = mesh.vertices[b] - mesh.vertices[a]
+        normal = math.atan2(-dx, dy)
+        z[fi] = z.get(fi, 0) + math.hypot(dx, dy) * complex(math.cos(4 * normal), math.sin(4 * normal))
+    angles = {f: math.atan2(w.imag, w.real) / 4 for f, w in z.items()}
+    # rings: faces around each interior vertex, sorted by the angle of their centroid
+    boundary_vertices = {a for (a, b) in owner if (b, a) not in owner}
+    centroid = mesh.vertices[mesh.faces].mean(axis=1)
+    rings = {}
+    for fi, f in enumerate(mesh.faces.tolist()):
+        for v in f:
+            if v not in boundary_vertices:
+                rings.setdefault(v, []).append(fi)
+    for v, fs in rings.items():
+        d = centroid[fs] - mesh.vertices[v]
+        rings[v] = [fs[i] for i in np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
+    return edges, angles, rings
+
+
+def same_cycle(a, b):
+    """a equals b up to a cyclic rotation (same orientation)."""
+    if len(a) != len(b):
+        return False
+    k = b.index(a[0]) if a[0] in b else -1
+    return k >= 0 and b[k:] + b[:k] == a
+
+
+def angle_equal(a, b):
+    """Equal as crosses (modulo pi/2)."""
+    d = (a - b + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    return abs(d) < 1e-12
+
+
+MESHES = [grid, fan, disk, annulus]
+
+
+@pytest.mark.parametrize("make", MESHES)
+def test_primal_matches_naive(make):
+    mesh = make()
+    g = fftorch.build_graph(mesh, "primal")
+    edges, angles = naive_primal(mesh)
+    assert [tuple(e) for e in g.edge_index.T.tolist()] == edges
+    assert g.n_nodes == mesh.n_vertices
+    assert torch.equal(g.pos, torch.from_numpy(mesh.vertices))
+    assert sorted(torch.nonzero(g.boundary).reshape(-1).tolist()) == sorted(angles)
+    for v, a in angles.items():
+        assert angle_equal(g.boundary_angle[v].item(), a)
+    assert torch.equal(g.cycles, torch.from_numpy(mesh.faces))
+
+
+@pytest.mark.parametrize("make", MESHES)
+def test_dual_matches_naive(make):
+    mesh = make()
+    g = fftorch.build_graph(mesh, "dual")
+    edges, angles, rings = naive_dual(mesh)
+    assert [tuple(e) for e in g.edge_index.T.tolist()] == edges
+    assert g.n_nodes == mesh.n_faces
+    assert torch.allclose(g.pos, torch.from_numpy(mesh.vertices[mesh.faces].mean(axis=1)))
+    assert sorted(torch.nonzero(g.boundary).reshape(-1).tolist()) == sorted(angles)
+    for f, a in angles.items():
+        assert angle_equal(g.boundary_angle[f].item(), a)
+    assert g.n_cycles == len(rings)
+    centres = {tuple(p) for p in g.cycle_pos.tolist()}
+    assert centres == {tuple(mesh.vertices[v].tolist()) for v in rings}
+    by_centre = {tuple(mesh.vertices[v].tolist()): r for v, r in rings.items()}
+    for c in range(g.n_cycles):
+        got = g.cycles[c, : g.cycle_len[c]].tolist()
+        assert (g.cycles[c, g.cycle_len[c] :] == -1).all()
+        assert same_cycle(got, by_centre[tuple(g.cycle_pos[c].tolist())])
+
+
+@pytest.mark.parametrize("make", MESHES)
+def test_euler_relations(make):
+    mesh = make()
+    p, d = fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")
+    holes = p.n_holes
+    assert mesh.n_vertices - p.n_edges + mesh.n_faces == 1 - holes
+    n_boundary_edges = 3 * mesh.n_faces - 2 * d.n_edges
+    assert p.n_edges == d.n_edges + n_boundary_edges
+    assert sum(len(l) for l in p.loops) == n_boundary_edges  # one vertex per boundary edge
+    assert p.n_cycles == mesh.n_faces and d.n_cycles == mesh.n_vertices - int(p.boundary.sum())
+    # every cycle edge of the flattened layout joins consecutive ring entries
+    assert int(d.cycle_len.sum()) == d.cycle_src.numel()
+
+
+def test_corner_normals_use_fourfold_average():
+    """At the square's corners the two normals are the same cross: angle 0 mod pi/2, not 45 degrees."""
+    g = fftorch.build_graph(grid(3, 3), "primal")
+    b = g.boundary_angle[g.boundary]
+    assert all(angle_equal(a, 0.0) for a in b.tolist())
+    corners = [0, 3, 12, 15]
+    assert all(angle_equal(g.boundary_angle[c].item(), 0.0) for c in corners)
+
+
+def test_loops_outer_first_and_ordered():
+    mesh = annulus()
+    g = fftorch.build_graph(mesh, "primal")
+    assert g.n_holes == 1
+    r = [np.hypot(*mesh.vertices[l.numpy()].T) for l in g.loops]
+    assert np.allclose(r[0], 1.0) and np.allclose(r[1], 0.5)
+    for loop in g.loops:  # consecutive loop vertices share a boundary edge
+        pairs = {tuple(sorted(e)) for e in g.edge_index.T.tolist()}
+        l = loop.tolist()
+        assert all(tuple(sorted((l[k], l[(k + 1) % len(l)]))) in pairs for k in range(len(l)))
+    # outer loop counter-clockwise: positive shoelace area
+    p = mesh.vertices[g.loops[0].numpy()]
+    assert 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]) > 0
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_twist_path_connects_hole_to_outer(kind):
+    g = fftorch.build_graph(annulus(), kind)
+    (path,) = g.twist_paths
+    assert path[0].item() in set(g.loops[1].tolist()) and path[-1].item() in set(g.loops[0].tolist())
+    assert not g.boundary[path[1:-1]].any()
+    pairs = {tuple(e) for e in g.edge_index.T.tolist()}
+    assert all(tuple(sorted(e)) in pairs for e in zip(path[:-1].tolist(), path[1:].tolist()))
+    again = fftorch.build_graph(annulus(), kind)
+    assert torch.equal(again.twist_paths[0], path)  # deterministic
+
+
+def test_to_dtype_and_device(device):
+    g = fftorch.build_graph(disk(4), "dual").to(device=device, dtype=torch.float32)
+    assert g.pos.dtype == torch.float32 and g.boundary_angle.dtype == torch.float32
+    assert g.edge_index.dtype == torch.int64 and g.edge_index.device.type == torch.device(device).type
+    assert all(p.device.type == torch.device(device).type for p in g.twist_paths + g.loops)
+    with pytest.raises(TypeError, match="floating point"):
+        g.to(dtype=torch.int32)
+
+
+def test_bad_kind_and_mesh():
+    with pytest.raises(ValueError, match='Invalid graph kind "edges"'):
+        fftorch.build_graph(grid(), "edges")
+    with pytest.raises(TypeError, match="fftorch.Mesh"):
+        fftorch.build_graph(np.zeros((3, 2)), "primal")
+
+
+def test_shared_meshes_build(shared_meshes):
+    for path in sorted(shared_meshes.glob("*.obj")) + sorted(shared_meshes.glob("*.off")):
+        mesh = fftorch.load_mesh(path)
+        p, d = fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")
+        assert p.n_holes == d.n_holes == len(p.twist_paths)
+        assert mesh.n_vertices - p.n_edges + mesh.n_faces == 1 - p.n_holes, path.name
+        assert int(d.cycle_len.min()) >= 3

@@ -1,0 +1,546 @@
+"""fftorch.load_mesh / fftorch.mesh_from_arrays: every validation error, and what a loaded mesh keeps.
+
+Errors are checked with ``pytest.raises(MeshError, match=...)`` where the pattern requires the
+message to start with the file path (or the ``source`` label) and to name the problem.
+Real meshes come from ``../shared/meshes`` (skipped when that folder is absent).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+import fftorch
+from fftorch import MeshError, load_mesh, mesh_from_arrays
+
+# name: (V, F, boundary loops, winding), transcribed from ../shared/meshes/SOURCES.md
+SHARED_TABLE = {
+    "duck.obj": (1082, 1991, 2, "CW"),
+    "rocker_arm_profile.obj": (2810, 5184, 2, "CCW"),
+    "ring_annulus.obj": (1041, 1890, 2, "CCW"),
+    "gmds_link2holes.obj": (8289, 16062, 3, "CCW"),
+    "gmds_link3holes.obj": (1146, 2074, 4, "CCW"),
+    "gmds_bracket_notched.obj": (832, 1508, 2, "CW"),
+    "gmds_ellipse_hole.obj": (1953, 3684, 2, "CW"),
+    "gmds_disk3holes.obj": (5334, 10240, 4, "CW"),
+    "gmds_plate1hole.obj": (3759, 7219, 2, "CW"),
+    "gmds_plate8holes.obj": (5435, 10352, 9, "CW"),
+    "woody.obj": (694, 1267, 1, "CCW"),
+    "alligator.obj": (3208, 5981, 1, "CCW"),
+    "kangaroo.obj": (1508, 2700, 1, "CCW"),
+    "clover.obj": (8603, 16733, 1, "CW"),
+    "fanpart2D.off": (404, 710, 1, "CCW"),
+}
+
+SHIPPED = Path(fftorch.__file__).resolve().parents[1] / "meshes"
+
+
+# --------------------------------------------------------------------------------------------
+# independent helpers (no fftorch code)
+
+
+def naive_obj(path):
+    """``v`` and ``f`` lines of an OBJ, in file order; faces 0-based (negative = relative)."""
+    verts, faces = [], []
+    for line in Path(path).read_text().splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            verts.append([float(x) for x in parts[1:4]])
+        elif parts[0] == "f":
+            idx = [int(p.split("/")[0]) for p in parts[1:]]
+            assert len(idx) == 3, f"naive parser: only triangles, got {line!r}"
+            faces.append([i - 1 if i > 0 else len(verts) + i for i in idx])
+    return np.array(verts, dtype=np.float64), np.array(faces, dtype=np.int64)
+
+
+def naive_off(path):
+    """Vertices and faces of an ASCII OFF file, in file order."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            rows.append(line.split())
+    assert rows[0][0] == "OFF"
+    nv, nf = int(rows[1][0]), int(rows[1][1])
+    verts = np.array([[float(x) for x in r[:3]] for r in rows[2 : 2 + nv]])
+    faces = []
+    for r in rows[2 + nv : 2 + nv + nf]:
+        assert int(r[0]) == 3
+        faces.append([int(x) for x in r[1:4]])
+    return verts, np.array(faces, dtype=np.int64)
+
+
+def naive_read(path):
+    return naive_off(path) if str(path).lower().endswith(".off") else naive_obj(path)
+
+
+def areas(v, f):
+    v = np.asarray(v, dtype=np.float64)[:, :2]
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+
+
+def count_boundary_loops(faces, n_vertices):
+    """Boundary edges = undirected edges used by one face; loops = components of that edge graph."""
+    faces = np.asarray(faces)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    b = uniq[cnt == 1]
+    if len(b) == 0:
+        return 0
+    adj = coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(n_vertices, n_vertices))
+    _, labels = connected_components(adj, directed=False)
+    return len(np.unique(labels[np.unique(b)]))
+
+
+def is_rotation(face, ref):
+    face, ref = list(face), list(ref)
+    return any(face == ref[k:] + ref[:k] for k in range(3))
+
+
+def check_face_correspondence(loaded, raw_faces, raw_areas):
+    """Each loaded face is a cyclic rotation of the input face, or of its reversal where flipped."""
+    assert loaded.flipped is not None and loaded.flipped.dtype == bool
+    np.testing.assert_array_equal(loaded.flipped, raw_areas < 0)
+    for out, inp, flip in zip(loaded.faces.tolist(), raw_faces.tolist(), loaded.flipped.tolist()):
+        ref = inp[::-1] if flip else inp
+        assert is_rotation(out, ref), (out, inp, flip)
+
+
+def mesh_error(source, problem):
+    """``match`` pattern: the message starts with ``source`` and names ``problem`` (a regex)."""
+    return "^" + re.escape(str(source)) + ": .*(" + problem + ")"
+
+
+# --------------------------------------------------------------------------------------------
+# small synthetic inputs (vertices, faces), each failing one check
+
+SQUARE_V = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]
+SQUARE_F = [[0, 1, 2], [0, 2, 3]]
+
+
+def _fan_points(degrees, radius=1.0):
+    ang = np.radians(degrees)
+    return [[0.0, 0.0]] + [[radius * math.cos(a), radius * math.sin(a)] for a in ang]
+
+
+def _double_cover():
+    """Interior vertex 0 surrounded by 7 CCW triangles whose ring winds twice (angle sum 4*pi)."""
+    a = 4 * np.pi * np.arange(7) / 7
+    v = [[0.0, 0.0]] + [[math.cos(x), math.sin(x)] for x in a]
+    f = [[0, 1 + i, 1 + (i + 1) % 7] for i in range(7)]
+    return v, f
+
+
+TOPOLOGY_CASES = {
+    # 3 triangles on the edge 0-1
+    "nonmanifold_edge": (
+        [[0, 0], [1, 0], [0.5, 1], [0.5, -1], [0.2, 2]],
+        [[0, 1, 2], [0, 1, 3], [0, 1, 4]],
+        r"non-manifold edges .*0-1.*in 3 triangles",
+    ),
+    # fan 0-45-90-135 degrees, then a 4th triangle folds back over to 60 degrees: edge 0-4 has
+    # both of its triangles on the same side
+    "folded_fan": (
+        _fan_points([0, 45, 90, 135, 60]),
+        [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 5]],
+        r"folded mesh, 1 edges have both triangles on the same side",
+    ),
+    # same fold, input triangles given with mixed windings (CW ones are re-oriented first)
+    "folded_fan_mixed_winding": (
+        _fan_points([0, 45, 90, 135, 60]),
+        [[0, 2, 1], [0, 2, 3], [0, 4, 3], [0, 5, 4]],
+        r"folded mesh, 1 edges have both triangles on the same side",
+    ),
+    "double_cover": (*_double_cover(), r"folded mesh, angles around 1 interior vertices do not sum to 2\*pi"),
+    # bowtie: two triangles touching only at vertex 0
+    "bowtie": (
+        [[0, 0], [1, 0], [1, 1], [-1, 0], [-1, -1]],
+        [[0, 1, 2], [0, 3, 4]],
+        r"non-manifold vertices \(first: 0",
+    ),
+    "two_components": (
+        [[0, 0], [1, 0], [0, 1], [5, 5], [6, 5], [5, 6]],
+        [[0, 1, 2], [3, 4, 5]],
+        r"2 connected components",
+    ),
+    # closed planar surfaces: the 'no boundary' branch is unreachable for them (the signed areas
+    # of a closed oriented surface sum to 0, so once all are positive some edge is folded);
+    # the fold check fires first, with a clear message
+    "closed_double_sided_triangle": (
+        [[0, 0], [1, 0], [0, 1]],
+        [[0, 1, 2], [0, 2, 1]],
+        r"folded mesh, 3 edges have both triangles on the same side",
+    ),
+    "closed_flattened_octahedron": (
+        [[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0.1, 0, 0], [-0.1, 0, 0]],
+        [[4, 0, 1], [4, 1, 2], [4, 2, 3], [4, 3, 0], [5, 1, 0], [5, 2, 1], [5, 3, 2], [5, 0, 3]],
+        r"folded mesh, 4 edges have both triangles on the same side",
+    ),
+}
+
+
+# --------------------------------------------------------------------------------------------
+# errors of load_mesh
+
+
+def test_mesh_error_is_value_error():
+    assert issubclass(MeshError, ValueError)
+    assert fftorch.MeshError is fftorch.mesh.MeshError
+
+
+def test_missing_file(tmp_path):
+    path = tmp_path / "nope.obj"
+    with pytest.raises(MeshError, match=mesh_error(path, "no such file")) as info:
+        load_mesh(path)
+    assert isinstance(info.value, ValueError)
+
+
+def test_directory(tmp_path):
+    path = tmp_path / "folder.obj"
+    path.mkdir()
+    with pytest.raises(MeshError, match=mesh_error(path, "is a directory")):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize("name, shown", [("mesh.txt", "'.txt'"), ("mesh.vtk", "'.vtk'"), ("mesh", "'(none)'")])
+def test_unsupported_suffix(tmp_mesh, name, shown):
+    path = tmp_mesh(name, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(MeshError, match=mesh_error(path, "unsupported format " + re.escape(shown))) as info:
+        load_mesh(path)
+    for suffix in (".obj", ".off", ".ply", ".stl"):
+        assert suffix in str(info.value)
+
+
+@pytest.mark.parametrize("suffix", ["obj", "off", "ply", "stl", "OBJ"])
+def test_empty_file(tmp_mesh, suffix):
+    path = tmp_mesh(f"empty.{suffix}", b"")
+    assert path.stat().st_size == 0
+    with pytest.raises(MeshError, match=mesh_error(path, "file is empty")):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize(
+    "name, text, problem",
+    [
+        ("garbage.obj", "hello world\nthis is not a mesh\n", "no triangles"),
+        ("points_only.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no triangles"),
+        ("garbage.stl", "hello world\n", "no triangles"),
+        ("garbage.off", "hello world\n", "cannot read mesh"),
+        ("garbage.ply", "hello world\n", "cannot read mesh"),
+    ],
+)
+def test_no_triangles(tmp_mesh, name, text, problem):
+    path = tmp_mesh(name, text)
+    with pytest.raises(MeshError, match=mesh_error(path, problem)):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize(
+    "name, text",
+    [
+        ("nan.obj", "v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"),
+        ("inf.obj", "v 0 0 0\nv inf 0 0\nv 0 1 0\nf 1 2 3\n"),
+        ("nan.off", "OFF\n3 1 0\n0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n"),
+    ],
+)
+def test_non_finite_coordinates(tmp_mesh, name, text):
+    path = tmp_mesh(name, text)
+    with pytest.raises(MeshError, match=mesh_error(path, "1 vertices have non-finite coordinates")):
+        load_mesh(path)
+
+
+SQUARE_OBJ = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+SQUARE_OFF_HEAD = "OFF\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n"
+
+
+@pytest.mark.parametrize(
+    "name, text",
+    [
+        ("high.obj", SQUARE_OBJ + "f 1 2 3\nf 1 3 9\n"),
+        ("one_past.obj", SQUARE_OBJ + "f 1 2 3\nf 1 3 5\n"),
+        ("negative.obj", SQUARE_OBJ + "f 1 2 3\nf 1 3 -9\n"),
+        ("high.off", SQUARE_OFF_HEAD + "3 0 1 2\n3 0 2 7\n"),
+        ("one_past.off", SQUARE_OFF_HEAD + "3 0 1 2\n3 0 2 4\n"),
+    ],
+)
+def test_face_index_out_of_range(tmp_mesh, name, text):
+    path = tmp_mesh(name, text)
+    with pytest.raises(MeshError, match=mesh_error(path, "out of range|outside the range")):
+        load_mesh(path)
+
+
+def test_obj_face_index_zero_is_out_of_range(tmp_mesh):
+    path = tmp_mesh("zero.obj", SQUARE_OBJ + "f 1 2 3\nf 0 3 4\n")
+    with pytest.raises(MeshError, match=mesh_error(path, "out of range")):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize(
+    "name, text, first",
+    [
+        ("unref_last.obj", SQUARE_OBJ + "v 5 5 0\nf 1 2 3\nf 1 3 4\n", 4),
+        ("unref_middle.obj", "v 0 0 0\nv 5 5 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 3 4\nf 1 4 5\n", 1),
+        ("unref.off", "OFF\n5 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n5 5 0\n3 0 1 2\n3 0 2 3\n", 4),
+    ],
+)
+def test_unreferenced_vertex(tmp_mesh, name, text, first):
+    path = tmp_mesh(name, text)
+    with pytest.raises(MeshError, match=mesh_error(path, rf"1 unreferenced vertices \(first: {first}\)")):
+        load_mesh(path)
+
+
+def test_non_planar(tmp_mesh):
+    path = tmp_mesh("bent.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0.5\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
+    with pytest.raises(MeshError, match=mesh_error(path, r"not planar \(z spans 0\.5")):
+        load_mesh(path)
+
+
+def test_planar_within_tolerance_and_constant_z(tmp_mesh):
+    """z = 2 everywhere, with noise far below the relative tolerance: accepted, z dropped."""
+    path = tmp_mesh("flat.obj", "v 0 0 2\nv 1 0 2.000000000001\nv 1 1 2\nv 0 1 1.999999999999\nf 1 2 3\nf 1 3 4\n")
+    mesh = load_mesh(path)
+    assert mesh.vertices.shape == (4, 2)
+    np.testing.assert_array_equal(mesh.vertices, np.array(SQUARE_V)[:, :2])
+
+
+def test_degenerate_triangle(tmp_mesh):
+    path = tmp_mesh("collinear.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
+    with pytest.raises(MeshError, match=mesh_error(path, r"1 degenerate \(zero-area\) triangles \(first: face 0\)")):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize("case", list(TOPOLOGY_CASES))
+def test_topology_errors_from_file(tmp_mesh, case):
+    v, f, problem = TOPOLOGY_CASES[case]
+    path = tmp_mesh(f"{case}.obj", v, f)
+    with pytest.raises(MeshError, match=mesh_error(path, problem)):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize("case", list(TOPOLOGY_CASES))
+def test_topology_errors_from_arrays(case):
+    v, f, problem = TOPOLOGY_CASES[case]
+    with pytest.raises(MeshError, match=mesh_error(f"label {case}", problem)):
+        mesh_from_arrays(np.array(v, dtype=float), np.array(f), source=f"label {case}")
+
+
+def test_folded_fan_around_boundary_vertex():
+    v = _fan_points([0, 100, 200, 300, 400])
+    f = [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 5]]
+    assert (areas(np.array(v), np.array(f)) > 0).all()  # all CCW, every edge manifold
+    with pytest.raises(MeshError, match=mesh_error("bfan", "folded")):
+        mesh_from_arrays(np.array(v), np.array(f), source="bfan")
+
+
+@pytest.mark.xfail(
+    reason="LIMITATION: an annular strip winding 1.25 turns overlaps itself (not an embedding) but every "
+    "check is local, so it passes; detecting it needs a boundary self-intersection test",
+    strict=True,
+)
+def test_globally_overlapping_strip():
+    n = 20
+    ang = 2.5 * np.pi * np.arange(n + 1) / n
+    radius = 1 + 0.05 * np.arange(n + 1) / n  # a slight spiral: no two vertices coincide
+    inner = radius[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    outer = 2 * inner
+    v = np.concatenate([inner, outer])  # inner k, outer n + 1 + k
+    f = []
+    for k in range(n):
+        a, b, c, d = k, k + 1, n + 1 + k, n + 2 + k
+        f += [[a, c, d], [a, d, b]]
+    f = np.array(f)
+    assert (areas(v, f) > 0).all()
+    with pytest.raises(MeshError, match=mesh_error("strip", "folded|embedding|overlap")):
+        mesh_from_arrays(v, f, source="strip")
+
+
+@pytest.mark.parametrize(
+    "vertices, faces, problem",
+    [
+        (np.zeros((3, 4)), [[0, 1, 2]], r"vertices must be \[V, 2\] or \[V, 3\].*got \[3, 4\]"),
+        (np.zeros((0, 2)), [[0, 1, 2]], r"vertices must be .* with V > 0"),
+        (np.zeros(6), [[0, 1, 2]], r"vertices must be"),
+        ([[0, 0], [1, 0], [0, 1]], [[0, 1]], r"faces must be triangles \[F, 3\].*got \[1, 2\]"),
+        ([[0, 0], [1, 0], [0, 1]], np.zeros((0, 3), dtype=int), r"faces must be triangles .* with F > 0"),
+        ([[0, 0], [1, 0], [0, 1]], np.array([[0.0, 1.0, 2.0]]), r"face indices must be integers"),
+        ([[0, 0], [np.inf, 0], [0, 1]], [[0, 1, 2]], r"1 vertices have non-finite coordinates"),
+        ([[0, 0], [1, 0], [0, 1]], [[0, 1, -1]], r"face indices out of range \(found -1\.\.1, 3 vertices\)"),
+        ([[0, 0], [1, 0], [0, 1]], [[0, 1, 3]], r"face indices out of range \(found 0\.\.3, 3 vertices\)"),
+        ([[0, 0], [1, 0], [0, 1], [2, 2]], [[0, 1, 2]], r"1 unreferenced vertices \(first: 3\)"),
+        ([[0, 0], [0, 0], [0, 0]], [[0, 1, 2]], r"all vertices coincide"),
+        ([[0, 0, 0], [1, 0, 0], [0, 1, 1]], [[0, 1, 2]], r"not planar"),
+        ([[0, 0], [1, 0], [2, 0]], [[0, 1, 2]], r"degenerate"),
+        ([[0, 0], [1, 0], [0, 1]], [[0, 1, 2], [0, 1, 1]], r"degenerate \(zero-area\) triangles \(first: face 1\)"),
+    ],
+)
+def test_array_errors(vertices, faces, problem):
+    with pytest.raises(MeshError, match=mesh_error("my label", problem)):
+        mesh_from_arrays(vertices, faces, source="my label")
+
+
+# --------------------------------------------------------------------------------------------
+# what a loaded mesh keeps
+
+
+MIXED_V = [[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [0, 2], [1, 2], [2, 2]]
+# a 2x2 grid, windings and starting corners mixed on purpose
+MIXED_F = [[0, 1, 4], [4, 0, 3], [5, 4, 1], [1, 5, 2], [3, 4, 7], [7, 3, 6], [8, 7, 4], [5, 4, 8]]
+
+
+def test_reorients_clockwise_triangles(tmp_mesh):
+    path = tmp_mesh("mixed.obj", MIXED_V, MIXED_F)
+    raw_v, raw_f = naive_obj(path)
+    raw_a = areas(raw_v, raw_f)
+    assert (raw_a < 0).any() and (raw_a > 0).any()
+    mesh = load_mesh(path)
+    assert mesh.source == str(path)
+    assert mesh.vertices.dtype == np.float64 and mesh.vertices.shape == (9, 2)
+    assert mesh.faces.dtype == np.int64 and mesh.faces.shape == (8, 3)
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+    check_face_correspondence(mesh, raw_f, raw_a)
+    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
+    assert mesh.flipped.sum() == (raw_a < 0).sum()
+
+
+def test_mesh_from_arrays_reorients_and_does_not_modify_input():
+    f = np.array(MIXED_F)
+    f0 = f.copy()
+    mesh = mesh_from_arrays(np.array(MIXED_V, dtype=float), f)
+    np.testing.assert_array_equal(f, f0)
+    assert mesh.source == "<arrays>"
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+    check_face_correspondence(mesh, f0, areas(np.array(MIXED_V, float), f0))
+    assert (mesh.n_vertices, mesh.n_faces) == (9, 8)
+    assert mesh.size == pytest.approx(math.sqrt(8))
+
+
+def test_all_clockwise_input_flipped_everywhere():
+    f = np.array(MIXED_F)
+    a = areas(np.array(MIXED_V, float), f)
+    cw = np.where((a > 0)[:, None], f[:, ::-1], f)  # every triangle clockwise
+    mesh = mesh_from_arrays(MIXED_V, cw)
+    assert mesh.flipped.all()
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+
+
+def test_path_object_and_string_agree(tmp_mesh):
+    path = tmp_mesh("square.obj", SQUARE_V, SQUARE_F)
+    a, b = load_mesh(path), load_mesh(str(path))
+    assert a.source == b.source == str(path)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+
+
+# coordinates exactly representable in float32, so binary PLY/STL keep them bit for bit
+ROUND_V = np.array(
+    [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1.25, 1, 0], [2, 1, 0], [0, 2, 0], [1, 2.5, 0], [2, 2, 0]],
+    dtype=np.float64,
+) * 0.5 + np.array([3.0, -1.0, 0.75])
+
+
+def _triangle_set(mesh):
+    """Triangles as coordinate tuples, each rotated to start at its smallest corner (winding kept)."""
+    out = set()
+    for face in mesh.faces.tolist():
+        pts = [tuple(mesh.vertices[i].tolist()) for i in face]
+        k = pts.index(min(pts))
+        out.add(tuple(pts[k:] + pts[:k]))
+    return out
+
+
+@pytest.fixture
+def round_trip_reference(tmp_mesh):
+    path = tmp_mesh("ref.obj", ROUND_V, MIXED_F)
+    return load_mesh(path)
+
+
+@pytest.mark.parametrize("suffix", ["off", "ply"])
+def test_round_trip_keeps_mesh(tmp_mesh, round_trip_reference, suffix):
+    path = tmp_mesh(f"copy.{suffix}", ROUND_V, MIXED_F)  # OFF by hand, PLY by trimesh export
+    mesh = load_mesh(path)
+    ref = round_trip_reference
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_array_equal(mesh.faces, ref.faces)
+    np.testing.assert_array_equal(mesh.flipped, ref.flipped)
+
+
+def test_round_trip_off_via_trimesh_export(tmp_path, round_trip_reference):
+    import trimesh
+
+    path = tmp_path / "export.off"
+    trimesh.Trimesh(vertices=ROUND_V, faces=np.array(MIXED_F), process=False).export(str(path))
+    mesh = load_mesh(path)
+    np.testing.assert_allclose(mesh.vertices, round_trip_reference.vertices, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(mesh.faces, round_trip_reference.faces)
+
+
+def test_round_trip_stl(tmp_mesh, round_trip_reference):
+    path = tmp_mesh("copy.stl", ROUND_V, MIXED_F)  # trimesh export: a triangle soup
+    mesh = load_mesh(path)
+    ref = round_trip_reference
+    assert (mesh.n_vertices, mesh.n_faces) == (ref.n_vertices, ref.n_faces)  # coincident corners merged
+    assert _triangle_set(mesh) == _triangle_set(ref)
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+    assert count_boundary_loops(mesh.faces, mesh.n_vertices) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# the real meshes in ../shared/meshes
+
+
+def test_shared_folder_has_the_documented_meshes(shared_meshes):
+    found = sorted(p.name for p in shared_meshes.iterdir() if p.suffix.lower() in (".obj", ".off"))
+    assert found == sorted(SHARED_TABLE)
+
+
+def test_shared_table_matches_sources_md(shared_meshes):
+    """The table above is a transcription of SOURCES.md: check it was copied right."""
+    text = (shared_meshes / "SOURCES.md").read_text()
+    seen = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 8 and cells[0] in SHARED_TABLE:
+            seen[cells[0]] = (int(cells[3]), int(cells[4]), int(cells[5].split()[0]), cells[6])
+    assert seen == SHARED_TABLE
+
+
+@pytest.mark.parametrize("name", list(SHARED_TABLE))
+def test_shared_mesh(shared_meshes, name):
+    nv, nf, loops, winding = SHARED_TABLE[name]
+    path = shared_meshes / name
+    mesh = load_mesh(path)
+    assert (mesh.n_vertices, mesh.n_faces) == (nv, nf)
+    assert mesh.source == str(path)
+    assert count_boundary_loops(mesh.faces, mesh.n_vertices) == loops
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+    # file order kept: compare with a naive parser of the file
+    raw_v, raw_f = naive_read(path)
+    assert raw_v.shape == (nv, 3) and raw_f.shape == (nf, 3)
+    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
+    raw_a = areas(raw_v, raw_f)
+    check_face_correspondence(mesh, raw_f, raw_a)
+    assert count_boundary_loops(raw_f, nv) == loops
+    assert mesh.flipped.all() if winding == "CW" else not mesh.flipped.any()
+
+
+def _shipped_meshes():
+    files = sorted(SHIPPED.glob("*.obj")) + sorted(SHIPPED.glob("*.off")) if SHIPPED.is_dir() else []
+    return files or [pytest.param(None, marks=pytest.mark.skip(reason=f"no shipped meshes in {SHIPPED}"))]
+
+
+@pytest.mark.parametrize("path", _shipped_meshes(), ids=lambda p: getattr(p, "name", "none"))
+def test_shipped_mesh_keeps_file_order(path):
+    mesh = load_mesh(path)
+    raw_v, raw_f = naive_read(path)
+    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
+    check_face_correspondence(mesh, raw_f, areas(raw_v, raw_f))
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
