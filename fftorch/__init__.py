@@ -6,7 +6,7 @@ The public API, in the order a study uses it::
     graph = fftorch.build_graph(mesh, "dual")        # index tensors, built once
     theta = fftorch.initial_field(graph, "random", seeds=range(16))   # [B, N]
     loss = fftorch.energy(theta, graph)              # [B], differentiable
-    result = fftorch.solve(graph, "lbfgs", "random", seeds=range(16))
+    result = fftorch.solve(graph, "lbfgs", "random", seeds=range(16))   # batched, per-seed state
     sing = fftorch.singularities(result.theta, graph)  # per-seed counts and indices
 """
 
@@ -16,6 +16,7 @@ from .dedicated import DedicatedResult, solve_dedicated
 from .energy import FrameFieldEnergy, energy, energy_and_grad
 from .graph import Graph, build_graph
 from .init import front_field, initial_field
+from .batch_lbfgs import lbfgs
 from .mesh import Mesh, MeshError, load_mesh, mesh_from_arrays
 from .optim import LBFGSOptions, OptimizeResult, field_objective, torch_lbfgs
 from .solve import SolveResult, solve
@@ -40,6 +41,7 @@ __all__ = [
     "OptimizeResult",
     "field_objective",
     "torch_lbfgs",
+    "lbfgs",
     "solve",
     "SolveResult",
     "singularities",

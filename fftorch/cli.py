@@ -29,6 +29,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from .graph import GRAPH_KINDS
     from .init import INITS
     from .optim import LBFGSOptions
+    from .solve import METHODS
 
     defaults = LBFGSOptions()
     p = _Parser(prog="fftorch", description="Frame-field design experiments (primal/dual graphs, L-BFGS, dedicated solver).")
@@ -38,18 +39,27 @@ def _build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="solve one mesh for a batch of seeds and write an .npz")
     s.add_argument("mesh", metavar="MESH", help="mesh file (.obj, .off, .ply, .stl) or a shipped model name (e.g. duck_coarse)")
     s.add_argument("--graph", choices=GRAPH_KINDS, default="primal")
-    s.add_argument("--method", choices=("dedicated", "lbfgs"), default="lbfgs")
+    s.add_argument(
+        "--method",
+        choices=METHODS,
+        default="lbfgs",
+        help="lbfgs: batched L-BFGS with per-seed state (default); torch-lbfgs: one torch.optim.LBFGS over the "
+        "stacked seeds (couples them); torch-lbfgs-seedwise: torch.optim.LBFGS seed by seed; dedicated",
+    )
     s.add_argument("--init", choices=INITS, default="random", help="initial field for lbfgs (default: random)")
     s.add_argument("--seed", type=_nonneg_int, default=0, help="first seed S; seeds S..S+B-1 are run (default 0)")
     s.add_argument("--batch", type=_pos_int, default=1, help="number of seeds B (default 1)")
     s.add_argument("--max-iter", type=_pos_int, default=defaults.max_iter, help=f"L-BFGS iteration limit per seed (default {defaults.max_iter})")
     s.add_argument("--history", type=_pos_int, default=defaults.history_size, help=f"L-BFGS history size m (default {defaults.history_size})")
-    s.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad)
-    s.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change)
+    s.add_argument("--max-eval", type=_pos_int, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
+    s.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad, help=f"stop when max |grad| <= G (default {defaults.tolerance_grad:g})")
+    s.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change, help=f"stop when the step or energy change < C (default {defaults.tolerance_change:g})")
+    s.add_argument("--line-search", choices=("strong_wolfe", "none"), default=defaults.line_search)
+    s.add_argument("--chunk-size", type=_pos_int, default=None, help="lbfgs: seeds in flight at once (default: cache-sized on CPU, all on GPU)")
     s.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     s.add_argument("--device", default="cpu", help="cpu, cuda or cuda:K (default cpu)")
     s.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
-    s.add_argument("--quiet", action="store_true", help="print nothing on success")
+    s.add_argument("--quiet", action="store_true", help="print nothing on success (and no progress bar)")
 
     m = sub.add_parser("mesh", help="generate a shipped model (ring, rocker, duck) at an edge length")
     m.add_argument("name", metavar="NAME")
@@ -145,14 +155,20 @@ def _cmd_solve(args) -> None:
     device = _device(args.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[args.dtype]
     options = LBFGSOptions(
-        history_size=args.history, max_iter=args.max_iter, tolerance_grad=args.tolerance_grad, tolerance_change=args.tolerance_change
+        history_size=args.history,
+        max_iter=args.max_iter,
+        max_eval=args.max_eval,
+        tolerance_grad=args.tolerance_grad,
+        tolerance_change=args.tolerance_change,
+        line_search=args.line_search,
     )
     path = resolve_mesh_path(args.mesh)
     t0 = time.perf_counter()
     mesh = load_mesh(path)
     graph = build_graph(mesh, args.graph, dtype=dtype, device=device)
     seeds = range(args.seed, args.seed + args.batch)
-    res = solve(graph, args.method, args.init, seeds, options)
+    progress = not args.quiet and sys.stderr.isatty()
+    res = solve(graph, args.method, args.init, seeds, options, chunk_size=args.chunk_size or "auto", progress=progress)
     seconds = time.perf_counter() - t0
     sing = res.singularities
     arrays = dict(

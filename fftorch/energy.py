@@ -18,6 +18,7 @@ import warnings
 
 import torch
 
+from ._rows import rowsum
 from .graph import Graph
 
 __all__ = ["energy", "energy_and_grad", "FrameFieldEnergy", "ENERGY_FORMS"]
@@ -54,11 +55,11 @@ def energy(theta: torch.Tensor, graph: Graph, form: str = "gather") -> torch.Ten
     if form == "gather":
         i, j = graph.edge_index
         d = t[:, i] - t[:, j]  # [B, E]
-        return 4.0 * torch.sin(2.0 * d).square().sum(dim=1)  # [B]
+        return 4.0 * rowsum(torch.sin(2.0 * d).square())  # [B]
     if form == "sparse":
         c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)  # [B, N]
         ac, as_ = _adjacency_matmul(graph, c, s)
-        return 2.0 * graph.n_edges - (c * ac + s * as_).sum(dim=1)
+        return 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
 
 
@@ -72,7 +73,7 @@ def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> 
     if form == "gather":
         i, j = graph.edge_index
         d4 = 4.0 * (t[:, i] - t[:, j])  # [B, E]
-        e = 4.0 * torch.sin(0.5 * d4).square().sum(dim=1)  # [B]
+        e = 4.0 * rowsum(torch.sin(0.5 * d4).square())  # [B]
         g_edge = 8.0 * torch.sin(d4)  # [B, E]
         grad = torch.zeros_like(t)
         grad.index_add_(1, i, g_edge)
@@ -81,7 +82,7 @@ def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> 
     if form == "sparse":
         c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)
         ac, as_ = _adjacency_matmul(graph, c, s)
-        e = 2.0 * graph.n_edges - (c * ac + s * as_).sum(dim=1)
+        e = 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
         return e, 8.0 * (s * ac - c * as_)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
 

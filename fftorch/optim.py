@@ -137,12 +137,12 @@ def torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions = LBFGSOption
     if x0.dim() != 2:
         raise ValueError(f"x0 must be [B, n], got {list(x0.shape)}")
     if stacked:
-        return _run_torch_lbfgs(objective, x0, options, coupled=True)
-    parts = [_run_torch_lbfgs(objective, x0[b : b + 1], options, coupled=False) for b in range(x0.shape[0])]
+        return _run_torch_lbfgs(objective, x0, options)
+    parts = [_run_torch_lbfgs(objective, x0[b : b + 1], options) for b in range(x0.shape[0])]  # the reference loops
     return OptimizeResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OptimizeResult)})
 
 
-def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions, coupled: bool) -> OptimizeResult:
+def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> OptimizeResult:
     x = x0.detach().clone().requires_grad_(True)
     opt = torch.optim.LBFGS(
         [x],

@@ -11,12 +11,16 @@ from .dedicated import solve_dedicated
 from .energy import energy
 from .graph import Graph
 from .init import INITS, _seeds_list, initial_field
+from .batch_lbfgs import lbfgs
 from .optim import LBFGSOptions, field_objective, torch_lbfgs
 from .topology import Singularities, singularities, twist
 
 __all__ = ["METHODS", "SolveResult", "solve"]
 
-METHODS = ("dedicated", "lbfgs")
+#: ``lbfgs``: batched L-BFGS with per-seed state (:func:`fftorch.lbfgs`); ``torch-lbfgs``: ONE
+#: torch.optim.LBFGS over the stacked ``[B, n]`` seeds (coupled; per-seed with ``B = 1``);
+#: ``torch-lbfgs-seedwise``: torch.optim.LBFGS run seed by seed (the slow reference).
+METHODS = ("dedicated", "lbfgs", "torch-lbfgs", "torch-lbfgs-seedwise")
 
 
 @dataclass(frozen=True)
@@ -53,16 +57,21 @@ def solve(
     init: str = "random",
     seeds: int | Iterable[int] = 0,
     options: LBFGSOptions | None = None,
+    *,
+    chunk_size: int | None | str = "auto",
+    progress: bool = False,
 ) -> SolveResult:
     """Solve the frame-field problem on ``graph`` for the given seeds.
 
     Args:
         graph: the graph (its dtype and device are used throughout).
-        method: ``"dedicated"`` (ignores ``init`` and the seeds' values, one row per seed) or
-            ``"lbfgs"`` (torch.optim.LBFGS seed by seed with ``options``).
-        init: one of :data:`fftorch.init.INITS` (for ``lbfgs``).
+        method: one of :data:`METHODS`. ``"dedicated"`` ignores ``init`` and the seeds' values
+            (one identical row per seed).
+        init: one of :data:`fftorch.init.INITS` (for the L-BFGS methods).
         seeds: an int or an iterable of non-negative ints.
         options: :class:`~fftorch.optim.LBFGSOptions` (default settings when None).
+        chunk_size: seeds in flight at once for ``lbfgs`` (see :func:`fftorch.lbfgs`).
+        progress: a tqdm progress bar for ``lbfgs``.
     """
     if method not in METHODS:
         raise ValueError(f'Invalid method "{method}". Must be one of {set(METHODS)}')
@@ -81,7 +90,11 @@ def solve(
         options = options or LBFGSOptions()
         theta0 = initial_field(graph, init, seed_list)
         objective, to_full = field_objective(graph)
-        res = torch_lbfgs(objective, theta0[:, graph.free_index], options)
+        x0 = theta0[:, graph.free_index]
+        if method == "lbfgs":
+            res = lbfgs(objective, x0, options, chunk_size=chunk_size, progress=progress)
+        else:
+            res = torch_lbfgs(objective, x0, options, stacked=method == "torch-lbfgs")
         theta = to_full(res.x)
         iterations, evaluations, status, converged = res.nit, res.nfev, res.status_names(), res.converged
     return SolveResult(

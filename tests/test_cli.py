@@ -388,3 +388,48 @@ def test_mesh_argument_errors(tmp_path, monkeypatch, args, pattern):
     rc, stdout, err = run(["mesh", "ring", *args])
     assert_one_error_line(rc, stdout, err, pattern)
     assert os.listdir(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------
+# the L-BFGS methods behind one command
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "torch-lbfgs", "torch-lbfgs-seedwise"])
+def test_solve_lbfgs_methods(tmp_path, duck, method):
+    out = tmp_path / f"{method}.npz"
+    rc, stdout, err = run(["solve", duck, "--graph", "dual", "--method", method, "--batch", "3", "--max-iter", "25", "--out", out])
+    assert rc == 0, err
+    d = load_npz(out)
+    assert str(d["method"]) == method and d["theta"].shape == (3, DUCK_F)
+    assert (d["iterations"] <= 25).all()
+    if method == "torch-lbfgs":  # one coupled run: one shared iteration counter
+        assert len(set(d["iterations"].tolist())) == 1
+
+
+def test_solve_lbfgs_equals_seedwise_on_short_runs(tmp_path, duck):
+    """The batched per-seed L-BFGS and torch.optim.LBFGS seed by seed agree over 20 iterations."""
+    outs = {}
+    for method in ("lbfgs", "torch-lbfgs-seedwise"):
+        outs[method] = tmp_path / f"{method}.npz"
+        rc, _, err = run(["solve", duck, "--method", method, "--batch", "4", "--max-iter", "20", "--max-eval", "200", "--out", outs[method], "--quiet"])
+        assert rc == 0, err
+    a, b = load_npz(outs["lbfgs"]), load_npz(outs["torch-lbfgs-seedwise"])
+    assert np.array_equal(a["evaluations"], b["evaluations"])
+    assert np.allclose(a["theta"], b["theta"], atol=1e-10)
+
+
+def test_solve_chunk_size_does_not_change_results(tmp_path, duck):
+    res = []
+    for chunk in ("1", "4"):
+        out = tmp_path / f"c{chunk}.npz"
+        rc, _, err = run(["solve", duck, "--batch", "4", "--max-iter", "40", "--chunk-size", chunk, "--out", out, "--quiet"])
+        assert rc == 0, err
+        res.append(load_npz(out))
+    assert np.array_equal(res[0]["theta"], res[1]["theta"])
+    assert np.array_equal(res[0]["evaluations"], res[1]["evaluations"])
+
+
+def test_solve_rejects_unknown_method(tmp_path, duck):
+    out = tmp_path / "x.npz"
+    assert_one_error_line(*run(["solve", duck, "--method", "adam", "--out", out]), r"invalid choice: 'adam'")
+    assert not out.exists()

@@ -1,0 +1,224 @@
+"""Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
+
+    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks] [--device cpu]
+
+Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
+midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
+graph. All runs use the default LBFGSOptions (history 10, strong Wolfe, max_iter 2000) from the
+same random starts (seeds 0..B-1), float64.
+
+Sections:
+  throughput  seeds/s of the batched per-seed L-BFGS for B in --batches, against torch.optim.LBFGS
+              and SciPy L-BFGS-B run seed by seed (measured on --baseline-seeds seeds; a seed-by-seed
+              method's seeds/s does not depend on B). Combinations with B * free nodes above
+              --max-work are skipped (they take minutes on 2 cores) and say so.
+  process     whole processes (imports, mesh load, solve, write): `fftorch solve --batch B` against
+              `scripts/scipy_baseline.py --seeds B` on the 2k-node mesh, side by side.
+  profile     where the time goes (objective, two-loop recursion, line search, the rest), time per
+              iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
+  chunks      seeds/s against the number of seeds in flight (--chunk-size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+import fftorch
+from fftorch.mesh import subdivide
+
+HERE = Path(__file__).resolve().parent
+SHARED = HERE.parent.parent / "shared" / "meshes"
+sys.path.insert(0, str(HERE))
+from scipy_baseline import run_scipy  # noqa: E402
+
+
+def meshes(levels):
+    base = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
+    return {lv: (base if lv == 0 else subdivide(base, lv)) for lv in levels}
+
+
+def problem(mesh, kind, b, device="cpu"):
+    g = fftorch.build_graph(mesh, kind, device=device)
+    objective, _ = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(b))[:, g.free_index]
+    return g, objective, x0
+
+
+def timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
+def section_throughput(args):
+    print("\n## Seeds per second (solve only, float64, 2 CPU threads)\n")
+    print("| mesh nodes | graph | free | B | batched s | batched seeds/s | torch seed-by-seed seeds/s | SciPy seed-by-seed seeds/s | batched / SciPy | batched / torch |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for lv, mesh in meshes(args.levels).items():
+        for kind in ("primal", "dual"):
+            g, objective, xb = problem(mesh, kind, args.baseline_seeds, args.device)
+            t_torch, _ = timed(lambda: fftorch.torch_lbfgs(objective, xb))
+            torch_rate = args.baseline_seeds / t_torch
+            x_np = xb.cpu().numpy()
+            t_sp, _ = timed(lambda: run_scipy(g, x_np))
+            sp_rate = args.baseline_seeds / t_sp
+            for b in args.batches:
+                if b * g.n_free > args.max_work:
+                    print(f"| {g.n_nodes} | {kind} | {g.n_free} | {b} | skipped (B x free > {args.max_work:.0e}) | | {torch_rate:.2f} | {sp_rate:.2f} | | |")
+                    continue
+                _, objective, x0 = problem(mesh, kind, b, args.device)
+                t, res = timed(lambda: fftorch.lbfgs(objective, x0))
+                rate = b / t
+                print(f"| {g.n_nodes} | {kind} | {g.n_free} | {b} | {t:.2f} | {rate:.2f} | {torch_rate:.2f} | {sp_rate:.2f} | {rate / sp_rate:.2f} | {rate / torch_rate:.2f} |")
+            sys.stdout.flush()
+
+
+def section_process(args):
+    print("\n## Whole process, side by side (2k-node mesh, seeds 0..B-1)\n")
+    mesh = SHARED / "rocker_arm_profile.obj"
+    print("| graph | B | `fftorch solve` s | SciPy script s | ratio (SciPy / fftorch) |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("primal", "dual"):
+            for b in args.process_batches:
+                out = os.path.join(tmp, "r.npz")
+                cmd_ff = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--out", out, "--quiet"]
+                cmd_sp = [sys.executable, str(HERE / "scipy_baseline.py"), str(mesh), "--graph", kind, "--seeds", str(b)]
+                t_ff, _ = timed(lambda: subprocess.run(cmd_ff, check=True, capture_output=True))
+                t_sp, _ = timed(lambda: subprocess.run(cmd_sp, check=True, capture_output=True))
+                print(f"| {kind} | {b} | {t_ff:.2f} | {t_sp:.2f} | {t_sp / t_ff:.2f} |")
+                sys.stdout.flush()
+
+
+PROFILE_CHILD = """
+import sys, threading, time, torch, fftorch
+def rss():
+    with open("/proc/self/status") as fh:
+        return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS"))  # KiB
+kind, b = {kind!r}, {b}
+g = fftorch.build_graph(fftorch.load_mesh({mesh!r}), kind)
+objective, _ = fftorch.field_objective(g)
+x0 = fftorch.initial_field(g, "random", range(b))[:, g.free_index]
+fftorch.lbfgs(objective, x0[:1], fftorch.LBFGSOptions(max_iter=2))  # warm the allocator
+before, peak, done = rss(), [0], []
+def watch():
+    while not done:
+        peak[0] = max(peak[0], rss())
+        time.sleep(0.01)
+th = threading.Thread(target=watch)
+th.start()
+fftorch.lbfgs(objective, x0, chunk_size={chunk})
+done.append(1)
+th.join()
+print(before, peak[0], g.n_free)
+"""
+
+
+def section_profile(args):
+    print("\n## Where the time goes (2k-node mesh, B = 256, all seeds in flight and cache-sized)\n")
+    mesh = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
+    print("| graph | seeds in flight | total s | iterations (working-set steps) | ms per step | objective | two-loop | line search (excl. objective) | rest |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for kind in ("primal", "dual"):
+        g, objective, x0 = problem(mesh, kind, 256)
+        for chunk in (None, "auto"):
+            calls = {"steps": 0}
+            from fftorch import batch_lbfgs
+
+            orig = batch_lbfgs._Run._iterate
+
+            def counting(self, _orig=orig):
+                calls["steps"] += 1
+                return _orig(self)
+
+            batch_lbfgs._Run._iterate = counting
+            prof = cProfile.Profile()
+            t = time.perf_counter()
+            prof.enable()
+            fftorch.lbfgs(objective, x0, chunk_size=chunk)
+            prof.disable()
+            total = time.perf_counter() - t
+            batch_lbfgs._Run._iterate = orig
+            st = pstats.Stats(prof)
+            cum = {}
+            for (file, _, name), (_, _, _, ct, _) in st.stats.items():
+                if file.endswith("optim.py") and name == "objective":
+                    cum["objective"] = cum.get("objective", 0) + ct
+                if name == "_two_loop":
+                    cum["two_loop"] = ct
+                if name == "_line_search":
+                    cum["line_search"] = ct
+            ls_objective = sum(ct for (file, _, name), (_, _, _, ct, _) in st.stats.items() if name == "_evaluate_rows")
+            ls = cum["line_search"] - ls_objective
+            rest = total - cum["objective"] - cum["two_loop"] - ls
+            flight = 256 if chunk is None else fftorch.batch_lbfgs.auto_chunk_size(g.n_free, 10, 8, torch.device("cpu"))
+            print(
+                f"| {kind} | {flight} | {total:.2f} | {calls['steps']} | {1e3 * total / calls['steps']:.2f} | "
+                f"{cum['objective']:.2f} s ({100 * cum['objective'] / total:.0f}%) | {cum['two_loop']:.2f} s ({100 * cum['two_loop'] / total:.0f}%) | "
+                f"{ls:.2f} s ({100 * ls / total:.0f}%) | {rest:.2f} s ({100 * rest / total:.0f}%) |"
+            )
+    print("\n| graph | B | seeds in flight | history of the seeds in flight (W*m*n*2*8) | peak RSS increase during the run |")
+    print("|---|---|---|---|---|")
+    for kind in ("primal", "dual"):
+        for b, chunk in ((64, None), (256, None), (256, '"auto"')):
+            code = PROFILE_CHILD.format(kind=kind, b=b, chunk=chunk, mesh=str(SHARED / "rocker_arm_profile.obj"))
+            out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
+            before, peak, n_free = (int(v) for v in out[-3:])
+            flight = b if chunk is None else min(b, fftorch.batch_lbfgs.auto_chunk_size(n_free, 10, 8, torch.device("cpu")))
+            hist = flight * 10 * n_free * 2 * 8
+            print(f"| {kind} | {b} | {flight} | {hist / 2**20:.1f} MiB | {(peak - before) / 1024:.1f} MiB |")
+
+
+def section_chunks(args):
+    print("\n## Seeds in flight (2k-node mesh, B = 256)\n")
+    print("| graph | seeds in flight | s | seeds/s |")
+    print("|---|---|---|---|")
+    mesh = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
+    for kind in ("primal", "dual"):
+        _, objective, x0 = problem(mesh, kind, 256)
+        for chunk in (8, 32, 64, 128, 256):
+            t, _ = timed(lambda: fftorch.lbfgs(objective, x0, chunk_size=chunk))
+            print(f"| {kind} | {chunk} | {t:.2f} | {256 / t:.2f} |")
+            sys.stdout.flush()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--section", default="throughput,process,profile,chunks")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--levels", default="0,1,2", help="subdivision levels of the rocker profile (0 = as is)")
+    p.add_argument("--batches", default="1,16,64,256")
+    p.add_argument("--process-batches", default="256")
+    p.add_argument("--baseline-seeds", type=int, default=8)
+    p.add_argument("--max-work", type=float, default=6e6)
+    args = p.parse_args(argv)
+    args.levels = [int(v) for v in args.levels.split(",")]
+    args.batches = [int(v) for v in args.batches.split(",")]
+    args.process_batches = [int(v) for v in args.process_batches.split(",")]
+    if not SHARED.is_dir():
+        print(f"error: {SHARED} not found", file=sys.stderr)
+        return 2
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
+    if args.device.startswith("cuda"):
+        print(f"card: {torch.cuda.get_device_name(torch.device(args.device))}")
+    sections = {"throughput": section_throughput, "process": section_process, "profile": section_profile, "chunks": section_chunks}
+    for name in args.section.split(","):
+        if name not in sections:
+            print(f"error: unknown section {name!r}, expected {', '.join(sections)}", file=sys.stderr)
+            return 2
+        sections[name](args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

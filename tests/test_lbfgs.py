@@ -1,0 +1,201 @@
+"""Batched per-seed L-BFGS: equivalences (alone vs in a batch, against torch.optim.LBFGS), statuses."""
+
+import math
+
+import pytest
+import torch
+
+import fftorch
+from fftorch.optim import STATUS, LBFGSOptions
+from _meshes import annulus, disk
+
+
+def duck_problem(shared_meshes, kind, seeds=range(8)):
+    g = fftorch.build_graph(fftorch.load_mesh(shared_meshes / "duck.obj"), kind)
+    objective, to_full = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", seeds)[:, g.free_index]
+    return g, objective, x0
+
+
+def assert_same_result(a, b, rows_a=slice(None), rows_b=slice(None)):
+    assert torch.equal(a.x[rows_a], b.x[rows_b])
+    assert torch.equal(a.fun[rows_a], b.fun[rows_b])
+    assert torch.equal(a.nit[rows_a], b.nit[rows_b]) and torch.equal(a.nfev[rows_a], b.nfev[rows_b])
+    assert torch.equal(a.status[rows_a], b.status[rows_b])
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_seed_alone_equals_seed_in_batch(shared_meshes, kind):
+    """Full runs on a real mesh: bitwise the same whatever the batch and the working-set size."""
+    g, objective, x0 = duck_problem(shared_meshes, kind, seeds=range(10))
+    batch = fftorch.lbfgs(objective, x0, chunk_size=None)
+    assert batch.converged.all()
+    assert len(set(batch.nit.tolist())) > 1  # the seeds really run for different lengths
+    for k in (0, 3, 9):
+        alone = fftorch.lbfgs(objective, x0[k : k + 1])
+        assert_same_result(alone, batch, slice(0, 1), slice(k, k + 1))
+    for chunk in (1, 3, 7):
+        assert_same_result(fftorch.lbfgs(objective, x0, chunk_size=chunk), batch)
+    # a batch in another order: each seed keeps its own run
+    perm = torch.tensor([4, 9, 0, 7, 1, 8, 2, 6, 3, 5])
+    shuffled = fftorch.lbfgs(objective, x0[perm], chunk_size=4)
+    assert_same_result(shuffled, batch, slice(None), perm)
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_batch_of_one_follows_torch_lbfgs(shared_meshes, kind):
+    """Same iterates (1e-10) and the same evaluation counts as torch.optim.LBFGS for 30 iterations."""
+    g, objective, x0 = duck_problem(shared_meshes, kind, seeds=[0, 5])
+    for row in range(2):
+        for k in (1, 2, 3, 5, 8, 13, 21, 25, 30):
+            options = LBFGSOptions(max_iter=k, max_eval=10 * k)  # stop by iterations, not evaluations
+            ours = fftorch.lbfgs(objective, x0[row : row + 1], options)
+            ref = fftorch.torch_lbfgs(objective, x0[row : row + 1], options)
+            assert ours.nit.item() == ref.nit.item() == k
+            assert ours.nfev.item() == ref.nfev.item(), (kind, row, k)
+            assert torch.allclose(ours.x, ref.x, rtol=0, atol=1e-10), (kind, row, k, (ours.x - ref.x).abs().max())
+            assert abs(ours.fun.item() - ref.fun.item()) < 1e-8
+
+
+def test_full_runs_close_to_torch(shared_meshes):
+    """Whole runs: both converge; energies agree closely (long non-convex runs may drift apart)."""
+    g, objective, x0 = duck_problem(shared_meshes, "primal", seeds=range(4))
+    ours = fftorch.lbfgs(objective, x0)
+    ref = fftorch.torch_lbfgs(objective, x0)
+    assert ours.converged.all() and ref.converged.all()
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-3
+
+
+def test_stacked_torch_lbfgs_couples_seeds():
+    """One torch.optim.LBFGS over the stack shares counters and steps; per-seed runs do not."""
+    g = fftorch.build_graph(disk(8), "dual")
+    objective, to_full = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(6))[:, g.free_index]
+    per_seed = fftorch.lbfgs(objective, x0)
+    stacked = fftorch.torch_lbfgs(objective, x0, stacked=True)
+    assert len(set(stacked.nit.tolist())) == 1  # one shared iteration counter
+    assert len(set(per_seed.nit.tolist())) > 1
+    assert (per_seed.x - stacked.x).abs().max() > 1e-2  # different fields, not rounding
+    # with a batch of one, the stacked run is the plain per-seed reference
+    one = fftorch.torch_lbfgs(objective, x0[:1], stacked=True)
+    assert torch.allclose(one.x, fftorch.torch_lbfgs(objective, x0[:1]).x, atol=1e-12)
+
+
+def rosenbrock(x):
+    """Separable batched Rosenbrock over pairs of coordinates, row-independent."""
+    a, b = x[:, 0::2], x[:, 1::2]
+    f = ((1 - a) ** 2 + 100 * (b - a * a) ** 2).sum(1)
+    g = torch.empty_like(x)
+    g[:, 0::2] = -2 * (1 - a) - 400 * a * (b - a * a)
+    g[:, 1::2] = 200 * (b - a * a)
+    return f, g
+
+
+def test_generic_objective_rosenbrock():
+    gen = torch.Generator().manual_seed(0)
+    x0 = torch.rand(5, 6, generator=gen, dtype=torch.float64) * 4 - 2
+    options = LBFGSOptions(max_iter=500, tolerance_grad=1e-9, tolerance_change=1e-14)
+    res = fftorch.lbfgs(rosenbrock, x0, options)
+    assert torch.allclose(res.x, torch.ones_like(x0), atol=1e-5)
+    assert res.status_names() == ["converged_grad"] * 5 or res.converged.all()
+    for k in (5, 20):
+        ours = fftorch.lbfgs(rosenbrock, x0, LBFGSOptions(max_iter=k))
+        ref = fftorch.torch_lbfgs(rosenbrock, x0, LBFGSOptions(max_iter=k))
+        assert torch.equal(ours.nfev, ref.nfev)
+        assert torch.allclose(ours.x, ref.x, atol=1e-10)
+
+
+def test_no_line_search_follows_torch():
+    g = fftorch.build_graph(disk(5), "primal")
+    objective, _ = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    options = LBFGSOptions(max_iter=15, line_search="none", lr=0.05)
+    ours = fftorch.lbfgs(objective, x0, options)
+    ref = fftorch.torch_lbfgs(objective, x0, options)
+    assert torch.equal(ours.nfev, ref.nfev) and torch.equal(ours.nit, ref.nit)
+    assert torch.allclose(ours.x, ref.x, atol=1e-10)
+
+
+def test_statuses_and_limits():
+    g = fftorch.build_graph(annulus(4), "primal")
+    objective, _ = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    res = fftorch.lbfgs(objective, x0, LBFGSOptions(max_iter=4, max_eval=100))
+    assert res.status_names() == ["max_iter"] * 3 and res.nit.tolist() == [4, 4, 4] and not res.converged.any()
+    res = fftorch.lbfgs(objective, x0, LBFGSOptions(max_iter=100, max_eval=5))
+    assert res.status_names() == ["max_eval"] * 3 and (res.nfev >= 5).all()
+    # a start that is already optimal stops at once, like torch.optim.LBFGS
+    opt = fftorch.lbfgs(objective, x0, LBFGSOptions(tolerance_grad=1e-6, tolerance_change=0.0, max_iter=5000))
+    again = fftorch.lbfgs(objective, opt.x[:1], LBFGSOptions(tolerance_grad=1e-3))
+    assert again.nit.tolist() == [0] and again.nfev.tolist() == [1] and again.status_names() == ["converged_grad"]
+    assert torch.equal(again.x, opt.x[:1])
+
+
+def test_non_finite_is_reported_per_seed():
+    def objective(x):
+        f, g = rosenbrock(x)
+        bad = x[:, 0] > 1e3  # row 1 starts out of range
+        return torch.where(bad, float("nan"), f), torch.where(bad[:, None], float("nan"), g)
+
+    x0 = torch.tensor([[0.5, 0.5], [2e3, 0.0]], dtype=torch.float64)
+    res = fftorch.lbfgs(objective, x0, LBFGSOptions(max_iter=50))
+    assert STATUS[res.status[1]] == "non_finite" and res.nfev[1] == 1
+    assert STATUS[res.status[0]] != "non_finite"
+
+
+def test_float32_fields(device):
+    g = fftorch.build_graph(disk(6), "primal").to(device=device, dtype=torch.float32)
+    objective, to_full = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(4))[:, g.free_index]
+    res = fftorch.lbfgs(objective, x0, LBFGSOptions(tolerance_change=1e-6))
+    assert res.x.dtype == torch.float32 and res.fun.dtype == torch.float64
+    assert res.x.device.type == torch.device(device).type
+    e0, _ = objective(x0)
+    assert (res.fun < e0.double()).all()
+    theta = to_full(res.x)
+    assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(4, -1))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    g = fftorch.build_graph(disk(6), "dual")
+    objective, _ = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(4))[:, g.free_index]
+    cpu = fftorch.lbfgs(objective, x0, LBFGSOptions(max_iter=20))
+    gg = g.to("cuda")
+    obj_cuda, _ = fftorch.field_objective(gg)
+    gpu = fftorch.lbfgs(obj_cuda, x0.cuda(), LBFGSOptions(max_iter=20))
+    assert torch.equal(cpu.nfev, gpu.nfev.cpu())
+    assert torch.allclose(cpu.x, gpu.x.cpu(), atol=1e-8)
+
+
+def test_progress_bar_does_not_change_results(capsys):
+    g = fftorch.build_graph(disk(4), "primal")
+    objective, _ = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    quiet = fftorch.lbfgs(objective, x0)
+    shown = fftorch.lbfgs(objective, x0, progress=True)
+    assert_same_result(quiet, shown)
+
+
+def test_input_errors():
+    with pytest.raises(ValueError, match=r"x0 must be a floating point tensor \[B, n\]"):
+        fftorch.lbfgs(rosenbrock, torch.zeros(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="chunk_size"):
+        fftorch.lbfgs(rosenbrock, torch.zeros(2, 2, dtype=torch.float64), chunk_size=0)
+    with pytest.raises(ValueError, match=r"objective must return fun \[2\]"):
+        fftorch.lbfgs(lambda x: (x.sum(), x), torch.zeros(2, 2, dtype=torch.float64))
+
+
+def test_solve_methods_agree_on_topology_rules():
+    g = fftorch.build_graph(annulus(5), "primal")
+    options = LBFGSOptions(max_iter=300)
+    batched = fftorch.solve(g, "lbfgs", "random", range(3), options)
+    seedwise = fftorch.solve(g, "torch-lbfgs-seedwise", "random", range(3), options)
+    stacked = fftorch.solve(g, "torch-lbfgs", "random", range(3), options)
+    for r in (batched, seedwise, stacked):
+        assert r.theta.shape == (3, g.n_nodes)
+        assert (r.singularities.index_sum == r.singularities.index_sum[0]).all()  # fixed by the boundary
+    assert torch.allclose(batched.energy, seedwise.energy, rtol=1e-3)
+    assert math.isfinite(stacked.energy.sum().item())
