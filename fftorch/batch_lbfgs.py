@@ -360,7 +360,6 @@ class _Run:
         no_descent = gtd > -opt.tolerance_change
         status = torch.where(no_descent, CHANGE, status)
         live = ~no_descent
-        zero = torch.zeros_like(self.t)
         ls_failed = torch.zeros_like(live)
         if opt.line_search == "strong_wolfe":
             t, f_new, g_new, evals, ls_failed = self._line_search(live, gtd)
@@ -368,11 +367,12 @@ class _Run:
             self.nfev = self.nfev + evals
         else:
             f_new, g_new = self.f.clone(), self.g.clone()
-            evaluate = live & (self.nit != opt.max_iter)  # torch skips the evaluation on the last iteration
-            self._evaluate_rows(evaluate, self.x + self.t.to(self.dtype)[:, None] * self.d, f_new, g_new)
-            self.nfev = self.nfev + evaluate.to(torch.int64)
-        # x + 0 * d leaves rows that did not step unchanged (d is finite there)
-        self.x = self.x + torch.where(live, self.t, zero).to(self.dtype)[:, None] * self.d
+            # torch skips the evaluation on the last iteration; we evaluate there too, so that the
+            # reported fun/grad belong to the reported x, but count it as torch does
+            self._evaluate_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, f_new, g_new)
+            self.nfev = self.nfev + (live & (self.nit != opt.max_iter)).to(torch.int64)
+        # rows that did not step keep x exactly (even where d is not finite)
+        self.x = _where_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
         self.f = torch.where(live, f_new, self.f)
         self.g = g_new  # equals the old g on rows that were not evaluated
         # stopping tests, in torch's order, for rows that took a step
@@ -431,7 +431,7 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
     Every row has evaluated its first trial ``t`` (``f_new, g_new, gtd_new``). Each round, rows take
     their own branch (bracketing, then zoom); the rows that need a new trial point are evaluated
     together. Returns ``(t, f, g, extra evaluations, failed)`` per row; ``failed`` marks rows whose
-    evaluations ran out with the start point still the best (step 0).
+    search ended on the start point (step 0: no trial was better).
     """
     w, dt, dev = x.shape[0], x.dtype, x.device
     n = x.shape[1]
@@ -449,7 +449,6 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
     low = torch.zeros(w, dtype=torch.int64, device=dev)
     phase = torch.full((w,), BRACKET, dtype=torch.int64, device=dev)
     insuf = torch.zeros(w, dtype=torch.bool, device=dev)
-    failed = torch.zeros(w, dtype=torch.bool, device=dev)
     fresh = torch.ones(w, dtype=torch.bool, device=dev)  # rows holding an unprocessed evaluation
     ar = torch.arange(w, device=dev)
     while True:
@@ -476,7 +475,6 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
             torch.where(wolfe[:, None, None], g_new[:, None, :].expand(-1, 2, -1), br_g),
         )
         low = torch.where(set_pair, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), torch.where(wolfe, 0, low))
-        failed = failed | (exhausted & (low == 0) & (br_t[:, 0] == 0))  # the best point is the start
         phase = torch.where(to_zoom, ZOOM, torch.where(wolfe | exhausted, FINISHED, phase))
         # extrapolation: a new trial step
         min_step = t + 0.01 * (t - t_prev)
@@ -530,4 +528,5 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         gtd_new = torch.where(need, rowdot(g_new, d).double(), gtd_new)
         evals = evals + need.to(torch.int64)
         ls_iter = ls_iter + need.to(torch.int64)
-    return br_t[ar, low], br_f[ar, low], br_g[ar, low], evals, failed
+    t_out = br_t[ar, low]
+    return t_out, br_f[ar, low], br_g[ar, low], evals, t_out == 0  # failed: no better point than the start

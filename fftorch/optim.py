@@ -167,14 +167,17 @@ def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> Opti
     gmax = grad.abs().amax(dim=1) if grad.numel() else torch.zeros(b, dtype=x.dtype, device=x.device)
     nit, nfev = int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
     finite = bool(torch.isfinite(fun).all() and torch.isfinite(grad).all())
+    # torch.optim.LBFGS does not say why it stopped: label in the order of its tests
     if not finite:
         code = 5
-    elif (grad.abs().max() if grad.numel() else 0.0) <= options.tolerance_grad:
-        code = 0
+    elif nit == 0 and (grad.abs().max() if grad.numel() else 0.0) <= options.tolerance_grad:
+        code = 0  # optimal at the start
     elif nit >= options.max_iter:
         code = 2
     elif nfev >= options.eval_limit:
         code = 3
+    elif (grad.abs().max() if grad.numel() else 0.0) <= options.tolerance_grad:
+        code = 0
     else:
         code = 1
     full = lambda v: torch.full((b,), v, dtype=torch.int64, device=x.device)  # noqa: E731

@@ -199,3 +199,24 @@ def test_solve_methods_agree_on_topology_rules():
         assert (r.singularities.index_sum == r.singularities.index_sum[0]).all()  # fixed by the boundary
     assert torch.allclose(batched.energy, seedwise.energy, rtol=1e-3)
     assert math.isfinite(stacked.energy.sum().item())
+
+
+def test_line_search_failure_is_reported_and_matches_torch():
+    """A gradient that points uphill: no trial is better than the start, the step is 0."""
+
+    def wrong_gradient(x):
+        return (x * x).sum(1), -2 * x
+
+    x0 = torch.tensor([[1.0, -2.0], [0.5, 0.25]], dtype=torch.float64)
+    res = fftorch.lbfgs(wrong_gradient, x0, LBFGSOptions(max_iter=50))
+    ref = fftorch.torch_lbfgs(wrong_gradient, x0, LBFGSOptions(max_iter=50))
+    assert res.status_names() == ["line_search_failed"] * 2 and not res.converged.any()
+    assert torch.equal(res.x, x0) and torch.equal(ref.x, x0)
+    assert torch.equal(res.nfev, ref.nfev) and torch.equal(res.nit, ref.nit)
+
+
+def test_no_line_search_reports_fun_of_final_x():
+    x0 = torch.tensor([[0.3, -0.2, 1.5, 0.7]], dtype=torch.float64)
+    res = fftorch.lbfgs(rosenbrock, x0, LBFGSOptions(max_iter=5, line_search="none", lr=0.01))
+    fun, grad = rosenbrock(res.x)
+    assert torch.equal(res.fun, fun) and torch.equal(res.grad_norm, grad.abs().amax(1))
