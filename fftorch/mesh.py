@@ -223,10 +223,66 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     over = ~interior & (angle_sum >= 2 * np.pi - 1e-9)
     if over.any():
         raise MeshError(f"{source}: folded mesh, triangles around {int(over.sum())} boundary vertices overlap (angles sum to 2*pi or more; first: {int(np.argmax(over))})")
+    crossings = _boundary_crossings(v, a[boundary], b[boundary])
+    if crossings:
+        raise MeshError(f"{source}: folded mesh, boundary edges cross each other ({crossings} crossings; the mesh overlaps itself)")
     n_comp = _count_components(nv, np.stack([a, b]))
     if n_comp > 1:
         raise MeshError(f"{source}: mesh has {n_comp} connected components, expected one")
     return Mesh(vertices=v, faces=f, source=source, flipped=flipped)
+
+
+def _boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray) -> int:
+    """Number of pairs of boundary edges that cross (share no vertex, cut each other).
+
+    A locally valid mesh can still overlap itself (a strip winding more than once); its boundary
+    then crosses itself. Candidate pairs come from a uniform grid over the edges' bounding boxes,
+    so the cost is about linear in the number of boundary edges.
+    """
+    p, q = v[src], v[dst]  # [nb, 2]
+    nb = src.size
+    if nb < 4:
+        return 0
+    lo, hi = np.minimum(p, q), np.maximum(p, q)
+    origin = lo.min(axis=0)
+    h = 2.0 * float(np.median(np.hypot(*(q - p).T)))
+    while True:  # coarsen the grid until the boxes cover a bounded number of cells
+        c0 = np.floor((lo - origin) / h).astype(np.int64)
+        c1 = np.floor((hi - origin) / h).astype(np.int64)
+        nx, ny = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
+        counts = nx * ny
+        if counts.sum() <= 16 * nb:
+            break
+        h *= 2.0
+    seg = np.repeat(np.arange(nb), counts)
+    local = np.arange(seg.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    ix = c0[seg, 0] + local % nx[seg]
+    iy = c0[seg, 1] + local // nx[seg]
+    key = ix * (int(c1[:, 1].max()) + 1) + iy
+    order = np.lexsort((seg, key))
+    key, seg = key[order], seg[order]
+    first, second = [], []
+    shift = 1
+    while shift < key.size:  # pairs within a cell: equal keys at distance 1, 2, ... (occupancy)
+        same = key[shift:] == key[:-shift]
+        if not same.any():
+            break
+        first.append(seg[:-shift][same])
+        second.append(seg[shift:][same])
+        shift += 1
+    if not first:
+        return 0
+    i, j = np.concatenate(first), np.concatenate(second)
+    pairs = np.unique(np.minimum(i, j) * nb + np.maximum(i, j))
+    i, j = pairs // nb, pairs % nb
+    apart = (src[i] != src[j]) & (src[i] != dst[j]) & (dst[i] != src[j]) & (dst[i] != dst[j])
+    i, j = i[apart], j[apart]
+
+    def orient(a, b, c):
+        return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+    cut = (orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]) < 0) & (orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i]) < 0)
+    return int(cut.sum())
 
 
 def _corner_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -341,12 +341,8 @@ def test_folded_fan_around_boundary_vertex():
         mesh_from_arrays(np.array(v), np.array(f), source="bfan")
 
 
-@pytest.mark.xfail(
-    reason="LIMITATION: an annular strip winding 1.25 turns overlaps itself (not an embedding) but every "
-    "check is local, so it passes; detecting it needs a boundary self-intersection test",
-    strict=True,
-)
 def test_globally_overlapping_strip():
+    """Every local check passes; the boundary crossing itself gives the overlap away."""
     n = 20
     ang = 2.5 * np.pi * np.arange(n + 1) / n
     radius = 1 + 0.05 * np.arange(n + 1) / n  # a slight spiral: no two vertices coincide
