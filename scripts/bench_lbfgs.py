@@ -17,6 +17,7 @@ Sections:
   profile     where the time goes (objective, two-loop recursion, line search, the rest), time per
               iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
   chunks      seeds/s against the number of seeds in flight (--chunk-size).
+  evals       cost of one objective evaluation per seed: batched torch against the NumPy baseline.
 """
 
 from __future__ import annotations
@@ -58,6 +59,15 @@ def timed(fn):
     t = time.perf_counter()
     out = fn()
     return time.perf_counter() - t, out
+
+
+def median_time(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t, _ = timed(fn)
+        times.append(t)
+    return sorted(times)[len(times) // 2]
 
 
 def section_throughput(args):
@@ -179,6 +189,24 @@ def section_profile(args):
             print(f"| {kind} | {b} | {flight} | {hist / 2**20:.1f} MiB | {(peak - before) / 1024:.1f} MiB |")
 
 
+def section_evals(args):
+    print("\n## One objective evaluation (energy + gradient of the free angles), 2k-node mesh\n")
+    print("| graph | seeds per call | torch us per seed | NumPy (SciPy baseline) us per seed | NumPy / torch |")
+    print("|---|---|---|---|---|")
+    from scipy_baseline import numpy_objective
+
+    mesh = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
+    for kind in ("primal", "dual"):
+        g, objective, x0 = problem(mesh, kind, 256)
+        fg = numpy_objective(g)
+        x_np = x0[0].numpy()
+        us_np = 1e6 * median_time(lambda: fg(x_np), 101)
+        for w in (1, 16, 44, 256):
+            x = x0[:w]
+            us = 1e6 * median_time(lambda: objective(x), 31) / w
+            print(f"| {kind} | {w} | {us:.1f} | {us_np:.1f} | {us_np / us:.1f} |")
+
+
 def section_chunks(args):
     print("\n## Seeds in flight (2k-node mesh, B = 256)\n")
     print("| graph | seeds in flight | s | seeds/s |")
@@ -194,7 +222,7 @@ def section_chunks(args):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--section", default="throughput,process,profile,chunks")
+    p.add_argument("--section", default="throughput,process,profile,chunks,evals")
     p.add_argument("--device", default="cpu")
     p.add_argument("--levels", default="0,1,2", help="subdivision levels of the rocker profile (0 = as is)")
     p.add_argument("--batches", default="1,16,64,256")
@@ -211,7 +239,13 @@ def main(argv=None) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}")
     if args.device.startswith("cuda"):
         print(f"card: {torch.cuda.get_device_name(torch.device(args.device))}")
-    sections = {"throughput": section_throughput, "process": section_process, "profile": section_profile, "chunks": section_chunks}
+    sections = {
+        "throughput": section_throughput,
+        "process": section_process,
+        "profile": section_profile,
+        "chunks": section_chunks,
+        "evals": section_evals,
+    }
     for name in args.section.split(","):
         if name not in sections:
             print(f"error: unknown section {name!r}, expected {', '.join(sections)}", file=sys.stderr)
