@@ -234,8 +234,9 @@ class _Run:
             self.head.index_fill_(0, use, self.head0 if self.uniform else 0)
             self.d.index_fill_(0, use, 0)
             # torch.optim.LBFGS returns at once when the start is already optimal
-            status = torch.where(self._gmax(g) <= self.opt.tolerance_grad, GRAD, RUNNING)
-            status = torch.where(torch.isfinite(f) & torch.isfinite(g).all(dim=1), status, NON_FINITE)
+            gmax = self._gmax(g)
+            status = torch.where(gmax <= self.opt.tolerance_grad, GRAD, RUNNING)
+            status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)  # amax keeps NaN/inf
             full = torch.full((self.rows.numel(),), RUNNING, dtype=torch.int64, device=self.device)
             full.index_copy_(0, use, status)
             slots = torch.cat([slots, self._finish(full)])
@@ -284,7 +285,7 @@ class _Run:
             x=self.out_x, fun=self.out_f, grad_norm=self.out_gnorm, nit=self.out_nit, nfev=self.out_nfev, status=self.out_status
         )
 
-    def _direction(self) -> tuple[int, int]:
+    def _direction(self) -> None:
         """Pair update and L-BFGS direction per row (``-g`` on a row's first iteration)."""
         m = self.m
         y = self.g - self.prev_g  # [W, n]

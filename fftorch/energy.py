@@ -8,8 +8,10 @@ Two vectorised forms (MATH.md section 2), both batched over seeds (``theta [B, N
 * ``"sparse"``: one sparse adjacency product ``A @ [c | s]`` with ``c = cos 4 theta``,
   ``s = sin 4 theta``: ``E = 2|E| - (c.Ac + s.As)`` and ``dE/dtheta = 8 (s Ac - c As)``.
 
-``scripts/bench_energy.py`` measures both; ``"gather"`` was faster on this project's CPU
-benchmark for every batch size and is also more accurate in float32, so it is the default.
+``scripts/bench_core.py`` measures both. ``"gather"`` is the default: 1.6 to 2.4 times faster
+on the dual graph of that benchmark, within 20% of ``"sparse"`` on the primal one, more accurate
+in float32, and the form whose rows are bitwise independent of each other (the batched L-BFGS
+relies on that; a sparse product's kernel depends on the number of right-hand sides).
 """
 
 from __future__ import annotations
