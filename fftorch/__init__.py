@@ -20,6 +20,8 @@ from .batch_lbfgs import lbfgs
 from .mesh import Mesh, MeshError, load_mesh, mesh_from_arrays
 from .optim import LBFGSOptions, OptimizeResult, field_objective, torch_lbfgs
 from .solve import SolveResult, solve
+from .stats import summarize
+from .sweep import SweepConfig, parse_run, read_rows
 from .topology import Singularities, singularities, twist, wrap
 
 __all__ = [
@@ -44,6 +46,10 @@ __all__ = [
     "lbfgs",
     "solve",
     "SolveResult",
+    "SweepConfig",
+    "parse_run",
+    "read_rows",
+    "summarize",
     "singularities",
     "Singularities",
     "twist",

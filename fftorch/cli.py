@@ -1,4 +1,4 @@
-"""Command line: ``fftorch solve``, ``fftorch mesh``, ``fftorch info``.
+"""Command line: ``fftorch reproduce``, ``sweep``, ``stats``, ``figure``, ``solve``, ``mesh``, ``info``.
 
 Thin by design: parse, call the library, write files. Every user error prints one line
 ``error: ...`` on stderr and exits with status 2, without a traceback and without an output file.
@@ -11,6 +11,7 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -29,6 +30,8 @@ def _build_parser() -> argparse.ArgumentParser:
     from .graph import GRAPH_KINDS
     from .init import INITS
     from .optim import LBFGSOptions
+    from .figures import FORMATS, MAX_CROSSES
+    from .reproduce import RUNS as DEFAULT_RUNS
     from .solve import METHODS
 
     defaults = LBFGSOptions()
@@ -49,17 +52,49 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--init", choices=INITS, default="random", help="initial field for lbfgs (default: random)")
     s.add_argument("--seed", type=_nonneg_int, default=0, help="first seed S; seeds S..S+B-1 are run (default 0)")
     s.add_argument("--batch", type=_pos_int, default=1, help="number of seeds B (default 1)")
-    s.add_argument("--max-iter", type=_pos_int, default=defaults.max_iter, help=f"L-BFGS iteration limit per seed (default {defaults.max_iter})")
-    s.add_argument("--history", type=_pos_int, default=defaults.history_size, help=f"L-BFGS history size m (default {defaults.history_size})")
-    s.add_argument("--max-eval", type=_pos_int, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
-    s.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad, help=f"stop when max |grad| <= G (default {defaults.tolerance_grad:g})")
-    s.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change, help=f"stop when the step or energy change < C (default {defaults.tolerance_change:g})")
-    s.add_argument("--line-search", choices=("strong_wolfe", "none"), default=defaults.line_search)
+    _add_lbfgs_args(s, defaults)
     s.add_argument("--chunk-size", type=_pos_int, default=None, help="lbfgs: seeds in flight at once (default: cache-sized on CPU, all on GPU)")
-    s.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    s.add_argument("--device", default="cpu", help="cpu, cuda or cuda:K (default cpu)")
+    _add_device_args(s)
     s.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
     s.add_argument("--quiet", action="store_true", help="print nothing on success (and no progress bar)")
+
+    w = sub.add_parser("sweep", help="solve meshes x graphs x runs x seeds into a folder (runs.csv, resumable)")
+    w.add_argument("meshes", nargs="+", metavar="MESH", help="mesh files or shipped model names")
+    w.add_argument("--graphs", default="primal,dual", help="comma-separated graph kinds (default primal,dual)")
+    w.add_argument(
+        "--runs",
+        default=",".join(DEFAULT_RUNS),
+        help="comma-separated runs METHOD[params]:INIT, e.g. dedicated,lbfgs:random,lbfgs[m=5]:front,torch-lbfgs[stack=16]:random "
+        f"(default {','.join(DEFAULT_RUNS)})",
+    )
+    w.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per seeded run (default 64)")
+    w.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
+    w.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (rows do not depend on it; default 64)")
+    _add_lbfgs_args(w, defaults)
+    _add_device_args(w)
+    w.add_argument("--out", required=True, metavar="DIR", help="output folder (rerun the same command to resume)")
+    w.add_argument("--quiet", action="store_true", help="no progress bar and no summary line")
+
+    st = sub.add_parser("stats", help="statistics of a sweep folder: summary.json, summary.md, histogram plots")
+    st.add_argument("dir", metavar="DIR")
+    st.add_argument("--format", choices=FORMATS, default="png", help="plot format (default png)")
+
+    fg = sub.add_parser("figure", help="draw the study's grid of cross fields for the meshes of a sweep folder")
+    fg.add_argument("dir", metavar="DIR")
+    fg.add_argument("--mesh", action="append", help="mesh name (repeatable; default every mesh of the sweep)")
+    fg.add_argument("--runs", help="comma-separated columns (default dedicated,lbfgs:random,lbfgs:front, plus lbfgs:zero on a ring)")
+    fg.add_argument("--seed", type=_nonneg_int, help="seed shown for random starts (default: each run's median-count seed)")
+    fg.add_argument("--format", choices=FORMATS, default="png")
+    fg.add_argument("--max-crosses", type=_pos_int, default=MAX_CROSSES, help=f"thin crosses to about this many per panel (default {MAX_CROSSES})")
+
+    r = sub.add_parser("reproduce", help="run the study on the shipped models: sweep, statistics, figures, report.md")
+    r.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per graph and mesh (default 64)")
+    r.add_argument("--seed-offset", type=_nonneg_int, default=0)
+    r.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
+    _add_device_args(r)
+    r.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
+    r.add_argument("--out", default="results", metavar="DIR", help="output folder (default results/)")
+    r.add_argument("--quiet", action="store_true")
 
     m = sub.add_parser("mesh", help="generate a shipped model (ring, rocker, duck) at an edge length")
     m.add_argument("name", metavar="NAME")
@@ -69,6 +104,33 @@ def _build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="validate a mesh and describe its primal and dual graphs")
     i.add_argument("mesh", metavar="MESH")
     return p
+
+
+def _add_lbfgs_args(p, defaults) -> None:
+    p.add_argument("--max-iter", type=_pos_int, default=defaults.max_iter, help=f"L-BFGS iteration limit per seed (default {defaults.max_iter})")
+    p.add_argument("--history", type=_pos_int, default=defaults.history_size, help=f"L-BFGS history size m (default {defaults.history_size})")
+    p.add_argument("--max-eval", type=_pos_int, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
+    p.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad, help=f"stop when max |grad| <= G (default {defaults.tolerance_grad:g})")
+    p.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change, help=f"stop when the step or energy change < C (default {defaults.tolerance_change:g})")
+    p.add_argument("--line-search", choices=("strong_wolfe", "none"), default=defaults.line_search)
+
+
+def _add_device_args(p) -> None:
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:K (default cpu)")
+
+
+def _options(args):
+    from .optim import LBFGSOptions
+
+    return LBFGSOptions(
+        history_size=args.history,
+        max_iter=args.max_iter,
+        max_eval=args.max_eval,
+        tolerance_grad=args.tolerance_grad,
+        tolerance_change=args.tolerance_change,
+        line_search=args.line_search,
+    )
 
 
 def _typed(conv, ok, what):
@@ -148,20 +210,12 @@ def _cmd_solve(args) -> None:
 
     from .graph import build_graph
     from .mesh import load_mesh
-    from .optim import LBFGSOptions
     from .solve import solve
 
     out = _check_out(args.out, ".npz")
     device = _device(args.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[args.dtype]
-    options = LBFGSOptions(
-        history_size=args.history,
-        max_iter=args.max_iter,
-        max_eval=args.max_eval,
-        tolerance_grad=args.tolerance_grad,
-        tolerance_change=args.tolerance_change,
-        line_search=args.line_search,
-    )
+    options = _options(args)
     path = resolve_mesh_path(args.mesh)
     t0 = time.perf_counter()
     mesh = load_mesh(path)
@@ -238,6 +292,109 @@ def _cmd_info(args) -> None:
         print(f"  {kind}: {g.n_nodes} nodes ({g.n_free} free), {g.n_edges} edges, {g.n_cycles} cycles, {g.n_holes} holes")
 
 
+def _split(text: str, what: str) -> list[str]:
+    items = [t.strip() for t in _split_runs(text)]
+    if not items or any(not t for t in items):
+        raise CLIError(f"--{what} {text!r}: expected a comma-separated list")
+    return items
+
+
+def _split_runs(text: str) -> list[str]:
+    """Split on commas outside brackets (``lbfgs[m=5,max_iter=9]:random,dedicated``)."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += ch == "["
+        depth -= ch == "]"
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    parts.append(cur)
+    return parts
+
+
+def _check_dir(path: str) -> str:
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CLIError(f"--out {path}: exists and is not a folder")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise CLIError(f"--out {path}: folder {parent} does not exist")
+    return path
+
+
+def _cmd_sweep(args) -> None:
+    from .sweep import SweepConfig, sweep
+
+    device = _device(args.device)
+    out = _check_dir(args.out)
+    config = SweepConfig(
+        meshes=tuple(resolve_mesh_path(m) for m in args.meshes),
+        graphs=tuple(_split(args.graphs, "graphs")),
+        runs=tuple(_split(args.runs, "runs")),
+        seeds=args.seeds,
+        seed_offset=args.seed_offset,
+        dtype=args.dtype,
+        device_type=device.type,
+        options=_options(args),
+    )
+    t0 = time.perf_counter()
+    n = 0
+    for _ in sweep(config, out, batch=args.batch, device=device, progress=not args.quiet and sys.stderr.isatty()):
+        n += 1
+    if not args.quiet:
+        print(f"{n} new rows in {time.perf_counter() - t0:.1f} s; {os.path.join(out, 'runs.csv')}")
+
+
+def _cmd_stats(args) -> None:
+    from .figures import draw_histograms
+    from .stats import summarize, summary_markdown
+    from .sweep import _atomic_bytes, read_rows
+
+    import json
+
+    rows = read_rows(args.dir)
+    if not rows:
+        raise CLIError(f"{args.dir}: runs.csv has no rows")
+    summary = summarize(rows)
+    _atomic_bytes(Path(args.dir) / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    _atomic_bytes(Path(args.dir) / "summary.md", (summary_markdown(summary) + "\n").encode())
+    plots = draw_histograms(summary, args.dir, fmt=args.format)
+    print(f"wrote {os.path.join(args.dir, 'summary.json')}, summary.md and {len(plots)} histogram plot(s) in {os.path.join(args.dir, 'figures')}")
+
+
+def _cmd_figure(args) -> None:
+    from .figures import draw_fields
+    from .sweep import config_from_folder
+
+    config = config_from_folder(args.dir)
+    meshes = args.mesh or list(config.mesh_names)
+    columns = _split(args.runs, "runs") if args.runs else None
+    for mesh in meshes:
+        path = draw_fields(args.dir, mesh, columns=columns, seed=args.seed, fmt=args.format, max_crosses=args.max_crosses)
+        print(f"wrote {path}")
+
+
+def _cmd_reproduce(args) -> None:
+    from .reproduce import reproduce
+
+    device = _device(args.device)
+    out = _check_dir(args.out)
+    command = "fftorch " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "fftorch reproduce"
+    reproduce(
+        out,
+        seeds=args.seeds,
+        seed_offset=args.seed_offset,
+        batch=args.batch,
+        device=device,
+        dtype=args.dtype,
+        fmt=args.format,
+        progress=not args.quiet and sys.stderr.isatty(),
+        command=command,
+        log=(lambda *a: None) if args.quiet else print,
+    )
+
+
 def main(argv=None) -> int:
     from .mesh import MeshError
 
@@ -247,13 +404,22 @@ def main(argv=None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        {"solve": _cmd_solve, "mesh": _cmd_mesh, "info": _cmd_info}[args.command](args)
+        commands = {
+            "solve": _cmd_solve,
+            "mesh": _cmd_mesh,
+            "info": _cmd_info,
+            "sweep": _cmd_sweep,
+            "stats": _cmd_stats,
+            "figure": _cmd_figure,
+            "reproduce": _cmd_reproduce,
+        }
+        commands[args.command](args)
         return 0
     except (CLIError, MeshError, ValueError, TypeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
+        print("error: interrupted (finished rows are kept; rerun the same command to resume)", file=sys.stderr)
         return 130
 
 

@@ -1,0 +1,288 @@
+"""Seed sweeps: run texts, the plan, the CSV schema, determinism across batch sizes, resume after
+kill -9, refusal of a foreign configuration, and the field files."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import fftorch
+from fftorch import sweep as S
+
+from _meshes import annulus, disk
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def meshes(tmp_mesh):
+    ann = annulus(6)
+    dk = disk(5)
+    return [str(tmp_mesh("ann.obj", ann.vertices, ann.faces)), str(tmp_mesh("dsk.obj", dk.vertices, dk.faces))]
+
+
+def _strip(rows):
+    """Rows without the timing column, as comparable tuples."""
+    return [tuple((k, r[k]) for k in S.COLUMNS if k != "seconds") for r in rows]
+
+
+# --- run texts and the plan -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, method, init, params",
+    [
+        ("dedicated", "dedicated", None, ()),
+        ("lbfgs:random", "lbfgs", "random", ()),
+        ("lbfgs[m=5]:front", "lbfgs", "front", (("m", 5),)),
+        (" torch-lbfgs[stack=4, m=3]:zero ", "torch-lbfgs", "zero", (("m", 3), ("stack", 4))),
+    ],
+)
+def test_parse_run(text, method, init, params):
+    run = S.parse_run(text)
+    assert (run.method, run.init, run.params) == (method, init, params)
+    assert S.parse_run(run.text) == run  # canonical text reads back
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("lbfgs", "needs a start"),
+        ("dedicated:random", "takes no start"),
+        ("adam:random", 'unknown method "adam"'),
+        ("lbfgs:sideways", 'unknown start "sideways"'),
+        ("lbfgs[q=1]:random", 'unknown parameter "q=1"'),
+        ("lbfgs[m=x]:random", "expects an integer"),
+        ("lbfgs[m=0]:random", "must be >= 1"),
+        ("lbfgs[stack=2]:random", 'unknown parameter "stack=2"'),
+        ("lbfgs:random:x", "invalid run"),
+    ],
+)
+def test_parse_run_errors(text, fragment):
+    with pytest.raises(S.SweepError, match=fragment.replace("[", r"\[")):
+        S.parse_run(text)
+
+
+def test_run_options():
+    base = fftorch.LBFGSOptions()
+    assert S.parse_run("lbfgs:random").options(base) is base
+    o = S.parse_run("lbfgs[m=3,max_iter=7]:random").options(base)
+    assert (o.history_size, o.max_iter, o.tolerance_grad) == (3, 7, base.tolerance_grad)
+
+
+def test_plan_covers_every_row_once_in_order(meshes):
+    cfg = S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random", "lbfgs:front", "torch-lbfgs[stack=3]:random"], seeds=70, seed_offset=5)
+    units = S.plan(cfg)
+    keys = [k for u in units for k in u.keys()]
+    assert len(keys) == len(set(keys))
+    per_mesh_graph = 1 + 70 + 1 + 70
+    assert len(keys) == 2 * 2 * per_mesh_graph
+    assert [u.index for u in units] == list(range(len(units)))
+    # deterministic order: mesh, graph, run, seeds ascending
+    assert [k[:2] for k in keys[:per_mesh_graph]] == [("ann", "primal")] * per_mesh_graph
+    lb = [u for u in units if u.run.text == "lbfgs:random" and u.mesh == "ann" and u.graph == "primal"]
+    assert [len(u.seeds) for u in lb] == [S.UNIT_SEEDS, 70 - S.UNIT_SEEDS]
+    assert lb[0].seeds[0] == 5 and lb[-1].seeds[-1] == 74
+    st = [u for u in units if u.run.method == "torch-lbfgs" and u.mesh == "ann" and u.graph == "dual"]
+    assert all(len(u.seeds) == 3 for u in st[:-1]) and len(st[-1].seeds) == 70 % 3
+    assert [u.seeds for u in units if not u.run.seeded][:2] == [(None,), (None,)]
+    assert S.plan(cfg) == units
+
+
+def test_config_errors(meshes, tmp_path):
+    with pytest.raises(S.SweepError, match="distinct file names"):
+        S.SweepConfig(meshes=[meshes[0], meshes[0]])
+    with pytest.raises(S.SweepError, match='invalid graph "tri"'):
+        S.SweepConfig(meshes=meshes, graphs=("tri",))
+    with pytest.raises(S.SweepError, match="mesh file not found"):
+        S.SweepConfig(meshes=[str(tmp_path / "nope.obj")]).identity()
+
+
+# --- rows --------------------------------------------------------------------------------------
+
+
+def test_csv_schema_and_values(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random", "lbfgs:zero"], seeds=3)
+    yielded = list(S.sweep(cfg, tmp_path / "out", batch=2))
+    with open(tmp_path / "out" / "runs.csv", newline="") as fh:
+        reader = csv.DictReader(fh)
+        assert tuple(reader.fieldnames) == S.COLUMNS
+        raw = list(reader)
+    rows = S.read_rows(tmp_path / "out")
+    assert len(raw) == len(rows) == len(yielded) == 2 * 2 * (1 + 3 + 1)
+    assert _strip(rows) == _strip([S._parse_row(S._format_row(r), "x") for r in yielded])
+    for r, text in zip(rows, raw):
+        assert r["mesh"] in ("ann", "dsk") and r["graph"] in ("primal", "dual")
+        if r["method"] == "dedicated":
+            assert text["init"] == "" and text["seed"] == "" and r["status"] == "solved"
+        elif r["init"] == "zero":
+            assert text["seed"] == ""
+        else:
+            assert r["seed"] in (0, 1, 2)
+        assert text["converged"] in ("true", "false")
+        assert r["n_singularities"] == r["n_positive"] + r["n_negative"]
+        # twist: one entry per hole, ';'-separated; empty without holes
+        assert len(r["twist"]) == (1 if r["mesh"] == "ann" else 0)
+        assert (text["twist"] == "") == (r["mesh"] == "dsk")
+        assert r["seconds"] >= 0 and r["n_nodes"] > r["n_free"] > 0
+    # values equal an independent solve of the same seeds
+    mesh = fftorch.load_mesh(meshes[0])
+    g = fftorch.build_graph(mesh, "dual")
+    ref = fftorch.solve(g, "lbfgs", "random", [0, 1, 2])
+    mine = [r for r in rows if (r["mesh"], r["graph"], r["method"], r["init"]) == ("ann", "dual", "lbfgs", "random")]
+    assert [r["energy"] for r in mine] == ref.energy.tolist()
+    assert [r["n_singularities"] for r in mine] == ref.singularities.count.tolist()
+    assert [r["iterations"] for r in mine] == ref.iterations.tolist()
+    assert [r["twist"] for r in mine] == [tuple(t) for t in ref.twist.tolist()]
+    assert [r["status"] for r in mine] == ref.status
+
+
+def test_rows_do_not_depend_on_batch(meshes, tmp_path):
+    runs = ["lbfgs:random", "torch-lbfgs[stack=3]:random", "lbfgs:front"]
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=runs, seeds=7)
+    a = list(S.sweep(cfg, tmp_path / "a", batch=1))
+    b = list(S.sweep(cfg, tmp_path / "b", batch=5))
+    c = list(S.sweep(cfg, None, batch=64))
+    assert _strip(a) == _strip(b) == _strip(c)
+    assert (tmp_path / "a" / "runs.csv").read_text().count("\n") == 1 + 2 * (7 + 7 + 1)
+    # the stacked run is coupled within its stack: it differs from the per-seed run somewhere
+    per_seed = [r["energy"] for r in a if r["method"] == "lbfgs" and r["init"] == "random"]
+    stacked = [r["energy"] for r in a if r["method"].startswith("torch-lbfgs")]
+    assert per_seed != stacked
+
+
+def test_stack_of_one_is_the_seedwise_reference(meshes):
+    cfg = S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=["torch-lbfgs[stack=1]:random"], seeds=2)
+    rows = list(S.sweep(cfg))
+    g = fftorch.build_graph(fftorch.load_mesh(meshes[0]), "dual")
+    ref = fftorch.solve(g, "torch-lbfgs-seedwise", "random", [0, 1])
+    assert [r["energy"] for r in rows] == ref.energy.tolist()
+
+
+def test_foreign_configuration_is_refused(meshes, tmp_path):
+    out = tmp_path / "out"
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=2)
+    list(S.sweep(cfg, out))
+    before = (out / "runs.csv").read_bytes()
+    for other in (
+        S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=3),
+        S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=2, options=fftorch.LBFGSOptions(history_size=3)),
+        S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=2, dtype="float32"),
+    ):
+        with pytest.raises(S.SweepError, match="different configuration"):
+            list(S.sweep(other, out))
+    assert (out / "runs.csv").read_bytes() == before
+    # a changed mesh file is a different configuration too
+    Path(meshes[0]).write_text(Path(meshes[0]).read_text() + "\n# edited\n")
+    with pytest.raises(S.SweepError, match="meshes"):
+        list(S.sweep(cfg, out))
+
+
+def test_resume_completes_missing_rows_only(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random"], seeds=6)
+    full = tmp_path / "full"
+    list(S.sweep(cfg, full, batch=4))
+    part = tmp_path / "part"
+    list(S.sweep(cfg, part, batch=4, units=[0, 1, 3]))  # some units only, as a crash would leave
+    text = (part / "runs.csv").read_text()
+    (part / "runs.csv").write_text(text + "ann,dual,lbfgs,random,3,12.")  # a torn last line
+    new = list(S.sweep(cfg, part, batch=2))
+    assert len(new) == len(S.read_rows(full)) - (text.count("\n") - 1)
+    assert _strip(S.read_rows(part)) == _strip(S.read_rows(full))
+    assert [c for c in (part / "runs.csv").read_text().splitlines()][0] == ",".join(S.COLUMNS)
+    assert list(S.sweep(cfg, part)) == []  # complete: nothing more to do
+    for f in sorted((full / "fields").glob("*.npz")):
+        a, b = np.load(f), np.load(part / "fields" / f.name)
+        assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
+    assert not (part / "fields" / "parts").exists()
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "fftorch", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_resume_after_kill_9(tmp_mesh, tmp_path):
+    m = disk(10)
+    path = str(tmp_mesh("big.obj", m.vertices, m.faces))
+    args = ["sweep", path, "--runs", "dedicated,lbfgs:random", "--seeds", "24", "--batch", "1", "--quiet"]
+    ref = _cli(*args, "--out", str(tmp_path / "ref"))
+    assert ref.wait(timeout=300) == 0, ref.stderr.read()
+    rows_ref = S.read_rows(tmp_path / "ref")
+    assert len(rows_ref) == 2 * 25
+
+    out = tmp_path / "out"
+    proc = _cli(*args, "--out", str(out))
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        csv_path = out / "runs.csv"
+        n = csv_path.read_text().count("\n") - 1 if csv_path.exists() else 0
+        if n >= 8:
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(S.read_rows(out))
+    assert 8 <= done < len(rows_ref), "the sweep must be killed mid-way"
+    again = _cli(*args[:-1], "--out", str(out))  # same command, progress line on
+    stdout, stderr = again.communicate(timeout=300)
+    assert again.returncode == 0, stderr
+    assert f"{len(rows_ref) - done} new rows" in stdout
+    assert _strip(S.read_rows(out)) == _strip(rows_ref)
+    for f in sorted((tmp_path / "ref" / "fields").glob("*.npz")):
+        a, b = np.load(f), np.load(out / "fields" / f.name)
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def test_fields_file(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=3, dtype="float32")
+    rows = list(S.sweep(cfg, tmp_path / "o", batch=2))
+    f = S.load_fields(tmp_path / "o", "ann", "dual", "lbfgs:random")
+    g = fftorch.build_graph(fftorch.load_mesh(meshes[0]), "dual", dtype=torch.float32)
+    assert f["theta"].shape == (3, g.n_nodes) and f["theta"].dtype == np.float32
+    assert f["seeds"].tolist() == [0, 1, 2]
+    ref = fftorch.solve(g, "lbfgs", "random", [0, 1, 2])
+    assert np.array_equal(f["theta"], ref.theta.numpy())
+    # the singular cycles stored are exactly the solve's
+    idx = ref.singularities.index.numpy()
+    dense = np.zeros_like(idx)
+    dense[f["sing_row"], f["sing_cycle"]] = f["sing_index"]
+    assert np.array_equal(dense, idx)
+    counts = [r["n_singularities"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs"]
+    assert np.bincount(f["sing_row"], minlength=3).tolist() == counts
+    d = S.load_fields(tmp_path / "o", "ann", "primal", "dedicated")
+    assert d["seeds"].tolist() == [-1]
+    with pytest.raises(S.SweepError, match="no fields"):
+        S.load_fields(tmp_path / "o", "ann", "primal", "lbfgs:zero")
+
+
+def test_config_json_records_command_and_versions(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=1)
+    list(S.sweep(cfg, tmp_path / "o"))
+    list(S.sweep(cfg, tmp_path / "o"))
+    rec = S.load_config(tmp_path / "o")
+    assert rec["identity"] == cfg.identity()
+    assert len(rec["invocations"]) == 2
+    assert rec["invocations"][0]["versions"]["torch"] == torch.__version__
+    assert S.config_from_folder(tmp_path / "o").identity() == cfg.identity()
+
+
+def test_cli_sweep_errors(meshes, tmp_path):
+    out = tmp_path / "o"
+    for args, fragment in [
+        (["sweep", meshes[0], "--runs", "lbfgs", "--out", str(out)], "needs a start"),
+        (["sweep", str(tmp_path / "none.obj"), "--out", str(out)], "none.obj"),
+        (["sweep", meshes[0], "--graphs", "primal,,dual", "--out", str(out)], "comma-separated"),
+        (["sweep", meshes[0], "--out", str(tmp_path / "no" / "such")], "does not exist"),
+    ]:
+        p = _cli(*args)
+        stdout, stderr = p.communicate(timeout=120)
+        assert p.returncode == 2, stderr
+        assert fragment in stderr and stderr.count("\n") == 1 and "Traceback" not in stderr
+        assert not out.exists()
