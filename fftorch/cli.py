@@ -117,7 +117,7 @@ def _add_lbfgs_args(p, defaults) -> None:
 
 def _add_device_args(p) -> None:
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:K (default cpu)")
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:K (default cpu; under torchrun: cuda:LOCAL_RANK when CUDA is available)")
 
 
 def _options(args):
@@ -160,9 +160,10 @@ def resolve_mesh_path(text: str) -> str:
     return here if os.path.exists(here) else text
 
 
-def _device(text: str):
+def _device(text: str | None):
     import torch
 
+    text = text or "cpu"
     try:
         dev = torch.device(text)
     except RuntimeError:
@@ -324,10 +325,21 @@ def _check_dir(path: str) -> str:
 
 
 def _cmd_sweep(args) -> None:
+    import torch
+
+    from .distributed import distributed_sweep, in_torchrun
     from .sweep import SweepConfig, sweep
 
-    device = _device(args.device)
     out = _check_dir(args.out)
+    if in_torchrun():
+        if args.device is None:
+            device_type = "cuda" if torch.cuda.is_available() else "cpu"
+        else:
+            device_type = _device(args.device).type  # ranks use cuda:LOCAL_RANK
+        device = None
+    else:
+        device = _device(args.device)
+        device_type = device.type
     config = SweepConfig(
         meshes=tuple(resolve_mesh_path(m) for m in args.meshes),
         graphs=tuple(_split(args.graphs, "graphs")),
@@ -335,13 +347,17 @@ def _cmd_sweep(args) -> None:
         seeds=args.seeds,
         seed_offset=args.seed_offset,
         dtype=args.dtype,
-        device_type=device.type,
+        device_type=device_type,
         options=_options(args),
     )
     t0 = time.perf_counter()
-    n = 0
-    for _ in sweep(config, out, batch=args.batch, device=device, progress=not args.quiet and sys.stderr.isatty()):
-        n += 1
+    progress = not args.quiet and sys.stderr.isatty()
+    if device is None:
+        n = distributed_sweep(config, out, batch=args.batch, device_type=device_type, progress=progress, log=(lambda *a: None) if args.quiet else print)
+        if not args.quiet and os.environ.get("RANK") == "0":
+            print(f"{n} new rows in {time.perf_counter() - t0:.1f} s; {os.path.join(out, 'runs.csv')}")
+        return
+    n = sum(1 for _ in sweep(config, out, batch=args.batch, device=device, progress=progress))
     if not args.quiet:
         print(f"{n} new rows in {time.perf_counter() - t0:.1f} s; {os.path.join(out, 'runs.csv')}")
 
@@ -353,11 +369,17 @@ def _cmd_stats(args) -> None:
 
     import json
 
+    from .sweep import config_from_folder, plan
+
+    config = config_from_folder(args.dir)
     rows = read_rows(args.dir)
     if not rows:
         raise CLIError(f"{args.dir}: runs.csv has no rows")
+    planned = sum(len(u.seeds) for u in plan(config))
+    if len(rows) < planned:
+        print(f"warning: {args.dir}: incomplete sweep ({len(rows)} of {planned} rows); statistics of the rows so far", file=sys.stderr)
     summary = summarize(rows)
-    _atomic_bytes(Path(args.dir) / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    _atomic_bytes(Path(args.dir) / "summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
     _atomic_bytes(Path(args.dir) / "summary.md", (summary_markdown(summary) + "\n").encode())
     plots = draw_histograms(summary, args.dir, fmt=args.format)
     print(f"wrote {os.path.join(args.dir, 'summary.json')}, summary.md and {len(plots)} histogram plot(s) in {os.path.join(args.dir, 'figures')}")
@@ -367,9 +389,14 @@ def _cmd_figure(args) -> None:
     from .figures import draw_fields
     from .sweep import config_from_folder
 
+    from .sweep import parse_run
+
     config = config_from_folder(args.dir)
     meshes = args.mesh or list(config.mesh_names)
-    columns = _split(args.runs, "runs") if args.runs else None
+    unknown = [m for m in meshes if m not in config.mesh_names]
+    if unknown:
+        raise CLIError(f'{args.dir}: no mesh "{unknown[0]}" in this sweep (meshes: {", ".join(config.mesh_names)})')
+    columns = [parse_run(c).text for c in _split(args.runs, "runs")] if args.runs else None
     for mesh in meshes:
         path = draw_fields(args.dir, mesh, columns=columns, seed=args.seed, fmt=args.format, max_crosses=args.max_crosses)
         print(f"wrote {path}")
@@ -395,9 +422,16 @@ def _cmd_reproduce(args) -> None:
     )
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None):
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
+
     from .mesh import MeshError
 
+    warnings.showwarning = _warning_line
     try:
         parser = _build_parser()
         args = parser.parse_args(argv)

@@ -135,8 +135,7 @@ def draw_fields(
             ``out_dir/figures/fields_MESH.FMT``).
     """
     from .graph import build_graph
-    from .mesh import load_mesh
-    from .sweep import SweepError, config_from_folder, load_fields
+    from .sweep import SweepError, config_from_folder, load_fields, load_mesh_copy, parse_run
 
     if fmt not in FORMATS:
         raise SweepError(f'invalid figure format "{fmt}", expected one of {", ".join(FORMATS)}')
@@ -145,11 +144,11 @@ def draw_fields(
     if mesh not in config.mesh_names:
         raise SweepError(f'{out_dir}: no mesh "{mesh}" in this sweep (meshes: {", ".join(config.mesh_names)})')
     runs = [r.text for r in config.runs]
-    columns = columns or default_columns(mesh, runs)
+    columns = [parse_run(c).text for c in columns] if columns else default_columns(mesh, runs)
     missing = [c for c in columns if c not in runs]
     if missing or not columns:
         raise SweepError(f"{out_dir}: runs {', '.join(missing) or '(none)'} not in this sweep (runs: {', '.join(runs)})")
-    m = load_mesh(dict(zip(config.mesh_names, config.meshes))[mesh])
+    m = load_mesh_copy(out_dir, mesh)
     plt = _plt()
     rows = list(config.graphs)
     extent = m.vertices[:, :2].max(0) - m.vertices[:, :2].min(0)

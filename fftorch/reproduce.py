@@ -23,6 +23,10 @@ MESHES = ("rocker_coarse", "duck_coarse", "duck_fine", "ring_coarse")
 RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")
 
 
+def _signed(row) -> tuple:
+    return (row["n_singularities"], row["n_positive"], row["n_negative"])
+
+
 def _close(mean: float, dedicated: int) -> bool:
     return abs(mean - dedicated) <= max(2.0, 0.25 * dedicated)
 
@@ -134,19 +138,20 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             if g is None or d is None:
                 continue
             same_twist = list(g["twist_histogram"]) == list(d["twist_histogram"])
-            exact = " (exactly)" if int(g["mean"]) == int(d["mean"]) and same_twist else ""
+            fr, de = _signed(groups[(mesh, kind, "lbfgs", "front")][0]), _signed(groups[(mesh, kind, "dedicated", "")][0])
+            similar = "" if fr == de else (" (similar: within max(2, 25%))" if _close(g["mean"], int(d["mean"])) else " (not similar)")
             cases.append(
                 {
                     "case": f"{mesh} {kind}",
-                    "numbers": f"front {int(g['mean'])} vs dedicated {int(d['mean'])} singularities{exact}; "
+                    "numbers": f"front {fr[0]} (+{fr[1]}/-{fr[2]}) vs dedicated {de[0]} (+{de[1]}/-{de[2]}) singularities{similar}; "
                     f"twist {list(g['twist_histogram'])[0] or '-'} vs {list(d['twist_histogram'])[0] or '-'}",
-                    "held": _close(g["mean"], int(d["mean"])) and same_twist,
+                    "held": fr == de and same_twist,
                 }
             )
     out.append(
         {
             "claim": "L-BFGS from the advancing front gives the dedicated solver's topology",
-            "criterion": "singularity count within max(2, 25%) of the dedicated count (the study says 'similar'), same twist",
+            "criterion": "the same singularities count, by sign, and the same twist as the dedicated solution (cases within max(2, 25%) are marked similar)",
             "cases": cases,
             "held": verdict(cases),
         }
@@ -160,7 +165,7 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             g, d = described.get((mesh, kind, "lbfgs", "zero")), described.get((mesh, kind, "dedicated", ""))
             if g is None or d is None:
                 continue
-            differs = int(g["mean"]) != int(d["mean"]) or list(g["twist_histogram"]) != list(d["twist_histogram"])
+            differs = int(g["mean"]) > int(d["mean"])
             cases.append(
                 {
                     "case": f"{mesh} {kind}",
@@ -171,8 +176,10 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             )
     out.append(
         {
-            "claim": "Ring: L-BFGS from the zero field cannot undo its global topology (the constant field's rotation around the hole)",
-            "criterion": "the zero start ends with a topology (singularity count or twist) different from the dedicated solution's",
+            "claim": "Ring: L-BFGS from the zero field cannot undo its global topology: the constant field's missing rotation "
+            "around the hole stays as singularities near both boundaries (MATH.md section 5)",
+            "criterion": "the zero start ends with more singularities than the dedicated solution (the twist along the "
+            "hole-to-outside path is reported too; it is the same for both starts)",
             "cases": cases,
             "held": verdict(cases),
         }
@@ -244,7 +251,7 @@ def reproduce(
     summary = summarize(rows)
     obs = observations(rows, summary)
     summary["observations"] = obs
-    _atomic_bytes(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    _atomic_bytes(out / "summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
     _atomic_bytes(out / "summary.md", (summary_markdown(summary) + "\n").encode())
     hists = {p.stem[len("hist_") :]: p for p in draw_histograms(summary, out, fmt=fmt)}
     figures = {}

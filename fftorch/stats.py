@@ -18,7 +18,6 @@ values, so a summary does not depend on the order of the rows or of the groups.
 from __future__ import annotations
 
 import hashlib
-import math
 from collections import Counter
 
 import numpy as np
@@ -135,7 +134,7 @@ def compare(rows_a, rows_b, *, n_boot: int = N_BOOT, level: float = LEVEL, key=(
         "mean_b": float(b.mean()),
         "diff": diff,
         "ci_diff": [lo, hi],
-        "ratio": float(a.mean() / b.mean()) if b.mean() else (math.inf if a.mean() else 1.0),
+        "ratio": float(a.mean() / b.mean()) if b.mean() else None,  # None: no ratio to a zero mean
         "level": level,
         "significant": bool(lo > 0 or hi < 0),
         "n_a": len(a),
@@ -212,9 +211,10 @@ def summary_markdown(summary: dict) -> str:
     if comp["dual_vs_primal"]:
         lines += ["## Dual vs primal (random starts)", "", "| mesh | run | primal mean | dual mean | dual - primal [CI] | ratio |", "|---|---|---|---|---|---|"]
         for c in comp["dual_vs_primal"]:
+            ratio = "-" if c["ratio"] is None else f"{c['ratio']:.2f}"
             lines.append(
                 f"| {c['mesh']} | {c['run']} | {c['mean_b']:.2f} | {c['mean_a']:.2f} | "
-                f"{c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}] | {c['ratio']:.2f} |"
+                f"{c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}] | {ratio} |"
             )
         lines.append("")
     if comp["vs_dedicated"]:

@@ -30,6 +30,7 @@ import os
 import re
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -44,10 +45,12 @@ __all__ = [
     "RunSpec",
     "SweepConfig",
     "SweepError",
+    "SweepWarning",
     "WorkUnit",
     "finalize",
     "parse_run",
     "plan",
+    "prepare_folder",
     "read_rows",
     "sweep",
 ]
@@ -74,6 +77,10 @@ COLUMNS = (
     "seconds",
 )
 
+#: Row files of a sweep folder: ``runs.csv`` and the parts ``runs.part-*.csv`` (one per rank of a
+#: distributed sweep); nothing else in the folder is read as rows.
+PART_GLOB = "runs.part-*.csv"
+
 #: Seeds per work unit for per-seed methods: the grain a distributed runner splits (rows do not
 #: depend on it).
 UNIT_SEEDS = 64
@@ -88,10 +95,39 @@ _METHOD_PARAMS = {
     "torch-lbfgs": {"m": int, "max_iter": int, "stack": int},
 }
 DEFAULT_STACK = 16
+MAX_SEEDS = 10_000_000
 
 
 class SweepError(ValueError):
     """A sweep that cannot run as asked (bad run text, foreign output folder...)."""
+
+
+class SweepWarning(UserWarning):
+    """A resumed sweep whose software or device changed since it started."""
+
+
+def _save_meshes(out: Path, config: SweepConfig) -> None:
+    """Copy each mesh's arrays into ``out/meshes/NAME.npz`` (figures need no original file)."""
+    from .mesh import load_mesh
+
+    folder = out / "meshes"
+    folder.mkdir(exist_ok=True)
+    for name, path in zip(config.mesh_names, config.meshes):
+        target = folder / f"{name}.npz"
+        if not target.exists():
+            m = load_mesh(path)
+            _save_npz(target, vertices=m.vertices, faces=m.faces, sha256=np.array(_file_digest(path)))
+
+
+def load_mesh_copy(out, name: str):
+    """The mesh ``name`` of a sweep folder, from the copy the sweep made."""
+    from .mesh import mesh_from_arrays
+
+    path = Path(out) / "meshes" / f"{name}.npz"
+    if not path.is_file():
+        raise SweepError(f"{path}: no copy of mesh {name} in this sweep folder")
+    with np.load(path) as z:
+        return mesh_from_arrays(z["vertices"], z["faces"], source=f"{name} (copy in {out})")
 
 
 @dataclass(frozen=True)
@@ -170,6 +206,8 @@ def parse_run(text: str) -> RunSpec:
     for item in filter(None, (p.strip() for p in (m["params"] or "").split(","))):
         key, eq, value = item.partition("=")
         key = key.strip()
+        if key in params:
+            raise SweepError(f'invalid run "{text}": parameter {key} given twice')
         if not eq or key not in allowed:
             names = ", ".join(allowed) or "none"
             raise SweepError(f'invalid run "{text}": unknown parameter "{item}" for {method} (parameters: {names})')
@@ -233,8 +271,10 @@ class SweepConfig:
             raise SweepError(f"graphs must be distinct and not empty, got {','.join(self.graphs)}")
         if not self.runs or len({r.text for r in self.runs}) != len(self.runs):
             raise SweepError("runs must be distinct and not empty")
-        if self.seeds < 1 or self.seed_offset < 0:
-            raise SweepError(f"need seeds >= 1 and seed offset >= 0, got {self.seeds} and {self.seed_offset}")
+        if not 1 <= self.seeds <= MAX_SEEDS or self.seed_offset < 0:
+            raise SweepError(f"need 1 <= seeds <= {MAX_SEEDS} and seed offset >= 0, got {self.seeds} and {self.seed_offset}")
+        if self.seed_offset + self.seeds > 2**63:
+            raise SweepError(f"seeds must stay below 2**63, got offset {self.seed_offset} + {self.seeds} seeds")
         if self.dtype not in ("float64", "float32"):
             raise SweepError(f'invalid dtype "{self.dtype}"')
         if self.device_type not in ("cpu", "cuda"):
@@ -257,6 +297,8 @@ class SweepConfig:
             if not os.path.isfile(p):
                 raise SweepError(f"{p}: mesh file not found")
         opts = {f.name: getattr(self.options, f.name) for f in fields(self.options)}
+        if opts["max_eval"] == self.options.max_iter * 5 // 4:
+            opts["max_eval"] = None  # the default rule, written out: the same setting
         return {
             "meshes": [{"name": self.mesh_name(p), "sha256": _file_digest(p)} for p in self.meshes],
             "graphs": list(self.graphs),
@@ -498,7 +540,7 @@ def load_fields(out, mesh: str, graph: str, run) -> dict:
         return {k: z[k] for k in z.files}
 
 
-def _write_config(out: Path, config: SweepConfig, identity: dict, device, batch: int) -> None:
+def _write_config(out: Path, config: SweepConfig, identity: dict, device, batch: int, extra: dict | None = None) -> None:
     path = out / "config.json"
     record = {}
     if path.exists():
@@ -526,6 +568,7 @@ def _write_config(out: Path, config: SweepConfig, identity: dict, device, batch:
                 "scipy": scipy.__version__,
                 "trimesh": trimesh.__version__,
             },
+            **(extra or {}),
         }
     )
     record["mesh_paths"] = [os.path.abspath(p) for p in config.meshes]
@@ -554,7 +597,13 @@ def load_config(out) -> dict:
     path = Path(out) / "config.json"
     if not path.is_file():
         raise SweepError(f"{out}: not a sweep folder (no config.json)")
-    return json.loads(path.read_text())
+    try:
+        rec = json.loads(path.read_text())
+    except ValueError as exc:
+        raise SweepError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(rec, dict):
+        raise SweepError(f"{path}: not a configuration written by this package")
+    return rec
 
 
 def sweep(
@@ -567,6 +616,7 @@ def sweep(
     units: Iterable[int] | None = None,
     rows_file: str | None = None,
     finish: bool = True,
+    setup: bool = True,
 ) -> Iterator[dict]:
     """Run the sweep and yield its new rows (dicts with :data:`COLUMNS`) as batches finish.
 
@@ -579,8 +629,11 @@ def sweep(
         device: where to solve; its type must match ``config.device_type``.
         progress: a tqdm bar over the sweep's rows.
         units: only these work-unit indices (:func:`plan`); default all.
-        rows_file: file name of the rows inside ``out`` (default ``runs.csv``).
+        rows_file: file name of the rows inside ``out``: ``runs.csv`` (default) or a part
+            ``runs.part-NAME.csv`` (:data:`PART_GLOB`), merged by :func:`finalize`.
         finish: call :func:`finalize` when every row of the plan is in ``out``.
+        setup: check and record the configuration in ``out`` (:func:`prepare_folder`); a
+            distributed runner does it once, on rank 0, and passes False on every rank.
     """
     from .graph import build_graph
     from .mesh import load_mesh
@@ -599,13 +652,18 @@ def sweep(
     writer = None
     if out is not None:
         out = Path(out)
-        identity = config.identity()
-        out.mkdir(parents=True, exist_ok=True)
-        _check_folder(out, identity)
-        _write_config(out, config, identity, device, batch)
-        writer = _RowFile(out / (rows_file or "runs.csv"))
+        if setup:
+            prepare_folder(config, out, device=device, batch=batch)
+        rows_file = rows_file or "runs.csv"
+        if rows_file != "runs.csv" and not Path(rows_file).match(PART_GLOB):
+            raise SweepError(f'rows_file "{rows_file}" must be runs.csv or match {PART_GLOB}')
+        writer = _RowFile(out / rows_file)
         done = _done_keys(out)
-    todo = [(u, [s for s, k in zip(u.seeds, u.keys()) if k not in done]) for u in chosen]
+        with_fields = _field_keys(out, config)
+    else:
+        with_fields = set()
+    complete = done & with_fields if out is not None else set()
+    todo = [(u, [s for s, k in zip(u.seeds, u.keys()) if k not in complete]) for u in chosen]
     todo = [(u, missing) for u, missing in todo if missing]
     total = sum(len(u.seeds) for u in chosen)
     bar = None
@@ -633,11 +691,13 @@ def sweep(
                 rows = _rows_of(result, mesh_name, graph, run, seeds, seconds)
                 rows = [r for r in rows if row_key(mesh_name, kind, run, None if r["seed"] == "" else r["seed"]) not in done]
                 done.update(row_key(mesh_name, kind, run, None if r["seed"] == "" else r["seed"]) for r in rows)
+                solved = [k for k in (row_key(mesh_name, kind, run, s) for s in seeds) if k not in complete]
+                complete.update(solved)
                 if out is not None:
                     _fields_part(out, mesh_name, graph, run, seeds, result)  # fields first: rows imply fields
                     writer.append(rows)
                 if bar is not None:
-                    bar.update(len(rows))
+                    bar.update(len(solved))
                 yield from rows
     finally:
         if bar is not None:
@@ -648,12 +708,50 @@ def sweep(
         finalize(out, config)
 
 
+def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, extra: dict | None = None) -> None:
+    """Create ``out`` if needed, refuse it if it holds another configuration (:class:`SweepError`),
+    and record this invocation in ``config.json``."""
+    out = Path(out)
+    identity = config.identity()
+    out.mkdir(parents=True, exist_ok=True)
+    _check_folder(out, identity)
+    previous = json.loads((out / "config.json").read_text())["invocations"] if (out / "config.json").exists() else []
+    _write_config(out, config, identity, torch.device(device), batch, extra)
+    for folder in (out, out / "fields", out / "fields" / "parts", out / "meshes"):
+        for tmp in folder.glob(".tmp-*") if folder.is_dir() else ():
+            tmp.unlink()  # left by a kill during an atomic write (no rank is writing yet)
+    _save_meshes(out, config)
+    if previous:
+        now = json.loads((out / "config.json").read_text())["invocations"][-1]
+        first = previous[0]
+        was = dict(first["versions"], device=first.get("device_name"))
+        is_ = dict(now["versions"], device=now.get("device_name"))
+        changed = [k for k in ("fftorch", "torch", "device") if was.get(k) != is_.get(k)]
+        if changed:
+            detail = ", ".join(f"{k} {was.get(k)} -> {is_.get(k)}" for k in changed)
+            warnings.warn(
+                f"{out}: {', '.join(changed)} changed since the sweep started ({detail}); new rows may differ from old ones in the last bits",
+                SweepWarning,
+                stacklevel=2,
+            )
+
+
+def done_keys(out) -> set:
+    """Row keys ``(mesh, graph, method, init, seed-text)`` already in the folder's ``runs*.csv``."""
+    return _done_keys(Path(out))
+
+
 def _done_keys(out: Path) -> set:
     done = set()
-    for path in sorted(out.glob("runs*.csv")):
+    for path in _row_files(out):
         for r in read_rows(path):
             done.add((r["mesh"], r["graph"], r["method"], r["init"], "" if r["seed"] is None else str(r["seed"])))
     return done
+
+
+def _row_files(out: Path) -> list[Path]:
+    main = out / "runs.csv"
+    return ([main] if main.exists() else []) + sorted(out.glob(PART_GLOB))
 
 
 def _groups(todo):
@@ -692,7 +790,7 @@ def finalize(out, config: SweepConfig | None = None) -> bool:
     if config is None:
         config = config_from_folder(out)
     rows = {}
-    for path in sorted(out.glob("runs*.csv")):
+    for path in _row_files(out):
         for r in read_rows(path):
             rows.setdefault((r["mesh"], r["graph"], r["method"], r["init"], "" if r["seed"] is None else str(r["seed"])), r)
     order = [k for u in plan(config) for k in u.keys()]
@@ -707,36 +805,74 @@ def finalize(out, config: SweepConfig | None = None) -> bool:
         r["twist"] = ";".join(str(t) for t in r["twist"])
         w.writerow(_format_row(r))
     _atomic_bytes(out / "runs.csv", buf.getvalue().encode())
-    for extra in out.glob("runs?*.csv"):
+    for extra in out.glob(PART_GLOB):
         extra.unlink()
     _merge_fields(out, config)
     return True
 
 
-def _merge_fields(out: Path, config: SweepConfig) -> None:
+_PART_TAIL = re.compile(r"^(x|\d+)-\d+\.npz$")
+
+
+def _parts_by_group(out: Path, config: SweepConfig) -> dict:
+    """Field parts of each planned (mesh, graph, run), newest first (mesh names may hold dots)."""
     parts_dir = out / "fields" / "parts"
-    parts = sorted(parts_dir.glob("*.npz")) if parts_dir.is_dir() else []
-    by_group = {}
-    for p in parts:
-        mesh, kind, slug = p.name.split(".")[:3]
-        by_group.setdefault((mesh, kind, slug), []).append(p)
+    names = sorted(parts_dir.glob("*.npz")) if parts_dir.is_dir() else []
+    groups = {}
+    for mesh in config.mesh_names:
+        for kind in config.graphs:
+            for run in config.runs:
+                prefix = f"{mesh}.{kind}.{run.slug}."
+                hits = [p for p in names if p.name.startswith(prefix) and _PART_TAIL.match(p.name[len(prefix) :])]
+                if hits:
+                    groups[(mesh, kind, run)] = sorted(hits, key=lambda p: (-p.stat().st_mtime_ns, p.name))
+    return groups
+
+
+def _npz_seeds(path: Path) -> list:
+    try:
+        with np.load(path) as z:
+            return z["seeds"].tolist()
+    except (OSError, ValueError, KeyError, EOFError):
+        return []  # unreadable: treated as absent (its rows are solved again)
+
+
+def _field_keys(out: Path, config: SweepConfig) -> set:
+    """Row keys whose fields are in the folder (merged files or parts)."""
+    keys = set()
+    parts = _parts_by_group(out, config)
+    for mesh in config.mesh_names:
+        for kind in config.graphs:
+            for run in config.runs:
+                files = [fields_path(out, mesh, kind, run)] + parts.get((mesh, kind, run), [])
+                for f in files:
+                    if f.exists():
+                        keys.update(row_key(mesh, kind, run, None if s < 0 else s) for s in _npz_seeds(f))
+    return keys
+
+
+def _merge_fields(out: Path, config: SweepConfig) -> None:
+    parts = _parts_by_group(out, config)
     for mesh in config.mesh_names:
         for kind in config.graphs:
             for run in config.runs:
                 target = fields_path(out, mesh, kind, run)
-                files = by_group.get((mesh, kind, run.slug), [])
+                files = parts.get((mesh, kind, run), [])
                 if not files:
                     continue
+                wanted = [-1] if not run.seeded else list(config.seed_range())
+                if target.exists() and set(_npz_seeds(target)) >= set(wanted):
+                    for p in files:  # a merge interrupted after its rename: only clean up
+                        p.unlink()
+                    continue
                 chunks = {}
-                for p in files:
+                for p in files:  # newest first: the solve whose rows were written last
                     with np.load(p) as z:
-                        seeds = z["seeds"]
-                        for k, s in enumerate(seeds.tolist()):
+                        for k, s in enumerate(z["seeds"].tolist()):
                             if s in chunks:
                                 continue
                             sel = z["sing_row"] == k
                             chunks[s] = (z["theta"][k], z["energy"][k], z["sing_cycle"][sel], z["sing_index"][sel])
-                wanted = [-1] if not run.seeded else list(config.seed_range())
                 if any(s not in chunks for s in wanted):
                     continue  # incomplete: keep the parts
                 sing_row = np.concatenate([np.full(len(chunks[s][2]), k, dtype=np.int32) for k, s in enumerate(wanted)])
@@ -751,6 +887,7 @@ def _merge_fields(out: Path, config: SweepConfig) -> None:
                 )
                 for p in files:
                     p.unlink()
+    parts_dir = out / "fields" / "parts"
     if parts_dir.is_dir() and not any(parts_dir.iterdir()):
         parts_dir.rmdir()
 
@@ -758,14 +895,18 @@ def _merge_fields(out: Path, config: SweepConfig) -> None:
 def config_from_folder(out) -> SweepConfig:
     """The :class:`SweepConfig` recorded in a sweep folder (mesh paths as recorded)."""
     rec = load_config(out)
-    ident = rec["identity"]
-    return SweepConfig(
-        meshes=tuple(rec["mesh_paths"]),
-        graphs=tuple(ident["graphs"]),
-        runs=tuple(ident["runs"]),
-        seeds=ident["seeds"],
-        seed_offset=ident["seed_offset"],
-        dtype=ident["dtype"],
-        device_type=ident["device_type"],
-        options=LBFGSOptions(**ident["options"]),
-    )
+    path = Path(out) / "config.json"
+    try:
+        ident = rec["identity"]
+        return SweepConfig(
+            meshes=tuple(rec["mesh_paths"]),
+            graphs=tuple(ident["graphs"]),
+            runs=tuple(ident["runs"]),
+            seeds=ident["seeds"],
+            seed_offset=ident["seed_offset"],
+            dtype=ident["dtype"],
+            device_type=ident["device_type"],
+            options=LBFGSOptions(**ident["options"]),
+        )
+    except (KeyError, TypeError) as exc:
+        raise SweepError(f"{path}: not a configuration written by this package (missing or bad {exc})") from None

@@ -41,10 +41,10 @@ def test_field_grid_png(swept):
     dark = (img.mean(axis=2) < 0.5).mean()
     assert 0.01 < dark < 0.6  # crosses and outlines drawn, not a blank or black page
     f = S.load_fields(swept, "ring_small", "dual", "lbfgs:random")
-    if (f["sing_index"] > 0).any():
-        assert _has_colour(img, figures.POSITIVE)
-    if (f["sing_index"] < 0).any():
-        assert _has_colour(img, figures.NEGATIVE)
+    assert (f["sing_index"] > 0).any() and (f["sing_index"] < 0).any()  # random dual starts keep both signs
+    assert _has_colour(img, figures.POSITIVE) and _has_colour(img, figures.NEGATIVE)
+    plain = _image(figures.draw_fields(swept, "ring_small", columns=["dedicated"], fmt="png"))
+    assert not _has_colour(plain, figures.POSITIVE) and not _has_colour(plain, figures.NEGATIVE)  # no singularity there
 
 
 def test_field_grid_formats_and_errors(swept, tmp_path):

@@ -68,6 +68,14 @@ def test_reproduce_small(tmp_path):
     assert (tmp_path / "out" / "summary.json").exists() and (tmp_path / "out" / "summary.md").exists()
     assert len(S.read_rows(tmp_path / "out")) == 2 * 2 * (1 + 4 + 1 + 1)
     assert any("wrote" in line for line in logs)
+    import json
+
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    for o in summary["observations"]:  # every verdict and number of the report comes from the rows
+        assert f"**{o['held'] or 'n/a'}**" in text
+        for c in o["cases"]:
+            assert f"{c['case']}: {c['numbers']}" in text
+    assert summary["observations"] == R.observations(S.read_rows(tmp_path / "out"))
 
 
 def test_cli_reproduce_rejects_bad_out(tmp_path):

@@ -122,3 +122,20 @@ def test_summarize_groups_and_comparisons():
     assert "| dual | lbfgs:random | 4 | 13.00 [" in md
     assert "| duck | lbfgs:random | 4.75 | 13.00 | +8.25 [" in md
     assert "- dual lbfgs:random: 9:1 11:1 12:1 20:1" in md
+
+
+def test_bootstrap_against_the_exact_bootstrap_distribution():
+    """For n = 5 every resample can be enumerated: the Monte Carlo interval matches the exact one."""
+    from itertools import product
+
+    x = np.array([0.0, 1.0, 1.0, 4.0, 9.0])
+    means = np.sort([x[list(idx)].mean() for idx in product(range(5), repeat=5)])  # 3125 equally likely
+    exact_lo, exact_hi = means[int(0.025 * len(means))], means[int(0.975 * len(means)) - 1]
+    lo, hi = stats.bootstrap_mean_ci(x, n_boot=20_000, rng=np.random.default_rng(4))
+    assert abs(lo - exact_lo) <= 0.2 + 1e-12 and abs(hi - exact_hi) <= 0.2 + 1e-12  # one step of the mean's lattice
+
+
+def test_ratio_to_a_zero_mean_is_none():
+    a = [_row("m", "dual", "lbfgs", "random", s, c) for s, c in enumerate([3, 5])]
+    b = [_row("m", "primal", "lbfgs", "random", s, 0) for s in range(2)]
+    assert stats.compare(a, b)["ratio"] is None

@@ -286,3 +286,131 @@ def test_cli_sweep_errors(meshes, tmp_path):
         assert p.returncode == 2, stderr
         assert fragment in stderr and stderr.count("\n") == 1 and "Traceback" not in stderr
         assert not out.exists()
+
+
+# --- review cases: names with dots, repairs, reserved file names, strict inputs -----------------
+
+
+def test_mesh_names_with_dots(tmp_mesh, tmp_path):
+    m = annulus(6)
+    path = str(tmp_mesh("my.ring.v2.obj", m.vertices, m.faces))
+    cfg = S.SweepConfig(meshes=[path], runs=["dedicated", "lbfgs:random"], seeds=3)
+    list(S.sweep(cfg, tmp_path / "o", batch=2))
+    assert not (tmp_path / "o" / "fields" / "parts").exists()
+    assert S.load_fields(tmp_path / "o", "my.ring.v2", "dual", "lbfgs:random")["seeds"].tolist() == [0, 1, 2]
+
+
+def test_missing_fields_are_solved_again(meshes, tmp_path):
+    import shutil
+
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=3)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out))
+    keep = {f.name: np.load(f)["theta"].copy() for f in (out / "fields").glob("*.npz")}
+    rows = (out / "runs.csv").read_text()
+    shutil.rmtree(out / "fields")
+    assert list(S.sweep(cfg, out)) == []  # no new rows...
+    assert (out / "runs.csv").read_text() == rows
+    for name, theta in keep.items():  # ...but the fields are back, the same
+        assert np.array_equal(np.load(out / "fields" / name)["theta"], theta)
+
+
+def test_only_reserved_row_files_are_read(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=3)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out))
+    lines = (out / "runs.csv").read_text().splitlines(keepends=True)
+    (out / "runs_backup.csv").write_text("".join(lines))
+    (out / "runs.csv").write_text("".join(lines[:3]))  # rows deleted by hand: solved again
+    assert len(list(S.sweep(cfg, out))) == len(lines) - 3
+    assert (out / "runs_backup.csv").read_text() == "".join(lines)
+    with pytest.raises(S.SweepError, match="rows_file"):
+        list(S.sweep(cfg, out, rows_file="rank0.csv"))
+
+
+def test_interrupted_merge_and_temporary_files_are_cleaned(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["lbfgs:random"], seeds=4)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out, units=[0]))  # primal only: parts, no merge yet
+    parts = sorted((out / "fields" / "parts").glob("*.npz"))
+    assert parts
+    list(S.sweep(cfg, out))  # completes and merges
+    stale = out / "fields" / "parts"
+    stale.mkdir()
+    import shutil
+
+    shutil.copy(S.fields_path(out, "ann", "primal", "lbfgs:random"), stale / "ann.primal.lbfgs-random.0-4.npz")  # as if the unlink was cut
+    (out / ".tmp-123-runs.csv").write_text("torn")
+    assert list(S.sweep(cfg, out)) == []
+    assert not stale.exists() and not (out / ".tmp-123-runs.csv").exists()
+
+
+def test_version_change_warns(meshes, tmp_path):
+    import json
+
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=1)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out))
+    rec = json.loads((out / "config.json").read_text())
+    rec["invocations"][0]["versions"]["torch"] = "0.0.1"
+    (out / "config.json").write_text(json.dumps(rec))
+    with pytest.warns(S.SweepWarning, match=r"torch changed since the sweep started \(torch 0.0.1 -> "):
+        list(S.sweep(cfg, out))
+
+
+def test_identity_normalises_the_default_eval_limit(meshes):
+    a = S.SweepConfig(meshes=meshes[:1], options=fftorch.LBFGSOptions())
+    b = S.SweepConfig(meshes=meshes[:1], options=fftorch.LBFGSOptions(max_eval=2500))
+    c = S.SweepConfig(meshes=meshes[:1], options=fftorch.LBFGSOptions(max_eval=2400))
+    assert a.identity() == b.identity() != c.identity()
+
+
+def test_strict_inputs(meshes, tmp_path):
+    with pytest.raises(S.SweepError, match="given twice"):
+        S.parse_run("lbfgs[m=5,m=6]:random")
+    with pytest.raises(S.SweepError, match="seeds <= 10000000"):
+        S.SweepConfig(meshes=meshes, seeds=10**23)
+    with pytest.raises(S.SweepError, match="below 2\\*\\*63"):
+        S.SweepConfig(meshes=meshes, seeds=4, seed_offset=2**63)
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(S.SweepError, match="config.json: not a configuration written by this package"):
+        S.config_from_folder(tmp_path)
+    (tmp_path / "config.json").write_text("{")
+    with pytest.raises(S.SweepError, match="config.json: not valid JSON"):
+        S.config_from_folder(tmp_path)
+
+
+def test_cli_stats_and_figure(meshes, tmp_path):
+    import json
+
+    out = tmp_path / "o"
+    p = _cli("sweep", meshes[0], "--runs", "dedicated,lbfgs[max_iter=50,m=5]:random,lbfgs:front", "--seeds", "3", "--out", str(out), "--quiet")
+    assert p.wait(timeout=300) == 0, p.stderr.read()
+    p = _cli("stats", str(out))
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0 and stderr == "", stderr
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"non-standard JSON {c}"))
+    assert {g["run"] for g in summary["groups"]} == {"dedicated", "lbfgs[m=5,max_iter=50]:random", "lbfgs:front"}
+    assert (out / "figures" / "hist_ann.png").stat().st_size > 10_000
+    p = _cli("figure", str(out), "--runs", "dedicated,lbfgs[max_iter=50,m=5]:random", "--format", "svg")  # any spelling of a run
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr
+    assert (out / "figures" / "fields_ann.svg").exists()
+    for args, fragment in [
+        (["figure", str(out), "--mesh", "ann", "--mesh", "duck"], 'no mesh "duck"'),
+        (["figure", str(tmp_path)], "not a sweep folder"),
+        (["stats", str(tmp_path)], "not a sweep folder"),
+        (["figure", str(out), "--runs", "lbfgs:zero"], "not in this sweep"),
+    ]:
+        p = _cli(*args)
+        stdout, stderr = p.communicate(timeout=300)
+        assert p.returncode == 2 and fragment in stderr and stderr.count("\n") == 1, (args, stderr)
+    assert not (out / "figures" / "fields_duck.png").exists()
+    # an incomplete sweep gets statistics with a warning
+    p = _cli("sweep", meshes[1], "--runs", "dedicated", "--seeds", "1", "--out", str(tmp_path / "inc"), "--quiet")
+    assert p.wait(timeout=300) == 0
+    lines = (tmp_path / "inc" / "runs.csv").read_text().splitlines()
+    (tmp_path / "inc" / "runs.csv").write_text("\n".join(lines[:2]) + "\n")
+    p = _cli("stats", str(tmp_path / "inc"))
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0 and stderr.startswith("warning: ") and "incomplete sweep (1 of 2 rows)" in stderr

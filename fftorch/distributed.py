@@ -1,0 +1,155 @@
+"""Sweeps over several processes with ``torch.distributed`` (launched by ``torchrun``).
+
+``torchrun --nproc_per_node K -m fftorch sweep ARGS`` runs the same sweep as ``fftorch sweep ARGS``
+split over K ranks (and ``--nnodes``/``--rdzv-*`` across machines). The protocol:
+
+1. every rank builds the configuration from its own arguments; the ranks compare digests of
+   their configurations (``all_gather_object``) and all stop with the same one-line error when
+   they differ or when one of them cannot read a mesh;
+2. rank 0 checks the output folder (a folder from another configuration is refused), records the
+   invocation, reads the rows already there, and assigns the *missing* work units to ranks:
+   longest first to the least-loaded rank, cost = graph nodes x seeds
+   (:func:`assign`, deterministic); the assignment is broadcast;
+3. every rank solves its units on ``cuda:LOCAL_RANK`` when the device is CUDA (else the CPU) and
+   appends its rows to its own ``runs.part-rankR.csv``, fsync'ed per batch (crash-safe as a local
+   sweep);
+4. after a barrier rank 0 merges every ``runs*.csv`` into ``runs.csv`` in plan order, each row
+   once, and merges the fields (:func:`fftorch.sweep.finalize`).
+
+A rank that dies (``kill -9``) makes torchrun stop the others; rerunning the command, with the same
+or another number of ranks (or without torchrun), solves only the rows still missing. Process
+group: gloo on the CPU, nccl on GPUs. Barriers wait up to ``FFTORCH_DIST_TIMEOUT`` seconds
+(default a week), since ranks finish their shares at different times.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+
+__all__ = ["in_torchrun", "assign", "distributed_sweep", "unit_costs"]
+
+
+def in_torchrun() -> bool:
+    """Whether this process was started by torchrun (or another launcher setting RANK/WORLD_SIZE)."""
+    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
+
+def unit_costs(config, units) -> list[float]:
+    """Cost of each unit: nodes of its graph times its number of seeds (mesh sizes from the files)."""
+    from .mesh import load_mesh
+
+    sizes = {}
+    paths = dict(zip(config.mesh_names, config.meshes))
+    for name in dict.fromkeys(u.mesh for u in units):
+        m = load_mesh(paths[name])
+        sizes[(name, "primal")], sizes[(name, "dual")] = m.n_vertices, m.n_faces
+    return [float(sizes[(u.mesh, u.graph)] * len(u.seeds)) for u in units]
+
+
+def assign(costs: list[float], world_size: int) -> list[list[int]]:
+    """Greedy longest-processing-time split: items by decreasing cost (ties: lower index first),
+    each to the rank with the least load so far (ties: lower rank). Returns sorted indices per rank."""
+    load = [0.0] * world_size
+    parts = [[] for _ in range(world_size)]
+    for k in sorted(range(len(costs)), key=lambda k: (-costs[k], k)):
+        r = min(range(world_size), key=lambda r: (load[r], r))
+        parts[r].append(k)
+        load[r] += costs[k]
+    return [sorted(p) for p in parts]
+
+
+def _digest(config) -> str:
+    return hashlib.sha256(json.dumps(config.identity(), sort_keys=True).encode()).hexdigest()
+
+
+def _timeout() -> datetime.timedelta:
+    return datetime.timedelta(seconds=float(os.environ.get("FFTORCH_DIST_TIMEOUT", 7 * 24 * 3600)))
+
+
+def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bool = False, log=print) -> int:
+    """Run this rank's share of the sweep (see the module docstring); returns the new rows of all ranks.
+
+    ``device_type`` is ``"cpu"`` or ``"cuda"`` (CUDA ranks use ``cuda:LOCAL_RANK``).
+    """
+    import torch.distributed as dist
+
+    from .sweep import SweepError, done_keys, finalize, plan, prepare_folder, sweep
+
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    local = int(os.environ.get("LOCAL_RANK", rank))
+    if device_type == "cuda":
+        if not torch.cuda.is_available():
+            raise SweepError("--device cuda requested but CUDA is not available on this machine")
+        device = torch.device("cuda", local % torch.cuda.device_count())
+        torch.cuda.set_device(device)
+        backend = "nccl"
+    else:
+        device = torch.device("cpu")
+        backend = "gloo"
+    own = not dist.is_initialized()
+    if own:
+        dist.init_process_group(backend=backend, timeout=_timeout())
+    try:
+        # 1. the same configuration on every rank
+        try:
+            mine = (_digest(config), None)
+        except (OSError, ValueError) as exc:
+            mine = (None, f"rank {rank}: {exc}")
+        every = [None] * world
+        dist.all_gather_object(every, mine)
+        errors = [e for _, e in every if e]
+        if errors:
+            raise SweepError(errors[0])
+        if len({d for d, _ in every}) != 1:
+            odd = [r for r, (d, _) in enumerate(every) if d != every[0][0]]
+            raise SweepError(f"ranks {', '.join(map(str, odd))} have a different sweep configuration from rank 0 (check their arguments and mesh files)")
+        # 2. rank 0 prepares the folder and splits the missing units
+        message = [None]
+        if rank == 0:
+            try:
+                prepare_folder(config, out, device=device, batch=batch, extra={"world_size": world, "backend": backend})
+                done = done_keys(out)
+                units = [u for u in plan(config) if any(k not in done for k in u.keys())]
+                parts = assign(unit_costs(config, units), world)
+                message = [{"units": [[units[k].index for k in p] for p in parts]}]
+            except (OSError, ValueError) as exc:
+                message = [{"error": str(exc)}]
+        dist.broadcast_object_list(message, src=0)
+        if "error" in message[0]:
+            raise SweepError(message[0]["error"])
+        mine_units = message[0]["units"][rank]
+        # 3. this rank's units, into its own rows file
+        n = 0
+        if mine_units:
+            rows = sweep(
+                config,
+                out,
+                batch=batch,
+                device=device,
+                progress=progress and rank == 0,
+                units=mine_units,
+                rows_file=f"runs.part-rank{rank}.csv",
+                finish=False,
+                setup=False,
+            )
+            n = sum(1 for _ in rows)
+        # 4. merge (the gather is the barrier: every rank has finished its share)
+        counts = [None] * world
+        dist.all_gather_object(counts, n)
+        if rank == 0:
+            complete = finalize(out, config)
+            log(
+                f"{sum(counts)} new rows from {world} ranks ({', '.join(map(str, counts))}); merged into {Path(out) / 'runs.csv'}"
+                + ("" if complete else " (incomplete: rerun to finish)")
+            )
+        dist.barrier()
+        return sum(counts)
+    finally:
+        if own:
+            dist.destroy_process_group()
