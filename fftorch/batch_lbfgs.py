@@ -6,7 +6,9 @@ interpolation, bracketing and zoom, the same stopping tests in the same order), 
 is per seed (LBFGS.md):
 
 * history ``S, Y [m, W, n]`` as per-seed circular buffers (``count [W]``, ``head [W]``: a seed that
-  skips a pair keeps its older pairs), ``rho [m, W]``, ``gamma [W]``;
+  skips a pair keeps its older pairs), ``rho [m, W]``, ``gamma [W]``; ``m = 0`` keeps no pair and
+  is gradient descent ``-gamma g`` with the same first step, line search and tests (``gd`` in
+  :mod:`fftorch.optimizers`);
 * the line search evaluates every seed's first trial at once; the seeds that need more trials go
   through a masked state machine where each round evaluates only the seeds needing a trial point
   and each seed takes its own branch;
@@ -53,7 +55,7 @@ def auto_chunk_size(n: int, history_size: int, itemsize: int, device: torch.devi
     """
     if device.type != "cpu":
         return None
-    per_seed = 2 * history_size * max(n, 1) * itemsize
+    per_seed = 2 * max(history_size, 1) * max(n, 1) * itemsize  # m = 0 (gradient descent): sized as m = 1
     return max(16, CACHE_BYTES // per_seed)
 
 
@@ -286,13 +288,22 @@ class _Run:
         )
 
     def _direction(self) -> None:
-        """Pair update and L-BFGS direction per row (``-g`` on a row's first iteration)."""
+        """Pair update and L-BFGS direction per row (``-g`` on a row's first iteration).
+
+        With ``m = 0`` no pair is stored: the direction is ``-gamma g``, with ``gamma = s.y / y.y``
+        of the last pair that passed the acceptance test (1 before the first), i.e. gradient
+        descent with L-BFGS's scaling, first step and line search.
+        """
         m = self.m
         y = self.g - self.prev_g  # [W, n]
         s = self.d * self.t.to(self.dtype)[:, None]  # [W, n]
         ys = rowdot(y, s)  # [W]
         accept = (ys > 1e-10) & ~self.first
         gamma_new = ys / rowdot(y, y)
+        if m == 0:  # the two-loop recursion with no pair: r = q * gamma, q = -g
+            self.gamma = torch.where(accept, gamma_new, self.gamma)
+            self.d = -self.g * self.gamma[:, None]
+            return
         step = accept.to(torch.int64)
         count = torch.clamp(self.count + step, max=m)
         fast, kmin, kmax = torch.stack([(accept | self.first).all().to(torch.int64), count.min(), count.max()]).tolist()

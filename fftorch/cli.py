@@ -32,6 +32,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from .optim import LBFGSOptions
     from .figures import FORMATS, MAX_CROSSES
     from .reproduce import RUNS as DEFAULT_RUNS
+    from .study import STUDIES
     from .solve import METHODS
 
     defaults = LBFGSOptions()
@@ -87,6 +88,14 @@ def _build_parser() -> argparse.ArgumentParser:
     fg.add_argument("--format", choices=FORMATS, default="png")
     fg.add_argument("--max-crosses", type=_pos_int, default=MAX_CROSSES, help=f"thin crosses to about this many per panel (default {MAX_CROSSES})")
 
+    sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution) and write its report")
+    sy.add_argument("name", choices=STUDIES, metavar="{" + ",".join(STUDIES) + "}")
+    sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution)")
+    sy.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
+    _add_device_args(sy)
+    sy.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/study_NAME)")
+    sy.add_argument("--quiet", action="store_true")
+
     r = sub.add_parser("reproduce", help="run the study on the shipped models: sweep, statistics, figures, report.md")
     r.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per graph and mesh (default 64)")
     r.add_argument("--seed-offset", type=_nonneg_int, default=0)
@@ -96,7 +105,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="results", metavar="DIR", help="output folder (default results/)")
     r.add_argument("--quiet", action="store_true")
 
-    m = sub.add_parser("mesh", help="generate a shipped model (ring, rocker, duck) at an edge length")
+    m = sub.add_parser("mesh", help="generate a model (ring, rocker, duck, disk) at an edge length")
     m.add_argument("name", metavar="NAME")
     m.add_argument("--edge-length", type=_pos_float, required=True, metavar="H")
     m.add_argument("--out", required=True, metavar="FILE.obj")
@@ -271,11 +280,11 @@ def _summary(mesh, graph, res, seconds, out) -> str:
 
 def _cmd_mesh(args) -> None:
     from .mesh import mesh_from_arrays
-    from .shapes import SHAPES, generate_mesh, write_obj
+    from .shapes import EXTRA_SHAPES, SHAPES, generate_mesh, write_obj
 
     out = _check_out(args.out, ".obj")
-    if args.name not in SHAPES:
-        raise CLIError(f'unknown model "{args.name}", expected one of {", ".join(SHAPES)}')
+    if args.name not in SHAPES + EXTRA_SHAPES:
+        raise CLIError(f'unknown model "{args.name}", expected one of {", ".join(SHAPES + EXTRA_SHAPES)}')
     vertices, faces = generate_mesh(args.name, args.edge_length)
     mesh = mesh_from_arrays(vertices, faces, source=f"{args.name} (h={args.edge_length})")
     write_obj(out, mesh.vertices, mesh.faces)
@@ -402,6 +411,25 @@ def _cmd_figure(args) -> None:
         print(f"wrote {path}")
 
 
+def _cmd_study(args) -> None:
+    from .study import run_study
+
+    device = _device(args.device)
+    if args.out is None:
+        os.makedirs("results", exist_ok=True)
+    out = _check_dir(args.out or os.path.join("results", f"study_{args.name}"))
+    run_study(
+        args.name,
+        out,
+        seeds=args.seeds,
+        batch=args.batch,
+        device=device,
+        dtype=args.dtype,
+        progress=not args.quiet and sys.stderr.isatty(),
+        log=(lambda *a: None) if args.quiet else print,
+    )
+
+
 def _cmd_reproduce(args) -> None:
     from .reproduce import reproduce
 
@@ -446,6 +474,7 @@ def main(argv=None) -> int:
             "stats": _cmd_stats,
             "figure": _cmd_figure,
             "reproduce": _cmd_reproduce,
+            "study": _cmd_study,
         }
         commands[args.command](args)
         return 0

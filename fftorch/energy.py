@@ -23,7 +23,7 @@ import torch
 from ._rows import rowsum
 from .graph import Graph
 
-__all__ = ["energy", "energy_and_grad", "FrameFieldEnergy", "ENERGY_FORMS"]
+__all__ = ["energy", "energy_and_grad", "hessian_operator", "hessian_vector_product", "FrameFieldEnergy", "ENERGY_FORMS"]
 
 ENERGY_FORMS = ("gather", "sparse")
 
@@ -87,6 +87,42 @@ def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> 
         e = 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
         return e, 8.0 * (s * ac - c * as_)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
+
+
+def hessian_operator(theta: torch.Tensor, graph: Graph):
+    """The exact Hessian of the energy at ``theta``, as a batched operator ``v [B, N] -> H v [B, N]``.
+
+    Per edge ``e = (i, j)`` with ``d = theta_i - theta_j``: ``d^2 E_e / d d^2 = 32 cos(4 d)``, so
+    ``(H v)_i += 32 cos(4 d) (v_i - v_j)`` and ``(H v)_j -= 32 cos(4 d) (v_i - v_j)``. The edge
+    curvatures ``[B, E]`` are computed once here; each product costs one gather and two scatters
+    over the edges. The Hessian is over all nodes; restrict to free nodes by zeroing the fixed
+    entries of ``v`` and reading the free entries of ``H v``. Rows (seeds) are independent.
+
+    Args:
+        theta: ``[N]`` or ``[B, N]`` angles (detached; no autograd involved).
+        graph: the graph, on ``theta``'s device.
+    """
+    t, _ = _check_theta(theta, graph)
+    i, j = graph.edge_index
+    curvature = 32.0 * torch.cos(4.0 * (t[:, i] - t[:, j]).detach())  # [B, E]
+
+    def apply(v: torch.Tensor) -> torch.Tensor:
+        if v.shape != t.shape:
+            raise ValueError(f"v must be {list(t.shape)} like theta, got {list(v.shape)}")
+        q = curvature * (v[:, i] - v[:, j])  # [B, E]
+        out = torch.zeros_like(v)
+        out.index_add_(1, i, q)
+        out.index_add_(1, j, -q)
+        return out
+
+    return apply
+
+
+def hessian_vector_product(theta: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """``H(theta) v`` for ``theta, v [B, N]`` (see :func:`hessian_operator`)."""
+    t, squeeze = _check_theta(theta, graph)
+    out = hessian_operator(t, graph)(v.unsqueeze(0) if squeeze else v)
+    return out[0] if squeeze else out
 
 
 def adjacency(graph: Graph) -> torch.Tensor:

@@ -26,6 +26,8 @@ cycle_pos         float ``[C, 2]``    where a singularity of that cycle is drawn
                                       triangle centroid; dual: the interior vertex)
 cycle_src/dst     long ``[M]``        the cycles' directed edges, flattened (M = sum cycle_len)
 cycle_of          long ``[M]``        the cycle each directed edge belongs to
+cycle_site        long ``[C]``        the mesh element a cycle encloses, where its singularity
+                                      sits (primal: the triangle; dual: the interior vertex)
 loops             list of long ``[n]`` boundary nodes of each boundary loop (outer first, then
                                       holes), in boundary order
 twist_paths       list of long ``[k]`` one node path per hole, from a node on the hole to a node
@@ -68,6 +70,7 @@ class Graph:
     cycle_of: torch.Tensor
     loops: tuple
     twist_paths: tuple
+    cycle_site: torch.Tensor | None = None
     mesh: Mesh | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -228,6 +231,7 @@ def _primal(mesh: Mesh, topo: _HalfEdges) -> dict:
         cycle_src=topo.src.copy(),
         cycle_dst=topo.dst.copy(),
         cycle_of=topo.face.copy(),
+        cycle_site=np.arange(nc, dtype=np.int64),
     )
 
 
@@ -264,6 +268,7 @@ def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
         cycle_src=cycles[valid],
         cycle_dst=nxt[valid],
         cycle_of=np.broadcast_to(rows[:, None], cycles.shape)[valid],
+        cycle_site=centre.astype(np.int64),
     )
 
 

@@ -36,6 +36,9 @@ class LBFGSOptions:
 
     Attributes:
         history_size: number of curvature pairs kept (``m``); 10 like SciPy's L-BFGS-B default.
+            ``0`` is allowed for :func:`fftorch.lbfgs` only: no pair is kept and the direction is
+            ``-gamma g`` (gradient descent with L-BFGS's scaling ``gamma = s.y / y.y`` of the last
+            step, first step and line search); :func:`torch_lbfgs` needs ``>= 1``.
         max_iter: iteration limit per seed.
         max_eval: evaluation limit per seed (``None``: ``max_iter * 5 // 4``, torch's rule).
         tolerance_grad: stop when ``max |grad| <= tolerance_grad`` (free nodes only).
@@ -54,8 +57,8 @@ class LBFGSOptions:
     lr: float = 1.0
 
     def __post_init__(self):
-        if self.history_size < 1:
-            raise ValueError(f"history_size must be >= 1, got {self.history_size}")
+        if self.history_size < 0:
+            raise ValueError(f"history_size must be >= 0, got {self.history_size}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         if self.max_eval is not None and self.max_eval < 1:
@@ -136,6 +139,11 @@ def torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions = LBFGSOption
     """
     if x0.dim() != 2:
         raise ValueError(f"x0 must be [B, n], got {list(x0.shape)}")
+    if options.history_size < 1:
+        raise ValueError(
+            f"torch.optim.LBFGS needs history_size >= 1, got {options.history_size} "
+            '(history 0, gradient descent, runs in fftorch.lbfgs or fftorch.optimizers.OPTIMIZERS["gd"])'
+        )
     if stacked:
         return _run_torch_lbfgs(objective, x0, options)
     parts = [_run_torch_lbfgs(objective, x0[b : b + 1], options) for b in range(x0.shape[0])]  # the reference loops

@@ -40,6 +40,7 @@ import numpy as np
 
 __all__ = [
     "SHAPES",
+    "EXTRA_SHAPES",
     "RESOLUTIONS",
     "DEFAULT_EDGE_LENGTHS",
     "CORNER_ANGLE_DEG",
@@ -55,6 +56,8 @@ __all__ = [
 ]
 
 SHAPES = ("ring", "rocker", "duck")
+#: Shapes that are not shipped in ``meshes/`` but can be generated (the resolution study's disk).
+EXTRA_SHAPES = ("disk",)
 RESOLUTIONS = ("coarse", "fine")
 
 #: Target edge lengths of the shipped meshes ``meshes/{name}_{resolution}.obj``: "coarse" gives
@@ -109,6 +112,10 @@ def _join(pieces) -> np.ndarray:
 
 def _ring() -> list[np.ndarray]:
     return [_circle((0.0, 0.0), 1.0, ccw=True), _circle((0.0, 0.0), 0.5, ccw=False)]
+
+
+def _disk() -> list[np.ndarray]:
+    return [_circle((0.0, 0.0), 1.0, ccw=True)]
 
 
 def _rocker() -> list[np.ndarray]:
@@ -173,12 +180,12 @@ def _duck() -> list[np.ndarray]:
     return [np.ascontiguousarray(outer), _circle((1.0, 1.1), 0.065, ccw=False)]
 
 
-_BUILDERS = {"ring": _ring, "rocker": _rocker, "duck": _duck}
+_BUILDERS = {"ring": _ring, "rocker": _rocker, "duck": _duck, "disk": _disk}
 
 
 def _validate_name(name: str) -> str:
     if name not in _BUILDERS:
-        raise ValueError(f"unknown shape {name!r}; valid names: {', '.join(SHAPES)}")
+        raise ValueError(f"unknown shape {name!r}; valid names: {', '.join(SHAPES + EXTRA_SHAPES)}")
     return name
 
 

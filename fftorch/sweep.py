@@ -87,13 +87,21 @@ UNIT_SEEDS = 64
 
 _RUN_RE = re.compile(r"^(?P<method>[a-z][a-z0-9-]*)(?:\[(?P<params>[^\]]*)\])?(?::(?P<init>[a-z]+))?$")
 
-#: method -> allowed parameters (name -> type). ``m``: history size; ``max_iter``: iteration
-#: limit; ``stack``: seeds per torch.optim.LBFGS stack.
+#: method -> allowed parameters (name -> int, float or a tuple of allowed words). ``m``: history
+#: size and ``max_iter``: iteration limit (both go to :class:`~fftorch.optim.LBFGSOptions`, except
+#: ``newton``'s own ``max_iter``); ``stack``: seeds per torch.optim.LBFGS stack; the others are the
+#: parameters of :data:`fftorch.optimizers.OPTIMIZERS` (their defaults are documented there).
 _METHOD_PARAMS = {
     "dedicated": {},
     "lbfgs": {"m": int, "max_iter": int},
     "torch-lbfgs": {"m": int, "max_iter": int, "stack": int},
+    "gd": {"max_iter": int},
+    "adam": {"lr": float, "iters": int},
+    "smooth": {"mode": ("gauss-seidel", "jacobi"), "iters": int, "tol": float},
+    "newton": {"max_iter": int, "cg_iter": int},
+    "scipy-lbfgsb": {"m": int, "max_iter": int, "ftol": float, "gtol": float, "maxls": int},
 }
+_OPTION_KEYS = {"m": "history_size", "max_iter": "max_iter"}
 DEFAULT_STACK = 16
 MAX_SEEDS = 10_000_000
 
@@ -175,13 +183,14 @@ class RunSpec:
         return self.param("stack", DEFAULT_STACK) if self.method == "torch-lbfgs" else 1
 
     def options(self, base: LBFGSOptions) -> LBFGSOptions:
-        """``base`` with this run's ``m`` and ``max_iter`` applied."""
-        changes = {}
-        if self.param("m") is not None:
-            changes["history_size"] = self.param("m")
-        if self.param("max_iter") is not None:
-            changes["max_iter"] = self.param("max_iter")
+        """``base`` with this run's ``m`` and ``max_iter`` applied (``newton``'s ``max_iter`` is
+        its own parameter)."""
+        changes = {_OPTION_KEYS[k]: v for k, v in self.params if k in _OPTION_KEYS and not (self.method == "newton" and k == "max_iter")}
         return replace(base, **changes) if changes else base
+
+    def optimizer_params(self) -> dict:
+        """The parameters passed to :data:`fftorch.optimizers.OPTIMIZERS` (the rest of them)."""
+        return {k: v for k, v in self.params if k not in _OPTION_KEYS or (self.method == "newton" and k == "max_iter")}
 
 
 def parse_run(text: str) -> RunSpec:
@@ -211,12 +220,21 @@ def parse_run(text: str) -> RunSpec:
         if not eq or key not in allowed:
             names = ", ".join(allowed) or "none"
             raise SweepError(f'invalid run "{text}": unknown parameter "{item}" for {method} (parameters: {names})')
+        kind, value = allowed[key], value.strip()
+        if isinstance(kind, tuple):
+            if value not in kind:
+                raise SweepError(f'invalid run "{text}": {key} expects one of {", ".join(kind)}, got "{value}"')
+            params[key] = value
+            continue
         try:
-            params[key] = allowed[key](value.strip())
+            params[key] = kind(value)
         except ValueError:
-            raise SweepError(f'invalid run "{text}": {key} expects an integer, got "{value.strip()}"') from None
-        if params[key] < 1:
+            what = "an integer" if kind is int else "a number"
+            raise SweepError(f'invalid run "{text}": {key} expects {what}, got "{value}"') from None
+        if kind is int and params[key] < 1:
             raise SweepError(f'invalid run "{text}": {key} must be >= 1')
+        if kind is float and not 0 < params[key] < float("inf"):
+            raise SweepError(f'invalid run "{text}": {key} must be a positive number')
     return RunSpec(method, init, tuple(sorted(params.items())))
 
 
@@ -365,10 +383,39 @@ def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions):
     values = [0 if s is None else s for s in seeds]
     if run.method == "dedicated":
         return solve(graph, "dedicated", "random", values[:1], opts)
+    if run.method not in ("lbfgs", "torch-lbfgs"):
+        return _solve_optimizer(graph, run, values, opts)
     method = "torch-lbfgs" if run.method == "torch-lbfgs" and len(values) > 1 else (
         "torch-lbfgs-seedwise" if run.method == "torch-lbfgs" else "lbfgs"
     )
     return solve(graph, method, run.init, values, opts)
+
+
+def _solve_optimizer(graph, run: RunSpec, seeds: list, options: LBFGSOptions):
+    """A run of :data:`fftorch.optimizers.OPTIMIZERS`, as a :class:`fftorch.solve.SolveResult`."""
+    from .energy import energy
+    from .init import initial_field
+    from .optim import field_objective
+    from .optimizers import OPTIMIZERS
+    from .solve import SolveResult
+    from .topology import singularities, twist
+
+    theta0 = initial_field(graph, run.init, seeds)
+    res = OPTIMIZERS[run.method](graph, theta0[:, graph.free_index], options, **run.optimizer_params())
+    theta = field_objective(graph)[1](res.x)
+    return SolveResult(
+        method=run.method,
+        init=run.init,
+        theta=theta,
+        seeds=torch.tensor(seeds, dtype=torch.int64),
+        energy=energy(theta, graph).detach(),
+        iterations=res.nit,
+        evaluations=res.nfev,
+        status=res.status_names(),
+        converged=res.converged,
+        singularities=singularities(theta, graph),
+        twist=twist(theta, graph),
+    )
 
 
 def _rows_of(result, unit_mesh: str, graph, run: RunSpec, seeds: list, seconds: float) -> list[dict]:

@@ -16,7 +16,7 @@ import torch
 from .energy import _check_theta
 from .graph import Graph
 
-__all__ = ["wrap", "Singularities", "singularities", "twist"]
+__all__ = ["wrap", "Singularities", "singularities", "twist", "opposite_distances", "site_edges"]
 
 QUARTER = math.pi / 2
 
@@ -107,3 +107,72 @@ def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
         if not cols:
             return torch.zeros(t.shape[0], 0, dtype=torch.int64, device=t.device)
         return torch.stack(cols, dim=1)
+
+
+def site_edges(graph: Graph) -> torch.Tensor:
+    """Edges ``[2, S]`` between the sites where the graph's singularities sit: on the primal graph
+    the triangles (adjacent across a mesh edge), on the dual graph the mesh vertices (the mesh
+    edges). Distances between singularities are counted in these edges."""
+    import numpy as np
+
+    def make():
+        if graph.mesh is None:
+            raise ValueError("site_edges needs a graph built by build_graph (it keeps its mesh)")
+        f = graph.mesh.faces
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        if graph.kind == "dual":  # sites are vertices: the mesh edges
+            pairs = np.unique(e, axis=0)
+        else:  # sites are triangles: two faces sharing an edge
+            face = np.tile(np.arange(len(f)), 3)
+            order = np.lexsort((e[:, 1], e[:, 0]))
+            e, face = e[order], face[order]
+            same = np.all(e[1:] == e[:-1], axis=1)
+            pairs = np.stack([face[:-1][same], face[1:][same]], axis=1)
+        return torch.from_numpy(np.ascontiguousarray(pairs.T)).to(graph.device)
+
+    return graph._cached("site_edges", make)
+
+
+def opposite_distances(index: torch.Tensor, graph: Graph) -> list[torch.Tensor]:
+    """For each seed, the distance (in :func:`site_edges` edges) from every singularity to the
+    nearest singularity of the opposite sign; ``inf`` when there is none.
+
+    Args:
+        index: long ``[B, C]`` cycle indices (:attr:`Singularities.index`).
+    Returns:
+        ``B`` float tensors, one value per singular cycle of that seed, in cycle order.
+
+    Multi-source breadth-first search from all positive (and from all negative) sites of every seed
+    at once: one sparse product over the site graph per layer, stopping when every singularity has
+    found its nearest opposite or no frontier is left.
+    """
+    b, c = index.shape
+    sites = graph.cycle_site.to(index.device)
+    n_sites = graph.mesh.n_vertices if graph.kind == "dual" else graph.mesh.n_faces
+    e = site_edges(graph).to(index.device)
+    both = torch.cat([e, e.flip(0)], dim=1)
+    adj = torch.sparse_coo_tensor(both, torch.ones(both.shape[1], device=index.device), (n_sites, n_sites), check_invariants=False).coalesce()
+    out = torch.full((b, c), float("inf"), device=index.device)
+    for sign in (1, -1):  # distances from the sites of one sign to those of the other
+        src = torch.zeros(n_sites, b, dtype=torch.bool, device=index.device)
+        tgt = torch.zeros_like(src)
+        cyc, seed = torch.nonzero((index.T * sign) > 0, as_tuple=True)
+        src[sites[cyc], seed] = True
+        want = (index.T * sign) < 0  # [C, B]: cycles whose distance this pass measures
+        cyc, seed = torch.nonzero(want, as_tuple=True)
+        tgt[sites[cyc], seed] = True
+        dist = torch.full((n_sites, b), float("inf"), device=index.device)
+        dist[src] = 0
+        seen, frontier, step = src.clone(), src.clone(), 0
+        active = src.any(0) & tgt.any(0)
+        while bool(active.any()) and bool((tgt & ~seen)[:, active].any()):
+            step += 1
+            reach = torch.sparse.mm(adj, frontier.float()) > 0
+            frontier = reach & ~seen
+            if not bool(frontier.any()):
+                break
+            dist[frontier] = step
+            seen |= frontier
+        measured = dist[sites]  # [C, B]
+        out = torch.where(want.T, measured.T, out)
+    return [out[k][index[k] != 0] for k in range(b)]

@@ -5,7 +5,8 @@
 Same random starts as fftorch (``fftorch.initial_field(graph, "random", seeds)``), history 10
 (``maxcor``), SciPy's default stopping rule (``ftol=2.2e-9``, ``gtol=1e-5``, ``maxls=20``) and the
 same iteration limit as fftorch's default. The energy and gradient use ``np.sin`` per edge and two
-``np.bincount`` scatters. Prints seeds per second for the whole process.
+``np.bincount`` scatters (both in :mod:`fftorch.external`). Prints seeds per second for the whole
+process.
 """
 
 from __future__ import annotations
@@ -17,40 +18,16 @@ import time
 T0 = time.perf_counter()
 
 import numpy as np  # noqa: E402
-import scipy.optimize  # noqa: E402
 
 import fftorch  # noqa: E402
 from fftorch.cli import resolve_mesh_path  # noqa: E402
-
-
-def numpy_objective(graph):
-    """``(fun, grad)`` of the free angles, NumPy float64, for one seed."""
-    i, j = graph.edge_index.cpu().numpy()
-    free = graph.free_index.cpu().numpy()
-    n = graph.n_nodes
-    base = graph.boundary_angle.cpu().double().numpy().copy()
-
-    def fg(x):
-        theta = base.copy()
-        theta[free] = x
-        d4 = 4.0 * (theta[i] - theta[j])
-        e = 4.0 * np.sum(np.sin(0.5 * d4) ** 2)
-        ge = 8.0 * np.sin(d4)
-        grad = np.bincount(i, ge, n) - np.bincount(j, ge, n)
-        return e, grad[free]
-
-    return fg
+from fftorch.external import numpy_objective, scipy_lbfgsb_runs  # noqa: E402,F401  (numpy_objective: re-exported for scripts/bench_lbfgs.py)
 
 
 def run_scipy(graph, x0: np.ndarray, max_iter: int = 2000, history: int = 10):
     """Run L-BFGS-B on every row of ``x0``; returns (x [B, n], fun [B], nit [B], nfev [B])."""
-    fg = numpy_objective(graph)
-    out = []
-    for row in x0:  # seed by seed: this is the baseline being measured
-        r = scipy.optimize.minimize(fg, row, jac=True, method="L-BFGS-B", options=dict(maxcor=history, maxiter=max_iter, ftol=2.2e-9, gtol=1e-5))
-        out.append((r.x, r.fun, r.nit, r.nfev))
-    xs, fs, its, evs = zip(*out)
-    return np.stack(xs), np.array(fs), np.array(its), np.array(evs)
+    runs = scipy_lbfgsb_runs(graph, x0, history=history, max_iter=max_iter)  # seed by seed
+    return np.stack([r.x for r in runs]), np.array([r.fun for r in runs]), np.array([r.nit for r in runs]), np.array([r.nfev for r in runs])
 
 
 def main(argv=None) -> int:

@@ -155,8 +155,9 @@ def test_torch_lbfgs_limits_and_float32():
 
 
 def test_options_validation():
-    with pytest.raises(ValueError, match="history_size"):
-        LBFGSOptions(history_size=0)
+    with pytest.raises(ValueError, match="history_size must be >= 0"):
+        LBFGSOptions(history_size=-1)
+    assert LBFGSOptions(history_size=0).history_size == 0  # gradient descent in fftorch.lbfgs (tests/test_optimizers.py)
     with pytest.raises(ValueError, match='Invalid line_search "armijo"'):
         LBFGSOptions(line_search="armijo")
 

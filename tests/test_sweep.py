@@ -56,7 +56,7 @@ def test_parse_run(text, method, init, params):
     [
         ("lbfgs", "needs a start"),
         ("dedicated:random", "takes no start"),
-        ("adam:random", 'unknown method "adam"'),
+        ("sgd:random", 'unknown method "sgd"'),
         ("lbfgs:sideways", 'unknown start "sideways"'),
         ("lbfgs[q=1]:random", 'unknown parameter "q=1"'),
         ("lbfgs[m=x]:random", "expects an integer"),

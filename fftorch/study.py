@@ -1,0 +1,476 @@
+"""``fftorch study``: ablations that test the study's explanations (history, optimisers, resolution).
+
+The study explains L-BFGS's escapes from local minima by its Hessian approximation being smoother
+than the real Hessian, and links the dual graph's failure to the distance (in edges) between
+singularities that could cancel. Each study here is a sweep (resumable, in ``OUT/sweep``), then
+statistics, plots and ``OUT/report.md`` with one paragraph per finding, written from the numbers
+(including where they contradict the explanation):
+
+* ``history``: L-BFGS with history m in {1, 2, 5, 10, 20, 50, 100} and gradient descent with the
+  same line search (m = 0), random starts. If a cruder (smoother) curvature model helps escape,
+  the singularity count should grow with m.
+* ``optimizers``: L-BFGS against gradient descent, Adam, local Gauss-Seidel smoothing, a truncated
+  Newton method with the exact Hessian, and SciPy's L-BFGS-B, from the same random starts. The
+  explanation predicts the exact-Hessian method ends with more singularities than L-BFGS.
+* ``resolution``: the disk, the duck and the rocker at four resolutions (about 1k to 25k vertices,
+  2k to 50k triangles), both graphs: how the count from random starts grows with resolution, and
+  the distances between nearest opposite-sign singularities at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["STUDIES", "run_study"]
+
+STUDIES = ("history", "optimizers", "resolution")
+HISTORY_SIZES = (1, 2, 5, 10, 20, 50, 100)
+DEFAULT_SEEDS = {"history": 32, "optimizers": 32, "resolution": 16}
+DESCRIPTIONS = {
+    "history": "L-BFGS with history m in {1, 2, 5, 10, 20, 50, 100} and gradient descent with the same line search "
+    "(m = 0), from the same random starts on the shipped rocker and duck. If L-BFGS escapes local minima because "
+    "its curvature model is smoother than the real Hessian, a cruder model (small m) should escape more: the "
+    "singularity count should grow with m.",
+    "optimizers": "L-BFGS against gradient descent, Adam, local Gauss-Seidel smoothing, a truncated Newton method "
+    "with the exact Hessian, and SciPy's L-BFGS-B, from the same random starts on the shipped rocker, duck and ring. "
+    "The explanation predicts more singularities with the exact Hessian than with L-BFGS.",
+    "resolution": "The disk, the duck and the rocker at four resolutions (about 1k to 25k vertices, 2k to 50k "
+    "triangles), both graphs, L-BFGS from random starts: how the singularity count grows with resolution, and how "
+    "far (in edges) each singularity ends from the nearest one of opposite sign, which could cancel it.",
+}
+#: The resolution study's meshes: shape -> edge length giving about 1000 vertices; the levels
+#: divide it by sqrt(VERTEX_FACTORS) (about 1k, 3k, 9k and 25k vertices).
+RESOLUTION_SHAPES = {"disk": 0.0615, "duck": 0.057, "rocker": 0.0576}
+VERTEX_FACTORS = (1, 3, 9, 25)
+
+
+def _history_runs() -> list[str]:
+    return ["dedicated", "gd:random"] + [f"lbfgs[m={m}]:random" for m in HISTORY_SIZES]
+
+
+OPTIMIZER_RUNS = ("dedicated", "lbfgs:random", "gd:random", "adam:random", "smooth:random", "newton:random", "scipy-lbfgsb:random")
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    from .sweep import _atomic_bytes
+
+    _atomic_bytes(path, text.encode())
+
+
+def _plt():
+    from .figures import _plt as plt
+
+    return plt()
+
+
+def _save(fig, path: Path) -> Path:
+    from .figures import _save as save
+
+    save(fig, path, 130)
+    return path
+
+
+def _sweep(config, out: Path, *, batch, device, progress, log):
+    from .sweep import read_rows, sweep
+
+    t0 = time.perf_counter()
+    n = sum(1 for _ in sweep(config, out / "sweep", batch=batch, device=device, progress=progress))
+    log(f"sweep: {n} new rows in {time.perf_counter() - t0:.1f} s")
+    return read_rows(out / "sweep")
+
+
+def _by(summary) -> dict:
+    return {(g["mesh"], g["graph"], g["run"]): g for g in summary["groups"]}
+
+
+def _ci(g) -> str:
+    return f"{g['mean']:.2f} [{g['ci_mean'][0]:.2f}, {g['ci_mean'][1]:.2f}]"
+
+
+def _pow(x: float) -> str:
+    return "n/a (too few points)" if not np.isfinite(x) else f"nodes^{x:.2f}"
+
+
+def _num(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:g}"
+
+
+def _spearman(x, y) -> float:
+    """Spearman rank correlation (average ranks for ties); nan when one side is constant."""
+    def ranks(v):
+        v = np.asarray(v, dtype=float)
+        order = np.argsort(v, kind="stable")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v))
+        for val in np.unique(v):  # average ties
+            sel = v == val
+            r[sel] = r[sel].mean()
+        return r
+
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+# ----------------------------------------------------------------------------------------------
+# history
+
+
+def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
+    from .cli import resolve_mesh_path
+    from .stats import compare, group_rows, summarize
+    from .sweep import SweepConfig
+
+    meshes = meshes or ("rocker_coarse", "duck_coarse")
+    runs = _history_runs()
+    config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=runs, seeds=seeds, dtype=dtype, device_type=device.type)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    summary = summarize(rows)
+    by, groups = _by(summary), group_rows(rows)
+    ms = [0] + list(HISTORY_SIZES)
+    labels = ["gd:random"] + [f"lbfgs[m={m}]:random" for m in HISTORY_SIZES]
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    table = ["| mesh | graph | dedicated | " + " | ".join(f"m={m}" if m else "GD (m=0)" for m in ms) + " |", "|---|---|---|" + "---|" * len(ms)]
+    findings = []
+    for ax, kind in zip(axes, config.graphs):
+        for mesh in config.mesh_names:
+            gs = [by[(mesh, kind, lab)] for lab in labels]
+            x = np.arange(len(ms))
+            mean = np.array([g["mean"] for g in gs])
+            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            ax.errorbar(x, mean, yerr=err, marker="o", capsize=3, label=mesh)
+            ded = by[(mesh, kind, "dedicated")]["mean"]
+            ax.axhline(ded, linestyle=":", linewidth=1, color=ax.lines[-1].get_color())
+            table.append(f"| {mesh} | {kind} | {ded:g} | " + " | ".join(_ci(g) for g in gs) + " |")
+            lo_m = groups[(mesh, kind, "lbfgs[m=1]", "random")]
+            hi_m = groups[(mesh, kind, "lbfgs[m=100]", "random")]
+            c = compare(hi_m, lo_m, key=("history", mesh, kind))
+            gd = compare(groups[(mesh, kind, "gd", "random")], groups[(mesh, kind, "lbfgs[m=10]", "random")], key=("gd", mesh, kind))
+            rho = _spearman(ms[1:], mean[1:])
+            findings.append((mesh, kind, c, gd, rho, mean, ded))
+        ax.set_xticks(np.arange(len(ms)), ["GD"] + [str(m) for m in HISTORY_SIZES])
+        ax.set_xlabel("L-BFGS history size m")
+        ax.set_ylabel("singularities (mean, 95% CI)")
+        ax.set_title(f"{kind} graph (dotted: dedicated)", fontsize=10)
+        ax.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    plot = _save(fig, out / "figures" / "history.png")
+    plt.close(fig)
+
+    paras = []
+    for mesh, kind, c, gd, rho, mean, ded in findings:
+        trend = "grows" if c["ci_diff"][0] > 0 else ("falls" if c["ci_diff"][1] < 0 else "does not change significantly")
+        verdict = (
+            "as the explanation predicts (a cruder curvature model escapes more)"
+            if c["ci_diff"][0] > 0
+            else "which contradicts the explanation (a cruder curvature model does not escape more)"
+        )
+        gd_text = (
+            f"gradient descent with the same line search ends with {gd['mean_a']:.2f} against {gd['mean_b']:.2f} for m = 10 "
+            f"(difference {gd['diff']:+.2f} [{gd['ci_diff'][0]:+.2f}, {gd['ci_diff'][1]:+.2f}])"
+        )
+        paras.append(
+            f"- **{mesh}, {kind} graph.** From m = 1 to m = 100 the mean count {trend} "
+            f"({c['mean_b']:.2f} to {c['mean_a']:.2f}, difference {c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]; "
+            f"Spearman correlation of m and the mean {rho:+.2f}), {verdict}; {gd_text}; dedicated: {ded:g}."
+        )
+    body = [
+        "## Singularity count against the history size",
+        "",
+        f"![history]({plot.relative_to(out).as_posix()})",
+        "",
+        *table,
+        "",
+        "## Findings",
+        "",
+        *paras,
+        "",
+    ]
+    return summary, body
+
+
+# ----------------------------------------------------------------------------------------------
+# optimizers
+
+
+def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
+    from .cli import resolve_mesh_path
+    from .stats import compare, group_rows, summarize
+    from .sweep import SweepConfig
+
+    meshes = meshes or ("rocker_coarse", "duck_coarse", "ring_coarse")
+    config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=OPTIMIZER_RUNS, seeds=seeds, dtype=dtype, device_type=device.type)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    summary = summarize(rows)
+    by, groups = _by(summary), group_rows(rows)
+    runs = [r for r in OPTIMIZER_RUNS if r != "dedicated"]
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    width = 0.8 / len(config.mesh_names)
+    table = ["| mesh | graph | dedicated | " + " | ".join(runs) + " |", "|---|---|---|" + "---|" * len(runs)]
+    energy = ["| mesh | graph | " + " | ".join(runs) + " |", "|---|---|" + "---|" * len(runs)]
+    for ax, kind in zip(axes, config.graphs):
+        for k, mesh in enumerate(config.mesh_names):
+            gs = [by[(mesh, kind, r)] for r in runs]
+            x = np.arange(len(runs)) - 0.4 + width * (k + 0.5)
+            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            ax.bar(x, [g["mean"] for g in gs], width=width, yerr=err, capsize=2, label=mesh)
+            table.append(f"| {mesh} | {kind} | {by[(mesh, kind, 'dedicated')]['mean']:g} | " + " | ".join(_ci(g) for g in gs) + " |")
+            energy.append(f"| {mesh} | {kind} | " + " | ".join(f"{g['energy_quantiles']['0.5']:.2f} ({100 * g['converged_share']:.0f}%)" for g in gs) + " |")
+        ax.set_xticks(np.arange(len(runs)), [r.split(":")[0] for r in runs], rotation=20, fontsize=8)
+        ax.set_ylabel("singularities (mean, 95% CI)")
+        ax.set_title(f"{kind} graph, random starts", fontsize=10)
+        ax.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    plot = _save(fig, out / "figures" / "optimizers.png")
+    plt.close(fig)
+
+    def cmp(mesh, kind, a, b):
+        ga, gb = groups[(mesh, kind) + tuple(a.split(":"))], groups[(mesh, kind) + tuple(b.split(":"))]
+        c = compare(ga, gb, key=("opt", mesh, kind, a, b))
+        return c, f"{c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]"
+
+    paras = []
+    for kind in config.graphs:
+        newton, scipy, smooth = [], [], []
+        for mesh in config.mesh_names:
+            c, t = cmp(mesh, kind, "newton:random", "lbfgs:random")
+            newton.append((mesh, c, t))
+            c2, t2 = cmp(mesh, kind, "scipy-lbfgsb:random", "lbfgs:random")
+            scipy.append((mesh, c2, t2))
+            c3, t3 = cmp(mesh, kind, "smooth:random", "lbfgs:random")
+            smooth.append((mesh, c3, t3))
+        more = [m for m, c, _ in newton if c["ci_diff"][0] > 0]
+        fewer = [m for m, c, _ in newton if c["ci_diff"][1] < 0]
+        verdict = (
+            "supports the explanation on every mesh"
+            if len(more) == len(newton)
+            else ("contradicts it on " + ", ".join(fewer) if fewer else "is not significant on " + ", ".join(m for m, c, _ in newton if m not in more))
+        )
+        paras.append(
+            f"- **Exact Hessian ({kind} graph).** Truncated Newton minus L-BFGS, mean singularities: "
+            + "; ".join(f"{m} {t}" for m, _, t in newton)
+            + f". More singularities with the exact Hessian {verdict}."
+        )
+        paras.append(
+            f"- **Local smoothing ({kind} graph).** Gauss-Seidel smoothing minus L-BFGS: " + "; ".join(f"{m} {t}" for m, _, t in smooth) + "."
+        )
+        same = all(c["ci_diff"][0] <= 0 <= c["ci_diff"][1] for _, c, _ in scipy)
+        paras.append(
+            f"- **An independent L-BFGS ({kind} graph).** SciPy's L-BFGS-B minus ours: "
+            + "; ".join(f"{m} {t}" for m, _, t in scipy)
+            + (". The intervals contain 0: the distributions agree." if same else ". Some intervals exclude 0: the two implementations' distributions differ there (different line searches).")
+        )
+    body = [
+        "## Singularity count per optimiser",
+        "",
+        f"![optimizers]({plot.relative_to(out).as_posix()})",
+        "",
+        *table,
+        "",
+        "Median energy (share converged):",
+        "",
+        *energy,
+        "",
+        "## Findings",
+        "",
+        *paras,
+        "",
+    ]
+    return summary, body
+
+
+# ----------------------------------------------------------------------------------------------
+# resolution
+
+
+def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VERTEX_FACTORS, log=print) -> list[str]:
+    """Generate (or reuse) the study's meshes in ``folder``: ``SHAPE_L{k}.obj`` for each factor."""
+    from .mesh import mesh_from_arrays
+    from .shapes import generate_mesh, write_obj
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for shape in shapes:
+        for k, factor in enumerate(factors, start=1):
+            path = folder / f"{shape}_L{k}.obj"
+            if not path.exists():
+                h = RESOLUTION_SHAPES[shape] / math.sqrt(factor)
+                v, f = generate_mesh(shape, h)
+                m = mesh_from_arrays(v, f, source=str(path))
+                tmp = path.with_name(f".tmp-{path.name}")
+                write_obj(str(tmp), m.vertices, m.faces)
+                tmp.replace(path)
+                log(f"generated {path.name}: h = {h:.4f}, {m.n_vertices} vertices, {m.n_faces} triangles")
+            paths.append(str(path))
+    return paths
+
+
+def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, factors=None):
+    import torch
+
+    from .graph import build_graph
+    from .stats import summarize
+    from .sweep import SweepConfig, load_fields, load_mesh_copy
+    from .topology import opposite_distances
+
+    shapes = shapes or tuple(RESOLUTION_SHAPES)
+    factors = factors or VERTEX_FACTORS
+    paths = resolution_meshes(out / "meshes", shapes, factors, log=log)
+    config = SweepConfig(meshes=paths, runs=("dedicated", "lbfgs:random"), seeds=seeds, dtype=dtype, device_type=device.type)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    summary = summarize(rows)
+    by = _by(summary)
+    # distances between nearest opposite-sign singularities, from the stored fields
+    dist = {}
+    for mesh in config.mesh_names:
+        m = load_mesh_copy(out / "sweep", mesh)
+        for kind in config.graphs:
+            g = build_graph(m, kind)
+            f = load_fields(out / "sweep", mesh, kind, "lbfgs:random")
+            index = torch.zeros(len(f["seeds"]), g.n_cycles, dtype=torch.int64)
+            index[torch.from_numpy(f["sing_row"].astype(np.int64)), torch.from_numpy(f["sing_cycle"].astype(np.int64))] = torch.from_numpy(
+                f["sing_index"].astype(np.int64)
+            )
+            d = torch.cat(opposite_distances(index, g)).numpy()
+            dist[(mesh, kind)] = (g.n_nodes, d[np.isfinite(d)], g.n_cycles)
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.2))
+    table = [
+        "| shape | level | graph | nodes | dedicated | L-BFGS random [CI] | excess over dedicated | nearest opposite distance: median (quartiles) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    slopes = {}
+    for col, kind in enumerate(config.graphs):
+        for si, shape in enumerate(shapes):
+            names = [n for n in config.mesh_names if n.startswith(f"{shape}_L")]
+            nodes = np.array([dist[(n, kind)][0] for n in names], dtype=float)
+            gs = [by[(n, kind, "lbfgs:random")] for n in names]
+            ded = np.array([by[(n, kind, "dedicated")]["mean"] for n in names])
+            mean = np.array([g["mean"] for g in gs])
+            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            axes[0, col].errorbar(nodes, mean, yerr=err, marker="o", capsize=3, label=f"{shape} L-BFGS")
+            axes[0, col].plot(nodes, ded, linestyle=":", color=axes[0, col].lines[-1].get_color(), label=f"{shape} dedicated")
+            med = np.array([np.median(dist[(n, kind)][1]) if dist[(n, kind)][1].size else np.nan for n in names])
+            q1 = np.array([np.quantile(dist[(n, kind)][1], 0.25) if dist[(n, kind)][1].size else np.nan for n in names])
+            q3 = np.array([np.quantile(dist[(n, kind)][1], 0.75) if dist[(n, kind)][1].size else np.nan for n in names])
+            axes[1, col].errorbar(nodes * 1.04**si, med, yerr=[med - q1, q3 - med], marker="s", capsize=3, label=shape)
+            excess = mean - ded
+            ok = excess > 0
+            slope = float(np.polyfit(np.log(nodes[ok]), np.log(excess[ok]), 1)[0]) if ok.sum() >= 2 else float("nan")
+            dslope = float(np.polyfit(np.log(nodes), np.log(med), 1)[0]) if np.all(np.isfinite(med)) and np.all(med > 0) else float("nan")
+            cycles = np.array([dist[(n, kind)][2] for n in names], dtype=float)
+            slopes[(shape, kind)] = (slope, dslope, nodes, mean, ded, med, mean / cycles)
+            for k, n in enumerate(names):
+                d = dist[(n, kind)][1]
+                qs = f"{np.median(d):g} ({np.quantile(d, 0.25):g}-{np.quantile(d, 0.75):g})" if d.size else "-"
+                table.append(f"| {shape} | L{k + 1} | {kind} | {int(nodes[k])} | {ded[k]:g} | {_ci(gs[k])} | {excess[k]:+.2f} | {qs} |")
+        for row, ylab in ((0, "singularities (mean, 95% CI)"), (1, "edges to nearest opposite sign\n(median, quartiles)")):
+            from matplotlib.ticker import NullFormatter
+
+            ax = axes[row, col]
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())
+            if row == 0 and kind == "dual":  # the dual counts span two decades
+                ax.set_yscale("log")
+                ax.yaxis.set_minor_formatter(NullFormatter())
+            else:
+                ax.set_ylim(bottom=0)
+            ax.set_xlabel(f"{kind} graph nodes")
+            ax.set_ylabel(ylab)
+            ax.set_title(f"{kind} graph", fontsize=10)
+            ax.legend(fontsize=7, frameon=False)
+    fig.tight_layout()
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    plot = _save(fig, out / "figures" / "resolution.png")
+    plt.close(fig)
+
+    paras = []
+    for shape in shapes:
+        p_slope, p_d, p_nodes, p_mean, p_ded, p_med, p_share = slopes[(shape, "primal")]
+        d_slope, d_d, d_nodes, d_mean, d_ded, d_med, d_share = slopes[(shape, "dual")]
+        paras.append(
+            f"- **{shape}.** From {int(p_nodes[0])} to {int(p_nodes[-1])} primal nodes the L-BFGS count goes "
+            f"{p_mean[0]:.1f} -> {p_mean[-1]:.1f} (dedicated {p_ded[0]:g} -> {p_ded[-1]:g}); on the dual graph "
+            f"({int(d_nodes[0])} to {int(d_nodes[-1])} nodes) {d_mean[0]:.1f} -> {d_mean[-1]:.1f} (dedicated {d_ded[0]:g} -> {d_ded[-1]:g}). "
+            f"The dual excess over the dedicated count grows like {_pow(d_slope)} (primal: {_pow(p_slope)}): "
+            f"{100 * d_share[0]:.1f}% -> {100 * d_share[-1]:.1f}% of the dual cycles end singular "
+            f"({100 * p_share[0]:.2f}% -> {100 * p_share[-1]:.2f}% of the primal ones). "
+            f"Nearest opposite-sign singularities end {_num(d_med[0])} -> {_num(d_med[-1])} mesh edges apart on the dual graph "
+            f"({_pow(d_d)}) and {_num(p_med[0])} -> {_num(p_med[-1])} triangle steps apart on the primal graph ({_pow(p_d)})."
+        )
+    dual_grows = all(slopes[(s, "dual")][0] > 0.3 for s in shapes)
+    close_pairs = all(
+        np.isfinite(slopes[(s, "primal")][5]).any() and np.nanmax(slopes[(s, "dual")][5]) * 2 <= np.nanmin(slopes[(s, "primal")][5]) for s in shapes
+    )
+    paras.append(
+        "- **What this says about the explanation.** "
+        + (
+            "On every shape the dual graph's excess singularities grow with the resolution, as the study observed on the duck. "
+            if dual_grows
+            else "The dual graph's excess does not grow clearly with resolution on every shape. "
+        )
+        + (
+            "But the opposite-sign singularities left on the dual graph are *closer* than those the primal runs keep, by more than "
+            "the factor of about 2 between a triangle step and a mesh edge, "
+            "and their distance hardly grows with resolution: the dual failure is not explained by cancelling pairs being far apart in edges; "
+            "pairs a few edges apart survive, which points to the dual cycles' size (about 6 edges sharing a quarter turn) rather than to distance."
+            if close_pairs
+            else "The distances do not separate the graphs cleanly; see the table."
+        )
+    )
+    body = [
+        "## Singularities and distances against resolution",
+        "",
+        f"![resolution]({plot.relative_to(out).as_posix()})",
+        "",
+        *table,
+        "",
+        "## Findings",
+        "",
+        *paras,
+        "",
+    ]
+    return summary, body
+
+
+def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, device="cpu", dtype: str = "float64", progress: bool = False, log=print, **kw) -> Path:
+    """Run the named study into ``out`` and return the path of its ``report.md``."""
+    import torch
+
+    from .sweep import SweepError
+
+    if name not in STUDIES:
+        raise SweepError(f'unknown study "{name}", expected one of {", ".join(STUDIES)}')
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = seeds or DEFAULT_SEEDS[name]
+    device = torch.device(device)
+    t0 = time.perf_counter()
+    fn = {"history": _history, "optimizers": _optimizers, "resolution": _resolution}[name]
+    summary, body = fn(out, seeds, batch, device, dtype, progress, log, **kw)
+    seconds = time.perf_counter() - t0
+    _atomic_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    head = [
+        f"# fftorch study {name}",
+        "",
+        DESCRIPTIONS[name],
+        "",
+        f"{seeds} random seeds per run; {dtype} on {device}; this invocation took {seconds:.1f} s (a rerun resumes the sweep). "
+        "Rows: `sweep/runs.csv`; statistics: `summary.json`; reproduce with `fftorch study " + name + "`.",
+        "",
+    ]
+    report = out / "report.md"
+    _atomic_text(report, "\n".join(head + body) + "\n")
+    log(f"wrote {report} ({seconds:.1f} s)")
+    return report

@@ -1,0 +1,99 @@
+"""`fftorch study`: each ablation runs end to end on small inputs, its report states findings from
+its own numbers, and the optimisers are reachable as sweep runs."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fftorch
+from fftorch import study as ST
+from fftorch import sweep as S
+
+from _meshes import annulus
+
+
+@pytest.fixture
+def small(tmp_path):
+    m = annulus(6)
+    p = tmp_path / "ann.obj"
+    p.write_text("\n".join([f"v {x!r} {y!r} 0" for x, y in m.vertices[:, :2].tolist()] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in m.faces.tolist()]) + "\n")
+    return str(p)
+
+
+def _check_report(out: Path, plot: str, n_findings: int):
+    text = (out / "report.md").read_text()
+    assert f"![{plot}](figures/{plot}.png)" in text
+    assert (out / "figures" / f"{plot}.png").stat().st_size > 10_000
+    findings = text.split("## Findings", 1)[1]
+    assert findings.count("\n- **") == n_findings
+    json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    return text
+
+
+def test_history_study(small, tmp_path):
+    ST.run_study("history", tmp_path / "h", seeds=3, meshes=(small,), log=lambda *a: None)
+    text = _check_report(tmp_path / "h", "history", 2)  # one paragraph per graph
+    rows = S.read_rows(tmp_path / "h" / "sweep")
+    assert {r["method"] for r in rows} == {"dedicated", "gd"} | {f"lbfgs[m={m}]" for m in ST.HISTORY_SIZES}
+    # the table's numbers are the rows' means
+    g = [r["n_singularities"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs[m=5]"]
+    assert f"{np.mean(g):.2f} [" in text
+
+
+def test_optimizers_study(small, tmp_path):
+    ST.run_study("optimizers", tmp_path / "o", seeds=2, meshes=(small,), log=lambda *a: None)
+    _check_report(tmp_path / "o", "optimizers", 6)  # three findings per graph
+    rows = S.read_rows(tmp_path / "o" / "sweep")
+    assert {r["method"] for r in rows} == {r.split(":")[0] for r in ST.OPTIMIZER_RUNS}
+
+
+def test_resolution_study(tmp_path):
+    ST.run_study("resolution", tmp_path / "r", seeds=2, shapes=("disk",), factors=(0.6, 1.2), log=lambda *a: None)
+    text = _check_report(tmp_path / "r", "resolution", 2)  # one per shape, one overall
+    assert sorted(p.name for p in (tmp_path / "r" / "meshes").glob("*.obj")) == ["disk_L1.obj", "disk_L2.obj"]
+    assert "| disk | L2 | dual |" in text
+
+
+def test_unknown_study(tmp_path):
+    with pytest.raises(S.SweepError, match='unknown study "nope"'):
+        ST.run_study("nope", tmp_path)
+
+
+@pytest.mark.parametrize(
+    "text, options, params",
+    [
+        ("gd:random", {"history_size": 10}, {}),
+        ("adam[lr=0.02,iters=30]:random", {}, {"lr": 0.02, "iters": 30}),
+        ("smooth[mode=jacobi]:random", {}, {"mode": "jacobi"}),
+        ("newton[max_iter=7]:random", {"max_iter": 2000}, {"max_iter": 7}),
+        ("scipy-lbfgsb[m=4,max_iter=9]:random", {"history_size": 4, "max_iter": 9}, {}),
+    ],
+)
+def test_optimizer_runs_parse(text, options, params):
+    run = S.parse_run(text)
+    opts = run.options(fftorch.LBFGSOptions())
+    assert {k: getattr(opts, k) for k in options} == options
+    assert run.optimizer_params() == params
+
+
+@pytest.mark.parametrize("text, fragment", [("smooth[mode=sor]:random", "expects one of"), ("adam[lr=-1]:random", "positive number"), ("adam[m=3]:random", "unknown parameter")])
+def test_optimizer_runs_reject(text, fragment):
+    with pytest.raises(S.SweepError, match=fragment):
+        S.parse_run(text)
+
+
+def test_optimizer_rows_equal_a_direct_call(small):
+    from fftorch.optimizers import OPTIMIZERS
+
+    cfg = S.SweepConfig(meshes=[small], graphs=("dual",), runs=["newton[max_iter=20]:random", "smooth:random"], seeds=3)
+    rows = list(S.sweep(cfg, batch=2))
+    g = fftorch.build_graph(fftorch.load_mesh(small), "dual")
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    for name, params in (("newton", {"max_iter": 20}), ("smooth", {})):
+        ref = OPTIMIZERS[name](g, x0, fftorch.LBFGSOptions(), **params)
+        mine = [r for r in rows if r["method"].startswith(name)]
+        assert [r["iterations"] for r in mine] == ref.nit.tolist()
+        full = fftorch.field_objective(g)[1](ref.x)
+        assert [r["n_singularities"] for r in mine] == fftorch.singularities(full, g).count.tolist()
