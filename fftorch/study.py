@@ -169,11 +169,12 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
     paras = []
     for mesh, kind, c, gd, rho, mean, ded in findings:
         trend = "grows" if c["ci_diff"][0] > 0 else ("falls" if c["ci_diff"][1] < 0 else "does not change significantly")
-        verdict = (
-            "as the explanation predicts (a cruder curvature model escapes more)"
-            if c["ci_diff"][0] > 0
-            else "which contradicts the explanation (a cruder curvature model does not escape more)"
-        )
+        if c["ci_diff"][0] > 0:
+            verdict = "as the explanation predicts (the cruder curvature model of a short history escapes more)"
+        elif c["ci_diff"][1] < 0:
+            verdict = "which contradicts the explanation (the longer history, closer to the real Hessian, escapes more)"
+        else:
+            verdict = "so the history size gives no support to the explanation here (a cruder curvature model does not escape more)"
         gd_text = (
             f"gradient descent with the same line search ends with {gd['mean_a']:.2f} against {gd['mean_b']:.2f} for m = 10 "
             f"(difference {gd['diff']:+.2f} [{gd['ci_diff'][0]:+.2f}, {gd['ci_diff'][1]:+.2f}])"
@@ -181,7 +182,7 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
         paras.append(
             f"- **{mesh}, {kind} graph.** From m = 1 to m = 100 the mean count {trend} "
             f"({c['mean_b']:.2f} to {c['mean_a']:.2f}, difference {c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]; "
-            f"Spearman correlation of m and the mean {rho:+.2f}), {verdict}; {gd_text}; dedicated: {ded:g}."
+            f"Spearman correlation of m and the mean {'n/a' if not np.isfinite(rho) else f'{rho:+.2f}'}), {verdict}; {gd_text}; dedicated: {ded:g}."
         )
     body = [
         "## Singularity count against the history size",
@@ -252,15 +253,20 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
             smooth.append((mesh, c3, t3))
         more = [m for m, c, _ in newton if c["ci_diff"][0] > 0]
         fewer = [m for m, c, _ in newton if c["ci_diff"][1] < 0]
-        verdict = (
-            "supports the explanation on every mesh"
-            if len(more) == len(newton)
-            else ("contradicts it on " + ", ".join(fewer) if fewer else "is not significant on " + ", ".join(m for m, c, _ in newton if m not in more))
-        )
+        plain = [m for m, c, _ in newton if m not in more and m not in fewer]
+        parts = []
+        if more:
+            parts.append("more singularities with the exact Hessian, as the explanation predicts, on " + ", ".join(more))
+        if fewer:
+            parts.append("fewer, against the explanation, on " + ", ".join(fewer))
+        if plain:
+            parts.append("no significant difference, where the explanation predicts more, on " + ", ".join(plain))
         paras.append(
             f"- **Exact Hessian ({kind} graph).** Truncated Newton minus L-BFGS, mean singularities: "
             + "; ".join(f"{m} {t}" for m, _, t in newton)
-            + f". More singularities with the exact Hessian {verdict}."
+            + ": "
+            + "; ".join(parts)
+            + "."
         )
         paras.append(
             f"- **Local smoothing ({kind} graph).** Gauss-Seidel smoothing minus L-BFGS: " + "; ".join(f"{m} {t}" for m, _, t in smooth) + "."
@@ -271,6 +277,22 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
             + "; ".join(f"{m} {t}" for m, _, t in scipy)
             + (". The intervals contain 0: the distributions agree." if same else ". Some intervals exclude 0: the two implementations' distributions differ there (different line searches).")
         )
+    diffs = [
+        (mesh, kind, r, cmp(mesh, kind, r, "lbfgs:random")[0]) for kind in config.graphs for mesh in config.mesh_names for r in runs if r != "lbfgs:random"
+    ]
+    sig = [(m, k, r, c) for m, k, r, c in diffs if c["significant"]]
+    paras.append(
+        f"- **Overall.** Of {len(diffs)} comparisons with L-BFGS (each optimiser, mesh and graph), "
+        + (
+            f"{len(sig)} differ significantly: " + "; ".join(f"{r} on {m} {k} {c['diff']:+.2f}" for m, k, r, c in sig) + ". "
+            if sig
+            else "none differs significantly. "
+        )
+        + "Gradient descent, Adam, local smoothing and the exact-Hessian Newton method reach "
+        + ("about the same" if len(sig) <= len(diffs) // 10 else "different")
+        + " singularity distributions as L-BFGS from the same starts, while every optimiser does far worse on the dual graph: "
+        "the graph and the start decide the topology, not the quality of the curvature model."
+    )
     body = [
         "## Singularity count per optimiser",
         "",

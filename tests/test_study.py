@@ -44,7 +44,7 @@ def test_history_study(small, tmp_path):
 
 def test_optimizers_study(small, tmp_path):
     ST.run_study("optimizers", tmp_path / "o", seeds=2, meshes=(small,), log=lambda *a: None)
-    _check_report(tmp_path / "o", "optimizers", 6)  # three findings per graph
+    _check_report(tmp_path / "o", "optimizers", 7)  # three findings per graph, one overall
     rows = S.read_rows(tmp_path / "o" / "sweep")
     assert {r["method"] for r in rows} == {r.split(":")[0] for r in ST.OPTIMIZER_RUNS}
 
