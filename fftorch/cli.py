@@ -33,7 +33,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from .figures import FORMATS, MAX_CROSSES
     from .reproduce import RUNS as DEFAULT_RUNS
     from .study import STUDIES
-    from .solve import METHODS
+    from .solve import BACKENDS, METHODS
 
     defaults = LBFGSOptions()
     p = _Parser(prog="fftorch", description="Frame-field design experiments (primal/dual graphs, L-BFGS, dedicated solver).")
@@ -55,6 +55,14 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch", type=_pos_int, default=1, help="number of seeds B (default 1)")
     _add_lbfgs_args(s, defaults)
     s.add_argument("--chunk-size", type=_pos_int, default=None, help="lbfgs: seeds in flight at once (default: cache-sized on CPU, all on GPU)")
+    s.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="lbfgs: auto (native C backend on the CPU when it builds, else torch; default), torch (fftorch.lbfgs), "
+        "native (an error if it cannot run: no compiler, CUDA, float16)",
+    )
+    s.add_argument("--threads", type=_pos_int, default=None, help="native backend: CPU threads over seeds (default: torch's)")
     _add_device_args(s)
     s.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
     s.add_argument("--quiet", action="store_true", help="print nothing on success (and no progress bar)")
@@ -232,7 +240,9 @@ def _cmd_solve(args) -> None:
     graph = build_graph(mesh, args.graph, dtype=dtype, device=device)
     seeds = range(args.seed, args.seed + args.batch)
     progress = not args.quiet and sys.stderr.isatty()
-    res = solve(graph, args.method, args.init, seeds, options, chunk_size=args.chunk_size or "auto", progress=progress)
+    res = solve(
+        graph, args.method, args.init, seeds, options, chunk_size=args.chunk_size or "auto", progress=progress, backend=args.backend, threads=args.threads
+    )
     seconds = time.perf_counter() - t0
     sing = res.singularities
     arrays = dict(

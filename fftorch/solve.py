@@ -11,16 +11,23 @@ from .dedicated import solve_dedicated
 from .energy import energy
 from .graph import Graph
 from .init import INITS, _seeds_list, initial_field
+from . import _native
 from .batch_lbfgs import lbfgs
 from .optim import LBFGSOptions, field_objective, torch_lbfgs
 from .topology import Singularities, singularities, twist
 
-__all__ = ["METHODS", "SolveResult", "solve"]
+__all__ = ["METHODS", "BACKENDS", "SolveResult", "solve"]
 
 #: ``lbfgs``: batched L-BFGS with per-seed state (:func:`fftorch.lbfgs`); ``torch-lbfgs``: ONE
 #: torch.optim.LBFGS over the stacked ``[B, n]`` seeds (coupled; per-seed with ``B = 1``);
 #: ``torch-lbfgs-seedwise``: torch.optim.LBFGS run seed by seed (the slow reference).
 METHODS = ("dedicated", "lbfgs", "torch-lbfgs", "torch-lbfgs-seedwise")
+
+#: Backends of method ``lbfgs``: ``torch`` is :func:`fftorch.lbfgs` (any device); ``native`` the C
+#: implementation of the same algorithm on the frame-field energy (:mod:`fftorch._native`, CPU,
+#: float64/float32, OpenMP over seeds); ``auto`` takes ``native`` where it applies and is built,
+#: else ``torch``.
+BACKENDS = ("auto", "torch", "native")
 
 
 @dataclass(frozen=True)
@@ -60,6 +67,8 @@ def solve(
     *,
     chunk_size: int | None | str = "auto",
     progress: bool = False,
+    backend: str = "auto",
+    threads: int | None = None,
 ) -> SolveResult:
     """Solve the frame-field problem on ``graph`` for the given seeds.
 
@@ -70,11 +79,23 @@ def solve(
         init: one of :data:`fftorch.init.INITS` (for the L-BFGS methods).
         seeds: an int or an iterable of non-negative ints.
         options: :class:`~fftorch.optim.LBFGSOptions` (default settings when None).
-        chunk_size: seeds in flight at once for ``lbfgs`` (see :func:`fftorch.lbfgs`).
+        chunk_size: seeds in flight at once for ``lbfgs`` with the torch backend (see
+            :func:`fftorch.lbfgs`; results do not depend on it).
         progress: a tqdm progress bar for ``lbfgs``.
+        backend: one of :data:`BACKENDS`, for ``lbfgs``: ``"auto"`` runs the native C backend when
+            the graph is on the CPU, the dtype is float64/float32 and the library is built
+            (``fftorch._native.available()``), else the torch path; ``"native"`` insists (a
+            ValueError says why it cannot run); ``"torch"`` is :func:`fftorch.lbfgs`. Both run
+            the same algorithm; they differ by rounding only.
+        threads: CPU threads of the native backend (default ``torch.get_num_threads()``); results
+            do not depend on it.
     """
     if method not in METHODS:
         raise ValueError(f'Invalid method "{method}". Must be one of {set(METHODS)}')
+    if backend not in BACKENDS:
+        raise ValueError(f'Invalid backend "{backend}". Must be one of {set(BACKENDS)}')
+    if backend == "native" and method != "lbfgs":
+        raise ValueError(f'backend "native" runs method "lbfgs" only, got method "{method}"')
     if init not in INITS:
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
     seed_list = _seeds_list(seeds)
@@ -91,7 +112,9 @@ def solve(
         theta0 = initial_field(graph, init, seed_list)
         objective, to_full = field_objective(graph)
         x0 = theta0[:, graph.free_index]
-        if method == "lbfgs":
+        if method == "lbfgs" and _use_native(backend, graph, x0.dtype):
+            res = _native.lbfgs_field(graph, x0, options, threads=threads, progress=progress)
+        elif method == "lbfgs":
             res = lbfgs(objective, x0, options, chunk_size=chunk_size, progress=progress)
         else:
             res = torch_lbfgs(objective, x0, options, stacked=method == "torch-lbfgs")
@@ -110,3 +133,22 @@ def solve(
         singularities=singularities(theta, graph),
         twist=twist(theta, graph),
     )
+
+
+def _use_native(backend: str, graph: Graph, dtype: torch.dtype) -> bool:
+    """Whether ``lbfgs`` runs on the native backend; ``backend="native"`` raises when it cannot."""
+    if backend == "torch":
+        return False
+    if graph.device.type != "cpu":
+        if backend == "native":
+            raise ValueError(f'backend "native" runs on the CPU; the graph is on {graph.device} (use backend "torch" or "auto")')
+        return False
+    if dtype not in _native.DTYPES:
+        if backend == "native":
+            raise ValueError(f'backend "native" supports float64 and float32 fields, got {dtype}')
+        return False
+    if backend == "native":
+        if not _native.available():
+            raise ValueError(f'backend "native" is not available: {_native.unavailable_reason()}')
+        return True
+    return _native.available()

@@ -325,8 +325,16 @@ class SweepConfig:
             "seed_offset": self.seed_offset,
             "dtype": self.dtype,
             "device_type": self.device_type,
+            "lbfgs_backend": self.lbfgs_backend(),
             "options": opts,
         }
+
+    def lbfgs_backend(self) -> str:
+        """Which backend ``lbfgs`` runs get (:func:`fftorch.solve`'s ``"auto"``): the rows of the
+        two differ by rounding, so a folder's rows come from one of them."""
+        from . import _native
+
+        return "native" if self.device_type == "cpu" and _native.available() else "torch"
 
 
 @dataclass(frozen=True)

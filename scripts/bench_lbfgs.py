@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks] [--device cpu]
+    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -18,6 +18,16 @@ Sections:
               iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
   chunks      seeds/s against the number of seeds in flight (--chunk-size).
   evals       cost of one objective evaluation per seed: batched torch against the NumPy baseline.
+  native      the native C backend (fftorch._native) in one run: whole processes side by side
+              (a python process that imports fftorch, loads the mesh, builds the graph and solves
+              --process-batches seeds with backend native; scripts/scipy_baseline.py; the same
+              process with backend torch; `fftorch solve --backend native` too when the command
+              line has that option; two what-if processes: without the interpreter's teardown
+              (os._exit), and also reading the OBJ without importing trimesh), where the python
+              processes spend their time, then native seeds/s for B in --batches and
+              microseconds per seed-iteration, on the 2k-node mesh.
+              --wait-idle S waits up to S seconds for an idle CPU before each timed measurement
+              (the machine may be shared); the library is built first (the build time is shown).
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import fftorch
@@ -220,6 +231,139 @@ def section_chunks(args):
             sys.stdout.flush()
 
 
+NATIVE_CHILD = """
+import os, sys, time
+t0 = time.perf_counter()
+import fftorch
+import torch
+t1 = time.perf_counter()
+if {reader!r} == "trimesh":
+    mesh = fftorch.load_mesh({mesh!r})
+else:  # what-if: a plain OBJ reader (v/f lines), no trimesh import; see section_native
+    import numpy as np
+    with open({mesh!r}) as fh:
+        lines = [line.split() for line in fh if line.startswith(("v ", "f "))]
+    v = np.array([l[1:4] for l in lines if l[0] == "v"], dtype=np.float64)
+    f = np.array([[int(t.split("/")[0]) - 1 for t in l[1:4]] for l in lines if l[0] == "f"], dtype=np.int64)
+    mesh = fftorch.mesh_from_arrays(v, f, source={mesh!r})
+g = fftorch.build_graph(mesh, {kind!r})
+t2 = time.perf_counter()
+r = fftorch.solve(g, "lbfgs", "random", range({b}), backend={backend!r})
+t3 = time.perf_counter()
+print("PHASES", t1 - t0, t2 - t1, t3 - t2, int(r.iterations.sum()), float(r.energy.mean()), " ".join(sorted(set(r.status))), flush=True)
+if {fast_exit!r}:
+    os._exit(0)  # what-if: skip the interpreter's teardown (about 0.4 s with torch loaded)
+"""
+
+
+def _busy_fraction(dt: float = 0.25) -> float:
+    """Share of the CPUs busy over ``dt`` seconds (/proc/stat; 0 where it cannot be read)."""
+    try:
+        def snap():
+            with open("/proc/stat") as fh:
+                v = [int(x) for x in fh.readline().split()[1:]]
+            return sum(v), v[3] + v[4]
+
+        t0, i0 = snap()
+        time.sleep(dt)
+        t1, i1 = snap()
+        return 1.0 - (i1 - i0) / max(t1 - t0, 1)
+    except OSError:
+        return 0.0
+
+
+def _wait_idle(seconds: float, threshold: float = 0.1) -> str:
+    """Wait until the CPUs are idle (another process would skew the timing); returns a note."""
+    if seconds <= 0:
+        return ""
+    t = time.monotonic()
+    while time.monotonic() - t < seconds:
+        if _busy_fraction() < threshold:
+            return ""
+    return " (CPU busy)"
+
+
+def section_native(args):
+    from fftorch import _native
+
+    print("\n## Native backend (fftorch._native): whole processes and throughput, 2k-node mesh\n")
+    with tempfile.TemporaryDirectory() as tmp:  # build time, in an empty cache
+        env = {**os.environ, "FFTORCH_CACHE": tmp}
+        code = "import time, fftorch._native as n; t = time.perf_counter(); ok = n.available(); print(ok, time.perf_counter() - t, n.unavailable_reason())"
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.split(maxsplit=2)
+        print(f"library build at first use: {float(out[1]):.2f} s (cached afterwards in $FFTORCH_CACHE or ~/.cache/fftorch)")
+    if not _native.available():
+        print(f"native backend unavailable: {_native.unavailable_reason()}")
+        return
+    print(f"library: {_native.library_path()}; {torch.get_num_threads()} threads\n")
+    mesh = SHARED / "rocker_arm_profile.obj"
+    with open(mesh) as fh:  # the what-if reader must give load_mesh's mesh
+        lines = [line.split() for line in fh if line.startswith(("v ", "f "))]
+    proto = fftorch.mesh_from_arrays(
+        np.array([l[1:4] for l in lines if l[0] == "v"], dtype=np.float64),
+        np.array([[int(t.split("/")[0]) - 1 for t in l[1:4]] for l in lines if l[0] == "f"], dtype=np.int64),
+    )
+    ref = fftorch.load_mesh(mesh)
+    assert np.array_equal(proto.vertices, ref.vertices) and np.array_equal(proto.faces, ref.faces), "what-if reader differs from load_mesh"
+    help_text = subprocess.run([sys.executable, "-m", "fftorch", "solve", "--help"], capture_output=True, text=True).stdout
+    cli_backend = "--backend" in help_text
+    print("| graph | B | process | s | seeds/s | SciPy s / this s | solve part s | iterations |")
+    print("|---|---|---|---|---|---|---|---|")
+    breakdown = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ("primal", "dual"):
+            for b in args.process_batches:
+                rows = []
+                note = _wait_idle(args.wait_idle)
+                t_sp, p = timed(lambda: subprocess.run([sys.executable, str(HERE / "scipy_baseline.py"), str(mesh), "--graph", kind, "--seeds", str(b)], check=True, capture_output=True, text=True))
+                sp_solve = p.stdout.split("solve ")[1].split(" s")[0] if "solve " in p.stdout else ""
+                rows.append(("`scripts/scipy_baseline.py` (L-BFGS-B seed by seed)" + note, t_sp, sp_solve, ""))
+                variants = [
+                    ("native", "trimesh", False, "python: import, load, `solve(backend='native')`"),
+                    ("torch", "trimesh", False, "python: import, load, `solve(backend='torch')`"),
+                    ("native", "trimesh", True, "what-if: native, `os._exit` at the end (no interpreter teardown)"),
+                    ("native", "numpy", True, "what-if: native, OBJ read without trimesh, `os._exit`"),
+                ]
+                for backend, reader, fast_exit, label in variants:
+                    note = _wait_idle(args.wait_idle)
+                    code = NATIVE_CHILD.format(mesh=str(mesh), kind=kind, b=b, backend=backend, reader=reader, fast_exit=fast_exit)
+                    t, p = timed(lambda: subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True))
+                    ph = next(line for line in p.stdout.splitlines() if line.startswith("PHASES")).split()
+                    imp, load, solve_s, its = float(ph[1]), float(ph[2]), float(ph[3]), int(ph[4])
+                    rows.append((label + note, t, f"{solve_s:.2f}", str(its)))
+                    breakdown.append((kind, b, label, t, imp, load, solve_s))
+                if cli_backend:
+                    note = _wait_idle(args.wait_idle)
+                    out = os.path.join(tmp, "r.npz")
+                    cmd = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--backend", "native", "--out", out, "--quiet"]
+                    t, _ = timed(lambda: subprocess.run(cmd, check=True, capture_output=True))
+                    rows.append(("`fftorch solve --backend native` (writes the .npz)" + note, t, "", ""))
+                for name, t, solve_s, its in rows:
+                    print(f"| {kind} | {b} | {name} | {t:.2f} | {b / t:.1f} | {t_sp / t:.2f} | {solve_s} | {its} |")
+                sys.stdout.flush()
+    print("\nWhere the python processes spend their time (seconds; `solve` includes the initial fields, the")
+    print("L-BFGS runs, energies, singularities and twists of the results; the rest is interpreter start and exit).")
+    print("The what-if rows only show what the command line could save: the plain reader is a prototype here,")
+    print("checked against load_mesh on this mesh (same vertices and faces):\n")
+    print("| graph | B | process | total | import fftorch (torch) | load mesh + graph | solve | start + exit |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind, b, label, t, imp, load, solve_s in breakdown:
+        print(f"| {kind} | {b} | {label} | {t:.2f} | {imp:.2f} | {load:.2f} | {solve_s:.2f} | {t - imp - load - solve_s:.2f} |")
+    print("\n| graph | free | B | native solve s | seeds/s | us per seed-iteration (wall) | CPU us per seed-iteration | mean iterations |")
+    print("|---|---|---|---|---|---|---|---|")
+    base = fftorch.load_mesh(mesh)
+    threads = torch.get_num_threads()
+    for kind in ("primal", "dual"):
+        g, _, x0 = problem(base, kind, max(args.batches))
+        _native.lbfgs_field(g, x0[:1])  # graph arrays, warm
+        for b in args.batches:
+            _wait_idle(args.wait_idle)
+            t, res = timed(lambda: _native.lbfgs_field(g, x0[:b]))
+            its = int(res.nit.sum())
+            print(f"| {kind} | {g.n_free} | {b} | {t:.3f} | {b / t:.1f} | {1e6 * t / its:.1f} | {1e6 * t * min(threads, b) / its:.1f} | {its / b:.0f} |")
+            sys.stdout.flush()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--section", default="throughput,process,profile,chunks,evals")
@@ -229,6 +373,7 @@ def main(argv=None) -> int:
     p.add_argument("--process-batches", default="256")
     p.add_argument("--baseline-seeds", type=int, default=8)
     p.add_argument("--max-work", type=float, default=6e6)
+    p.add_argument("--wait-idle", type=float, default=60.0, help="native section: wait up to this many seconds for an idle CPU before each measurement")
     args = p.parse_args(argv)
     args.levels = [int(v) for v in args.levels.split(",")]
     args.batches = [int(v) for v in args.batches.split(",")]
@@ -245,6 +390,7 @@ def main(argv=None) -> int:
         "profile": section_profile,
         "chunks": section_chunks,
         "evals": section_evals,
+        "native": section_native,
     }
     for name in args.section.split(","):
         if name not in sections:

@@ -1,0 +1,340 @@
+"""The native C backend (fftorch._native): the algorithm of fftorch.lbfgs on the frame-field energy.
+
+The two paths run the same algorithm with different rounding (summation order, a polynomial
+sin/cos), so short runs agree to 1e-10 with the same evaluation counts and statuses, and full runs
+agree on the topology; the native path itself is bitwise reproducible whatever the batch and the
+thread count.
+"""
+
+import functools
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import fftorch
+from fftorch import _native
+from fftorch.optim import STATUS, LBFGSOptions
+from fftorch.solve import solve
+
+SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+pytestmark = pytest.mark.skipif(not _native.available(), reason=f"native backend unavailable: {_native.unavailable_reason()}")
+
+
+@functools.lru_cache(maxsize=None)
+def graph(name, kind):
+    path = SHARED_MESHES / f"{name}.obj"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    return fftorch.build_graph(fftorch.load_mesh(path), kind)
+
+
+def problem(name, kind, seeds):
+    g = graph(name, kind)
+    objective, to_full = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", seeds)[:, g.free_index]
+    return g, objective, to_full, x0
+
+
+def assert_bitwise(a, b):
+    for field in ("x", "fun", "grad_norm", "nit", "nfev", "status"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+
+
+def assert_same_counters(ours, ref):
+    assert ours.nit.tolist() == ref.nit.tolist()
+    assert ours.nfev.tolist() == ref.nfev.tolist()
+    assert ours.status.tolist() == ref.status.tolist()
+
+
+MESH_KINDS = [("duck", "primal"), ("duck", "dual"), ("rocker_arm_profile", "primal"), ("rocker_arm_profile", "dual")]
+
+
+@pytest.mark.parametrize("name,kind", MESH_KINDS)
+def test_energy_matches_torch(name, kind):
+    g, objective, _, x = problem(name, kind, range(4))
+    x = x.clone()
+    x[2, 5] = 3e7  # a huge angle difference takes the libm path
+    f_ref, g_ref = objective(x)
+    f, grad = _native.energy_and_grad_free(g, x)
+    assert f.dtype == torch.float64 and grad.dtype == torch.float64
+    assert ((f - f_ref).abs() / f_ref).max() < 1e-14
+    assert ((grad - g_ref).abs().amax(1) / g_ref.abs().amax(1)).max() < 1e-14
+    f32, g32 = _native.energy_and_grad_free(g, x[:2].float())
+    assert g32.dtype == torch.float32
+    assert ((f32 - f_ref[:2]).abs() / f_ref[:2]).max() < 1e-6
+    assert ((g32.double() - g_ref[:2]).abs().amax(1) / g_ref[:2].abs().amax(1)).max() < 1e-6
+    x[3, 0] = float("nan")
+    f, grad = _native.energy_and_grad_free(g, x)
+    assert torch.isnan(f[3]) and torch.isfinite(f[:3]).all()
+
+
+@pytest.mark.parametrize("name,kind,iterations,seeds", [(n, k, 30 if n == "duck" else 20, 8 if n == "duck" else 4) for n, k in MESH_KINDS])
+def test_short_runs_follow_torch_path(name, kind, iterations, seeds):
+    """Same iterations, evaluations and statuses as fftorch.lbfgs, iterates within 1e-10."""
+    g, objective, _, x0 = problem(name, kind, range(seeds))
+    options = LBFGSOptions(max_iter=iterations, max_eval=10 * iterations)
+    ours = _native.lbfgs_field(g, x0, options)
+    ref = fftorch.lbfgs(objective, x0, options)
+    assert_same_counters(ours, ref)
+    assert (ours.nit == iterations).all()
+    assert (ours.x - ref.x).abs().max() < 1e-10
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-10
+    assert torch.allclose(ours.grad_norm, ref.grad_norm, rtol=1e-8, atol=0)
+
+
+@pytest.mark.parametrize("lr", [3.0, 0.03])
+def test_line_search_branches_follow_torch_path(lr):
+    """lr 3: most steps zoom; lr 0.03: most steps extrapolate (cubic steps, bracketing)."""
+    g, objective, _, x0 = problem("duck", "primal", range(6))
+    options = LBFGSOptions(max_iter=20, max_eval=400, lr=lr)
+    ours = _native.lbfgs_field(g, x0, options)
+    ref = fftorch.lbfgs(objective, x0, options)
+    assert_same_counters(ours, ref)
+    assert (ours.nfev > 1.5 * ours.nit).all()  # the line search really took several trials
+    assert (ours.x - ref.x).abs().max() < 1e-8
+
+
+FULL_RUNS = [("duck", "primal", 4), ("duck", "dual", 4), ("rocker_arm_profile", "primal", 2), ("rocker_arm_profile", "dual", 2)]
+
+
+@pytest.mark.parametrize(
+    "name,kind,seeds", FULL_RUNS + [pytest.param(n, k, 16, marks=pytest.mark.slow, id=f"{n}-{k}-16") for n, k, _ in FULL_RUNS]
+)
+def test_full_runs_same_topology(name, kind, seeds):
+    """Default options to the end: rounding differences grow over hundreds of iterations, the
+    counts drift by a few, but both paths converge to the same topology with the same energy."""
+    g, objective, to_full, x0 = problem(name, kind, range(seeds))
+    ours = _native.lbfgs_field(g, x0)
+    ref = fftorch.lbfgs(objective, x0)
+    assert ours.converged.all() and ref.converged.all()
+    t_ours, t_ref = to_full(ours.x), to_full(ref.x)
+    same = fftorch.singularities(t_ours, g).count == fftorch.singularities(t_ref, g).count
+    same &= (fftorch.twist(t_ours, g) == fftorch.twist(t_ref, g)).all(1)
+    allowed = seeds // 8  # a rare seed may end in another minimum (none does on these seeds today)
+    assert int((~same).sum()) <= allowed, (same, ours.nit, ref.nit)
+    close = ((ours.fun - ref.fun).abs() / ref.fun) < 1e-6
+    assert int((~close).sum()) <= allowed
+    assert abs(ours.nit.double().mean() - ref.nit.double().mean()) < 0.05 * ref.nit.double().mean()
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_seed_alone_equals_seed_in_batch(kind):
+    g, _, _, x0 = problem("rocker_arm_profile", kind, range(8))
+    batch = _native.lbfgs_field(g, x0)
+    assert batch.converged.all() and len(set(batch.nit.tolist())) > 1
+    for k in (0, 3, 7):
+        alone = _native.lbfgs_field(g, x0[k : k + 1])
+        for field in ("x", "fun", "grad_norm", "nit", "nfev", "status"):
+            assert torch.equal(getattr(alone, field), getattr(batch, field)[k : k + 1]), (k, field)
+    perm = torch.tensor([5, 2, 7, 0, 4, 1, 6, 3])
+    shuffled = _native.lbfgs_field(g, x0[perm])
+    for field in ("x", "fun", "nit", "nfev", "status"):
+        assert torch.equal(getattr(shuffled, field), getattr(batch, field)[perm]), field
+
+
+def test_thread_count_does_not_change_results():
+    g, _, _, x0 = problem("rocker_arm_profile", "dual", range(6))
+    one = _native.lbfgs_field(g, x0, threads=1)
+    assert_bitwise(one, _native.lbfgs_field(g, x0, threads=2))
+    assert_bitwise(one, _native.lbfgs_field(g, x0, threads=5))  # more threads than cores
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_solve_native_keeps_the_boundary(kind):
+    g = graph("duck", kind)
+    r = solve(g, "lbfgs", "random", range(4), backend="native")
+    boundary = g.boundary
+    assert torch.equal(r.theta[:, boundary], g.boundary_angle[boundary].expand(4, -1))
+    x0 = fftorch.initial_field(g, "random", range(4))
+    assert not torch.equal(r.theta[:, ~boundary], x0[:, ~boundary])
+    assert r.converged.all()
+    assert torch.allclose(r.energy, fftorch.energy(r.theta, g))
+    assert r.theta.dtype == torch.float64 and r.iterations.dtype == torch.int64
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_no_line_search_follows_torch_path(kind):
+    g, objective, _, x0 = problem("duck", kind, range(3))
+    options = LBFGSOptions(max_iter=15, line_search="none", lr=0.01)
+    ours = _native.lbfgs_field(g, x0, options)
+    ref = fftorch.lbfgs(objective, x0, options)
+    assert_same_counters(ours, ref)
+    assert ours.status_names() == ["max_iter"] * 3 and ours.nfev.tolist() == [15] * 3  # no evaluation counted on the last one
+    assert (ours.x - ref.x).abs().max() < 1e-10
+    fun, grad = _native.energy_and_grad_free(g, ours.x)  # fun/grad belong to the final x
+    assert torch.equal(ours.fun, fun) and torch.equal(ours.grad_norm, grad.abs().amax(1))
+
+
+@pytest.mark.parametrize(
+    "options,expected",
+    [
+        (LBFGSOptions(max_iter=4, max_eval=100), "max_iter"),
+        (LBFGSOptions(max_iter=100, max_eval=7), "max_eval"),
+        (LBFGSOptions(max_eval=1), "max_eval"),  # the first line search has no evaluation left
+        (LBFGSOptions(max_iter=3), "max_eval"),  # max_eval = 3 * 5 // 4 = 3
+        (LBFGSOptions(tolerance_grad=1e3), "converged_grad"),  # optimal at the start
+        (LBFGSOptions(tolerance_change=1e-2), "converged_change"),
+        (LBFGSOptions(max_iter=12, history_size=3), "max_eval"),
+    ],
+)
+def test_limits_and_statuses(options, expected):
+    g, objective, _, x0 = problem("duck", "dual", range(4))
+    ours = _native.lbfgs_field(g, x0, options)
+    ref = fftorch.lbfgs(objective, x0, options)
+    assert_same_counters(ours, ref)
+    assert ours.status_names() == [expected] * 4
+    if ours.nit.max() <= 30:  # longer runs drift apart by rounding (test_full_runs_same_topology)
+        assert (ours.x - ref.x).abs().max() < 1e-10
+    if expected == "converged_grad":
+        assert ours.nit.tolist() == [0] * 4 and ours.nfev.tolist() == [1] * 4 and torch.equal(ours.x, x0)
+    if expected == "max_iter":
+        assert ours.nit.tolist() == [options.max_iter] * 4
+    if expected == "max_eval":
+        assert (ours.nfev >= options.eval_limit).all()
+
+
+def test_history_zero_is_gradient_descent():
+    try:
+        options = LBFGSOptions(history_size=0, max_iter=20, max_eval=200)
+    except ValueError:
+        pytest.skip("LBFGSOptions does not take history_size=0 here")
+    g, objective, _, x0 = problem("duck", "primal", range(3))
+    ours = _native.lbfgs_field(g, x0, options)
+    ref = fftorch.lbfgs(objective, x0, options)
+    assert_same_counters(ours, ref)
+    assert (ours.x - ref.x).abs().max() < 1e-10
+
+
+def test_non_finite_start_is_reported_per_seed():
+    g, objective, _, x0 = problem("duck", "primal", range(3))
+    x0 = x0.clone()
+    x0[1, 10] = float("nan")
+    ours = _native.lbfgs_field(g, x0, LBFGSOptions(max_iter=20))
+    ref = fftorch.lbfgs(objective, x0, LBFGSOptions(max_iter=20))
+    assert STATUS[ours.status[1]] == "non_finite" and ours.nit[1] == 0 and ours.nfev[1] == 1
+    assert torch.isnan(ours.fun[1]) and torch.isnan(ours.grad_norm[1]) and torch.isnan(ref.grad_norm[1])
+    assert_same_counters(ours, ref)
+    alone = _native.lbfgs_field(g, x0[2:], LBFGSOptions(max_iter=20))
+    assert torch.equal(alone.x, ours.x[2:])
+
+
+def test_float32_fields():
+    """float32 fields: the native path sums energies and gradients in double (more accurate than
+    the float32 torch path, so it does not follow it step for step; see the module docstring)."""
+    g64 = graph("duck", "primal")
+    g = g64.to(dtype=torch.float32)
+    objective, to_full = fftorch.field_objective(g)
+    x0 = fftorch.initial_field(g, "random", range(4))[:, g.free_index]
+    res = _native.lbfgs_field(g, x0, LBFGSOptions(tolerance_change=1e-6))
+    assert res.x.dtype == torch.float32 and res.fun.dtype == torch.float64
+    assert res.converged.all()
+    e0, _ = objective(x0)
+    assert (res.fun < e0.double()).all()
+    f, _ = _native.energy_and_grad_free(g, res.x)
+    assert torch.equal(f, res.fun)
+    theta = to_full(res.x)
+    assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(4, -1))
+    short = _native.lbfgs_field(g, x0[:1], LBFGSOptions(max_iter=5, max_eval=50))
+    ref = fftorch.lbfgs(objective, x0[:1], LBFGSOptions(max_iter=5, max_eval=50))
+    assert short.nit.tolist() == ref.nit.tolist() == [5]
+    assert (short.x - ref.x).abs().max() < 1e-4
+
+
+def test_progress_bar_does_not_change_results(capsys):
+    g, _, _, x0 = problem("duck", "dual", range(3))
+    plain = _native.lbfgs_field(g, x0, LBFGSOptions(max_iter=30))
+    shown = _native.lbfgs_field(g, x0, LBFGSOptions(max_iter=30), progress=True)
+    assert_bitwise(plain, shown)
+
+
+def test_input_errors():
+    g, _, _, x0 = problem("duck", "dual", range(2))
+    with pytest.raises(ValueError, match=r"x must be \[B, n_free\] with n_free=1818, got \[2, 5\]"):
+        _native.lbfgs_field(g, x0[:, :5])
+    with pytest.raises(ValueError, match="float64 or float32"):
+        _native.lbfgs_field(g, x0.to(torch.float16))
+    with pytest.raises(ValueError, match="at least one seed"):
+        _native.lbfgs_field(g, x0[:0])
+    with pytest.raises(ValueError, match="threads must be a positive int"):
+        _native.lbfgs_field(g, x0, threads=0)
+
+
+def test_solve_backends():
+    g = graph("duck", "dual")
+    options = LBFGSOptions(max_iter=25, max_eval=250)
+    nat = solve(g, "lbfgs", "random", range(3), options, backend="native")
+    tor = solve(g, "lbfgs", "random", range(3), options, backend="torch")
+    auto = solve(g, "lbfgs", "random", range(3), options)
+    assert torch.equal(auto.theta, nat.theta)  # auto picks native on the CPU
+    assert nat.status == tor.status and torch.equal(nat.evaluations, tor.evaluations)
+    assert (nat.theta - tor.theta).abs().max() < 1e-10
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    objective, _ = fftorch.field_objective(g)
+    assert torch.equal(tor.theta[:, g.free_index], fftorch.lbfgs(objective, x0, options).x)  # torch is fftorch.lbfgs
+    assert torch.equal(solve(g, "lbfgs", "random", range(3), options, backend="native", threads=1).theta, nat.theta)
+    with pytest.raises(ValueError, match='Invalid backend "gpu"'):
+        solve(g, backend="gpu")
+    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" only'):
+        solve(g, "dedicated", backend="native")
+    with pytest.raises(ValueError, match='backend "native" supports float64 and float32'):
+        solve(g.to(dtype=torch.float16), "lbfgs", "random", [0], backend="native")
+
+
+def test_solve_falls_back_when_unavailable(monkeypatch):
+    g = graph("duck", "dual")
+    options = LBFGSOptions(max_iter=10, max_eval=100)
+    monkeypatch.setattr(_native, "_state", {"reason": "no compiler in this test"})
+    assert not _native.available() and _native.unavailable_reason() == "no compiler in this test"
+    with pytest.raises(ValueError, match='backend "native" is not available: no compiler in this test'):
+        solve(g, "lbfgs", "random", [0], options, backend="native")
+    with pytest.raises(RuntimeError, match="no compiler in this test"):
+        _native.lbfgs_field(g, fftorch.initial_field(g, "random", [0])[:, g.free_index])
+    auto = solve(g, "lbfgs", "random", range(2), options)
+    torch_path = solve(g, "lbfgs", "random", range(2), options, backend="torch")
+    assert torch.equal(auto.theta, torch_path.theta)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graph_uses_torch():
+    g = graph("duck", "dual").to("cuda")
+    with pytest.raises(ValueError, match='backend "native" runs on the CPU'):
+        solve(g, "lbfgs", "random", [0], backend="native")
+    r = solve(g, "lbfgs", "random", [0], LBFGSOptions(max_iter=5))
+    assert r.theta.device.type == "cuda"
+
+
+def test_unavailable_reasons(monkeypatch, tmp_path):
+    monkeypatch.setenv("FFTORCH_CACHE", str(tmp_path))
+    monkeypatch.setattr(_native, "_state", {})
+    monkeypatch.setenv("FFTORCH_NATIVE", "0")
+    assert not _native.available() and "disabled" in _native.unavailable_reason()
+    monkeypatch.setattr(_native, "_state", {})
+    monkeypatch.delenv("FFTORCH_NATIVE")
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    assert not _native.available() and "no C compiler" in _native.unavailable_reason()
+    assert list(tmp_path.iterdir()) == []
+
+
+BUILD = """
+import fftorch._native as n
+ok = n.available()
+print(ok, n.library_path() if ok else n.unavailable_reason())
+"""
+
+
+def test_build_in_a_fresh_cache_concurrently(tmp_path):
+    """Two processes building into an empty cache at once: both load a complete library, one file
+    stays, no temporary is left behind."""
+    env = {**os.environ, "FFTORCH_CACHE": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", BUILD], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err
+        assert out.startswith("True"), out
+    names = sorted(f.name for f in tmp_path.iterdir())
+    assert len(names) == 1 and names[0].startswith("fftorch_native_") and names[0].endswith(".so"), names
