@@ -92,6 +92,19 @@ def _ci(g) -> str:
     return f"{g['mean']:.2f} [{g['ci_mean'][0]:.2f}, {g['ci_mean'][1]:.2f}]"
 
 
+def _yerr(groups) -> np.ndarray:
+    """Error bars ``[2, k]`` (below, above the mean) from the groups' confidence intervals."""
+    return np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in groups]).T
+
+
+def _section(title: str, plot: Path, out: Path, tables: list, paras: list) -> list:
+    """A report section: the plot, the tables (lists of lines, blank-separated), the findings."""
+    lines = [f"## {title}", "", f"![{plot.stem}]({plot.relative_to(out).as_posix()})", ""]
+    for t in tables:
+        lines += [*t, ""]
+    return lines + ["## Findings", "", *paras, ""]
+
+
 def _pow(x: float) -> str:
     return "n/a (too few points)" if not np.isfinite(x) else f"nodes^{x:.2f}"
 
@@ -145,7 +158,7 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
             gs = [by[(mesh, kind, lab)] for lab in labels]
             x = np.arange(len(ms))
             mean = np.array([g["mean"] for g in gs])
-            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            err = _yerr(gs)
             ax.errorbar(x, mean, yerr=err, marker="o", capsize=3, label=mesh)
             ded = by[(mesh, kind, "dedicated")]["mean"]
             ax.axhline(ded, linestyle=":", linewidth=1, color=ax.lines[-1].get_color())
@@ -184,18 +197,7 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
             f"({c['mean_b']:.2f} to {c['mean_a']:.2f}, difference {c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]; "
             f"Spearman correlation of m and the mean {'n/a' if not np.isfinite(rho) else f'{rho:+.2f}'}), {verdict}; {gd_text}; dedicated: {ded:g}."
         )
-    body = [
-        "## Singularity count against the history size",
-        "",
-        f"![history]({plot.relative_to(out).as_posix()})",
-        "",
-        *table,
-        "",
-        "## Findings",
-        "",
-        *paras,
-        "",
-    ]
+    body = _section("Singularity count against the history size", plot, out, [table], paras)
     return summary, body
 
 
@@ -223,7 +225,7 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
         for k, mesh in enumerate(config.mesh_names):
             gs = [by[(mesh, kind, r)] for r in runs]
             x = np.arange(len(runs)) - 0.4 + width * (k + 0.5)
-            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            err = _yerr(gs)
             ax.bar(x, [g["mean"] for g in gs], width=width, yerr=err, capsize=2, label=mesh)
             table.append(f"| {mesh} | {kind} | {by[(mesh, kind, 'dedicated')]['mean']:g} | " + " | ".join(_ci(g) for g in gs) + " |")
             energy.append(f"| {mesh} | {kind} | " + " | ".join(f"{g['energy_quantiles']['0.5']:.2f} ({100 * g['converged_share']:.0f}%)" for g in gs) + " |")
@@ -293,22 +295,7 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
         + " singularity distributions as L-BFGS from the same starts, while every optimiser does far worse on the dual graph: "
         "the graph and the start decide the topology, not the quality of the curvature model."
     )
-    body = [
-        "## Singularity count per optimiser",
-        "",
-        f"![optimizers]({plot.relative_to(out).as_posix()})",
-        "",
-        *table,
-        "",
-        "Median energy (share converged):",
-        "",
-        *energy,
-        "",
-        "## Findings",
-        "",
-        *paras,
-        "",
-    ]
+    body = _section("Singularity count per optimiser", plot, out, [table, ["Median energy (share converged):", "", *energy]], paras)
     return summary, body
 
 
@@ -380,7 +367,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             gs = [by[(n, kind, "lbfgs:random")] for n in names]
             ded = np.array([by[(n, kind, "dedicated")]["mean"] for n in names])
             mean = np.array([g["mean"] for g in gs])
-            err = np.array([[g["mean"] - g["ci_mean"][0], g["ci_mean"][1] - g["mean"]] for g in gs]).T
+            err = _yerr(gs)
             axes[0, col].errorbar(nodes, mean, yerr=err, marker="o", capsize=3, label=f"{shape} L-BFGS")
             axes[0, col].plot(nodes, ded, linestyle=":", color=axes[0, col].lines[-1].get_color(), label=f"{shape} dedicated")
             med = np.array([np.median(dist[(n, kind)][1]) if dist[(n, kind)][1].size else np.nan for n in names])
@@ -451,18 +438,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             else "The distances do not separate the graphs cleanly; see the table."
         )
     )
-    body = [
-        "## Singularities and distances against resolution",
-        "",
-        f"![resolution]({plot.relative_to(out).as_posix()})",
-        "",
-        *table,
-        "",
-        "## Findings",
-        "",
-        *paras,
-        "",
-    ]
+    body = _section("Singularities and distances against resolution", plot, out, [table], paras)
     return summary, body
 
 

@@ -114,7 +114,7 @@ class SweepWarning(UserWarning):
     """A resumed sweep whose software or device changed since it started."""
 
 
-def _save_meshes(out: Path, config: SweepConfig) -> None:
+def _save_meshes(out: Path, config: SweepConfig, loaded: dict) -> None:
     """Copy each mesh's arrays into ``out/meshes/NAME.npz`` (figures need no original file)."""
     from .mesh import load_mesh
 
@@ -123,7 +123,7 @@ def _save_meshes(out: Path, config: SweepConfig) -> None:
     for name, path in zip(config.mesh_names, config.meshes):
         target = folder / f"{name}.npz"
         if not target.exists():
-            m = load_mesh(path)
+            m = loaded.get(name) or load_mesh(path)
             _save_npz(target, vertices=m.vertices, faces=m.faces, sha256=np.array(_file_digest(path)))
 
 
@@ -708,12 +708,12 @@ def sweep(
     if out is not None:
         out = Path(out)
         if setup:
-            prepare_folder(config, out, device=device, batch=batch)
+            prepare_folder(config, out, device=device, batch=batch, meshes=meshes)
         rows_file = rows_file or "runs.csv"
         if rows_file != "runs.csv" and not Path(rows_file).match(PART_GLOB):
             raise SweepError(f'rows_file "{rows_file}" must be runs.csv or match {PART_GLOB}')
         writer = _RowFile(out / rows_file)
-        done = _done_keys(out)
+        done = done_keys(out)
         with_fields = _field_keys(out, config)
     else:
         with_fields = set()
@@ -743,11 +743,11 @@ def sweep(
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 seconds = time.perf_counter() - t0
-                rows = _rows_of(result, mesh_name, graph, run, seeds, seconds)
-                rows = [r for r in rows if row_key(mesh_name, kind, run, None if r["seed"] == "" else r["seed"]) not in done]
-                done.update(row_key(mesh_name, kind, run, None if r["seed"] == "" else r["seed"]) for r in rows)
-                solved = [k for k in (row_key(mesh_name, kind, run, s) for s in seeds) if k not in complete]
-                complete.update(solved)
+                keys = [row_key(mesh_name, kind, run, s) for s in seeds]  # the rows' keys, in order
+                rows = [r for k, r in zip(keys, _rows_of(result, mesh_name, graph, run, seeds, seconds)) if k not in done]
+                solved = [k for k in keys if k not in complete]
+                done.update(keys)
+                complete.update(keys)
                 if out is not None:
                     _fields_part(out, mesh_name, graph, run, seeds, result)  # fields first: rows imply fields
                     writer.append(rows)
@@ -763,9 +763,10 @@ def sweep(
         finalize(out, config)
 
 
-def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, extra: dict | None = None) -> None:
+def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, extra: dict | None = None, meshes: dict | None = None) -> None:
     """Create ``out`` if needed, refuse it if it holds another configuration (:class:`SweepError`),
-    and record this invocation in ``config.json``."""
+    and record this invocation in ``config.json``. ``meshes``: already loaded meshes by name (the
+    others are read from their files for the folder's copies)."""
     out = Path(out)
     identity = config.identity()
     out.mkdir(parents=True, exist_ok=True)
@@ -775,7 +776,7 @@ def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, ex
     for folder in (out, out / "fields", out / "fields" / "parts", out / "meshes"):
         for tmp in folder.glob(".tmp-*") if folder.is_dir() else ():
             tmp.unlink()  # left by a kill during an atomic write (no rank is writing yet)
-    _save_meshes(out, config)
+    _save_meshes(out, config, meshes or {})
     if previous:
         now = json.loads((out / "config.json").read_text())["invocations"][-1]
         first = previous[0]
@@ -792,13 +793,9 @@ def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, ex
 
 
 def done_keys(out) -> set:
-    """Row keys ``(mesh, graph, method, init, seed-text)`` already in the folder's ``runs*.csv``."""
-    return _done_keys(Path(out))
-
-
-def _done_keys(out: Path) -> set:
+    """Row keys ``(mesh, graph, method, init, seed-text)`` already in the folder's row files."""
     done = set()
-    for path in _row_files(out):
+    for path in _row_files(Path(out)):
         for r in read_rows(path):
             done.add((r["mesh"], r["graph"], r["method"], r["init"], "" if r["seed"] is None else str(r["seed"])))
     return done
