@@ -265,7 +265,7 @@ def _cmd_solve(args) -> None:
         boundary=graph.boundary.cpu().numpy(),
         dtype=np.array(args.dtype),
     )
-    atomic_write(out, lambda fh: np.savez_compressed(fh, **arrays))
+    atomic_write(out, lambda fh: np.savez(fh, **arrays))  # uncompressed: random angles shrink by 20% at 15x the time
     if not args.quiet:
         print(_summary(mesh, graph, res, seconds, out))
 
@@ -496,5 +496,28 @@ def main(argv=None) -> int:
         return 130
 
 
+def run() -> None:
+    """The ``fftorch`` command: :func:`main`, then an immediate exit with its code.
+
+    With torch loaded the interpreter's normal teardown takes about 0.5 s (it frees every module's
+    objects one by one). By the time :func:`main` returns, every file it wrote is closed, so the
+    command flushes the standard streams and ends the process at once (``os._exit``); a stream
+    that cannot be flushed (a closed pipe) gives exit code 120, as Python's own exit does.
+    The objects that exist at start (torch's modules, about a million) are moved out of the
+    garbage collector's reach first (``gc.freeze``): they live as long as the process anyway, and
+    every later full collection would walk them all.
+    """
+    import gc
+
+    gc.freeze()
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        code = code or 120
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

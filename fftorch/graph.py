@@ -331,6 +331,40 @@ def _loop_labels(mesh: Mesh, topo: _HalfEdges):
     return loops
 
 
+def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest-path distances from the set ``src`` over undirected edges ``i - j`` of length ``w > 0``.
+
+    Returns ``(dist float64 [n], pred int64 [n])``: ``dist`` is inf where unreachable, ``pred[v]``
+    the lowest-index neighbour ``u`` with ``dist[u] + w_uv == dist[v]`` (-1 at sources and
+    unreachable nodes). Vectorised label correcting: each round relaxes the edges out of the nodes
+    whose distance fell in the round before, until none falls. The distances are the exact
+    minimum over paths of their rounded running sums, so they equal Dijkstra's bit for bit
+    (rounding is monotone); only the choice among exactly tied predecessors is this function's.
+    """
+    tail = np.concatenate([i, j]).astype(np.int64)
+    head = np.concatenate([j, i]).astype(np.int64)
+    length = np.concatenate([w, w]).astype(np.float64)
+    order = np.argsort(tail, kind="stable")
+    tail, head, length = tail[order], head[order], length[order]
+    first = np.searchsorted(tail, np.arange(n + 1))
+    dist = np.full(n, np.inf)
+    dist[src] = 0.0
+    frontier = np.unique(src)
+    while frontier.size:
+        count = first[frontier + 1] - first[frontier]
+        edge = np.repeat(first[frontier] - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        to, cand = head[edge], dist[tail[edge]] + length[edge]
+        better = cand < dist[to]
+        to, cand = to[better], cand[better]
+        np.minimum.at(dist, to, cand)
+        frontier = np.unique(to)
+    tight = np.isfinite(dist[tail]) & (dist[tail] + length == dist[head])
+    pred = np.full(n, n, dtype=np.int64)
+    np.minimum.at(pred, head[tight], tail[tight])
+    pred[pred == n] = -1
+    return dist, pred
+
+
 def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
     vloops = _loop_labels(mesh, topo)
     if kind == "primal":
@@ -355,12 +389,11 @@ def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
 def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Euclidean shortest path from any node of ``src`` to any node of ``dst`` through free nodes.
 
-    Deterministic: Dijkstra from all of ``src`` at once; the end is the nearest ``dst`` node (lowest
-    index among ties). Falls back to paths through fixed nodes when free nodes do not connect.
+    Deterministic: distances from all of ``src`` at once (:func:`shortest_distances`); the end is
+    the nearest ``dst`` node (the first in ``dst`` order among ties), and each step back goes to
+    the lowest-index neighbour on a shortest path. Falls back to paths through fixed nodes when
+    free nodes do not connect.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
     n = parts["n_nodes"]
     i, j = parts["edge_index"]
     pos = parts["pos"]
@@ -374,8 +407,7 @@ def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         if restrict:
             # fixed nodes are only end points: no edge between two nodes of the same loop
             keep &= ~((np.isin(i, src) & np.isin(j, src)) | (np.isin(i, dst) & np.isin(j, dst)))
-        adj = coo_matrix((w[keep], (i[keep], j[keep])), shape=(n, n)).tocsr()
-        dist, pred, _ = dijkstra(adj, directed=False, indices=src, min_only=True, return_predecessors=True)
+        dist, pred = shortest_distances(n, i[keep], j[keep], w[keep], src)
         reach = dist[dst]
         if np.isfinite(reach).any():
             end = int(dst[np.argmin(reach)])

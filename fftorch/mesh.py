@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _gc
+
 __all__ = ["Mesh", "MeshError", "load_mesh", "mesh_from_arrays", "subdivide"]
 
 SUPPORTED_SUFFIXES = (".obj", ".off", ".ply", ".stl")
@@ -75,7 +77,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     """Read a planar triangle mesh (OBJ, OFF, PLY or STL) and validate it.
 
     The file is read with trimesh and ``process=False`` (OBJ with ``maintain_order=True``), so the
-    vertex and face order of the file is kept. STL stores no shared vertices: its coincident
+    vertex and face order of the file is kept; plain OBJ files (``v`` lines and triangles of
+    positive indices, see :func:`_read_plain_obj`) are read directly, with the same result, which
+    spares the import of trimesh. STL stores no shared vertices: its coincident
     vertices are merged. Triangles are oriented counter-clockwise.
 
     Raises:
@@ -94,7 +98,12 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if os.path.getsize(path) == 0:
         raise MeshError(f"{name}: file is empty")
 
-    import trimesh  # imported here: it is slow to import and only needed for files
+    if suffix == ".obj":
+        plain = _read_plain_obj(path)
+        if plain is not None:
+            return mesh_from_arrays(*plain, source=name)
+
+    import trimesh  # imported here: it is slow to import (about 0.5 s) and only needed for files
 
     kwargs = {"process": False, "force": "mesh"}
     if suffix == ".obj":
@@ -113,6 +122,61 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if suffix == ".stl":
         vertices, faces = _merge_coincident(vertices, faces)
     return mesh_from_arrays(vertices, faces, source=name)
+
+
+# OBJ statements the plain reader skips anywhere, and those it accepts only before the first face
+# (a later group or material may make trimesh split the mesh, so such files go to trimesh).
+_OBJ_SKIPPED = frozenset((b"vt", b"vn", b"vp", b"s"))
+_OBJ_HEADER = frozenset((b"o", b"g", b"usemtl", b"mtllib"))
+
+
+def _read_plain_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices and faces of an OBJ file in the plain subset most mesh files use, else None.
+
+    The subset: ``v x y z`` lines, triangles ``f a b c`` of positive vertex indices (no ``/``
+    texture or normal references), comments, blank lines, ``vt``/``vn``/``vp``/``s`` lines, and
+    ``o``/``g``/``usemtl``/``mtllib`` before the first face. Such a file gives what trimesh reads
+    with ``process=False, maintain_order=True`` (tested on every shipped and shared mesh), without
+    importing trimesh; where trimesh misreads the OBJ format (tabs between tokens, indented lines,
+    CR line ends, comments after data) it follows the format. Anything else (quads, relative
+    indices, line continuations, vertex colours, groups between faces, unparsable numbers) returns
+    None and is left to trimesh. Index 0, which trimesh would silently read as vertex 1, is
+    refused as in the trimesh path.
+    """
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+    if b"\\\n" in data or b"\\\r" in data:  # line continuation
+        return None
+    with _gc.paused():  # one list per line: without the pause, full collections cost 10x the parse
+        vertex_rows, face_rows = [], []
+        for line in data.splitlines():  # one mesh file, read once: not a hot path
+            tokens = line.split(b"#", 1)[0].split()
+            if not tokens:
+                continue
+            key = tokens[0]
+            if key == b"v" and len(tokens) == 4:
+                vertex_rows.append(tokens[1:])
+            elif key == b"f" and len(tokens) == 4:
+                face_rows.append(tokens[1:])
+            elif key in _OBJ_SKIPPED or (key in _OBJ_HEADER and not face_rows):
+                continue
+            else:
+                return None
+    if not vertex_rows or not face_rows:
+        return None  # trimesh gives the usual "no triangles" verdict
+    if not b"".join(b"".join(row) for row in face_rows).isdigit():
+        return None  # signs (relative indices), slashes, anything but plain positive integers
+    try:
+        vertices = np.array(vertex_rows, dtype=np.float64)
+    except ValueError:
+        return None
+    faces = np.array(face_rows, dtype=np.int64)
+    if (faces == 0).any():
+        _check_obj_face_indices(path)  # raises with the line number
+    return vertices, faces - 1
 
 
 def _check_obj_face_indices(path: str) -> None:
@@ -296,11 +360,32 @@ def _corner_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def _count_components(n: int, edges: np.ndarray) -> int:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    """Number of connected components of the graph on ``n`` nodes with ``edges`` ``[2, E]``."""
+    root = component_roots(n, edges[0], edges[1])
+    return int((root == np.arange(n)).sum())
 
-    adj = coo_matrix((np.ones(edges.shape[1]), (edges[0], edges[1])), shape=(n, n))
-    return int(connected_components(adj, directed=False)[0])
+
+def component_roots(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Smallest node id of each node's connected component, int64 ``[n]`` (edges ``i - j``).
+
+    Vectorised union-find (no scipy import, which costs about 0.25 s): every round hooks the larger
+    root of each edge whose ends lie in different trees onto the smaller one, then compresses the
+    paths by pointer jumping; each round at least halves the number of trees that still touch
+    another, so there are O(log n) rounds.
+    """
+    parent = np.arange(n, dtype=np.int64)
+    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
+    while True:
+        while True:  # pointer jumping until every node points at its root
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+        ri, rj = parent[i], parent[j]
+        cross = ri != rj
+        if not cross.any():
+            return parent
+        np.minimum.at(parent, np.maximum(ri[cross], rj[cross]), np.minimum(ri[cross], rj[cross]))
 
 
 def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:

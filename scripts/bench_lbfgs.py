@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native] [--device cpu]
+    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native,agreement] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -19,15 +19,16 @@ Sections:
   chunks      seeds/s against the number of seeds in flight (--chunk-size).
   evals       cost of one objective evaluation per seed: batched torch against the NumPy baseline.
   native      the native C backend (fftorch._native) in one run: whole processes side by side
-              (a python process that imports fftorch, loads the mesh, builds the graph and solves
-              --process-batches seeds with backend native; scripts/scipy_baseline.py; the same
-              process with backend torch; `fftorch solve --backend native` too when the command
-              line has that option; two what-if processes: without the interpreter's teardown
-              (os._exit), and also reading the OBJ without importing trimesh), where the python
-              processes spend their time, then native seeds/s for B in --batches and
-              microseconds per seed-iteration, on the 2k-node mesh.
+              (scripts/scipy_baseline.py; `fftorch solve --backend native --batch B`; a python
+              process that imports fftorch, loads the mesh, builds the graph and solves
+              --process-batches seeds with backend native, and the same with backend torch),
+              where the python processes spend their time, then native seeds/s for B in
+              --batches and microseconds per seed-iteration, on the 2k-node mesh.
               --wait-idle S waits up to S seconds for an idle CPU before each timed measurement
               (the machine may be shared); the library is built first (the build time is shown).
+  agreement   native against torch backend on --agreement-seeds seeds per mesh (duck, rocker) and
+              graph, full default runs from the same starts: how many end in the same topology
+              (singularity count and twists), with the same energy, and the iteration counts.
 """
 
 from __future__ import annotations
@@ -232,27 +233,16 @@ def section_chunks(args):
 
 
 NATIVE_CHILD = """
-import os, sys, time
+import time
 t0 = time.perf_counter()
 import fftorch
-import torch
 t1 = time.perf_counter()
-if {reader!r} == "trimesh":
-    mesh = fftorch.load_mesh({mesh!r})
-else:  # what-if: a plain OBJ reader (v/f lines), no trimesh import; see section_native
-    import numpy as np
-    with open({mesh!r}) as fh:
-        lines = [line.split() for line in fh if line.startswith(("v ", "f "))]
-    v = np.array([l[1:4] for l in lines if l[0] == "v"], dtype=np.float64)
-    f = np.array([[int(t.split("/")[0]) - 1 for t in l[1:4]] for l in lines if l[0] == "f"], dtype=np.int64)
-    mesh = fftorch.mesh_from_arrays(v, f, source={mesh!r})
+mesh = fftorch.load_mesh({mesh!r})
 g = fftorch.build_graph(mesh, {kind!r})
 t2 = time.perf_counter()
 r = fftorch.solve(g, "lbfgs", "random", range({b}), backend={backend!r})
 t3 = time.perf_counter()
 print("PHASES", t1 - t0, t2 - t1, t3 - t2, int(r.iterations.sum()), float(r.energy.mean()), " ".join(sorted(set(r.status))), flush=True)
-if {fast_exit!r}:
-    os._exit(0)  # what-if: skip the interpreter's teardown (about 0.4 s with torch loaded)
 """
 
 
@@ -297,54 +287,44 @@ def section_native(args):
         return
     print(f"library: {_native.library_path()}; {torch.get_num_threads()} threads\n")
     mesh = SHARED / "rocker_arm_profile.obj"
-    with open(mesh) as fh:  # the what-if reader must give load_mesh's mesh
-        lines = [line.split() for line in fh if line.startswith(("v ", "f "))]
-    proto = fftorch.mesh_from_arrays(
-        np.array([l[1:4] for l in lines if l[0] == "v"], dtype=np.float64),
-        np.array([[int(t.split("/")[0]) - 1 for t in l[1:4]] for l in lines if l[0] == "f"], dtype=np.int64),
-    )
-    ref = fftorch.load_mesh(mesh)
-    assert np.array_equal(proto.vertices, ref.vertices) and np.array_equal(proto.faces, ref.faces), "what-if reader differs from load_mesh"
-    help_text = subprocess.run([sys.executable, "-m", "fftorch", "solve", "--help"], capture_output=True, text=True).stdout
-    cli_backend = "--backend" in help_text
     print("| graph | B | process | s | seeds/s | SciPy s / this s | solve part s | iterations |")
     print("|---|---|---|---|---|---|---|---|")
     breakdown = []
     with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "r.npz")
         for kind in ("primal", "dual"):
             for b in args.process_batches:
                 rows = []
-                note = _wait_idle(args.wait_idle)
-                t_sp, p = timed(lambda: subprocess.run([sys.executable, str(HERE / "scipy_baseline.py"), str(mesh), "--graph", kind, "--seeds", str(b)], check=True, capture_output=True, text=True))
-                sp_solve = p.stdout.split("solve ")[1].split(" s")[0] if "solve " in p.stdout else ""
-                rows.append(("`scripts/scipy_baseline.py` (L-BFGS-B seed by seed)" + note, t_sp, sp_solve, ""))
-                variants = [
-                    ("native", "trimesh", False, "python: import, load, `solve(backend='native')`"),
-                    ("torch", "trimesh", False, "python: import, load, `solve(backend='torch')`"),
-                    ("native", "trimesh", True, "what-if: native, `os._exit` at the end (no interpreter teardown)"),
-                    ("native", "numpy", True, "what-if: native, OBJ read without trimesh, `os._exit`"),
-                ]
-                for backend, reader, fast_exit, label in variants:
+                sp_cmd = [sys.executable, str(HERE / "scipy_baseline.py"), str(mesh), "--graph", kind, "--seeds", str(b)]
+                cli_cmd = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--backend", "native", "--out", out, "--quiet"]
+                sp_times, cli_times, notes = [], [], ""
+                for _ in range(args.process_repeat):  # interleaved: a slow spell hits both alike
+                    notes += _wait_idle(args.wait_idle)
+                    t, p = timed(lambda: subprocess.run(sp_cmd, check=True, capture_output=True, text=True))
+                    sp_times.append(t)
+                    sp_solve = p.stdout.split("solve ")[1].split(" s")[0] if "solve " in p.stdout else ""
+                    notes += _wait_idle(args.wait_idle)
+                    t, _ = timed(lambda: subprocess.run(cli_cmd, check=True, capture_output=True))
+                    cli_times.append(t)
+                note = " (CPU busy)" if notes else ""
+                t_sp = sorted(sp_times)[len(sp_times) // 2]
+                spread = lambda ts: f" (median of {len(ts)}: {', '.join(f'{v:.2f}' for v in ts)})" if len(ts) > 1 else ""
+                rows.append(("`scripts/scipy_baseline.py` (L-BFGS-B seed by seed)" + spread(sp_times) + note, t_sp, sp_solve, ""))
+                rows.append(("**`fftorch solve --batch %d`** (native; writes the .npz)" % b + spread(cli_times) + note, sorted(cli_times)[len(cli_times) // 2], "", ""))
+                for backend, label in (("native", "python: import, load, `solve(backend='native')`"), ("torch", "python: import, load, `solve(backend='torch')`")):
                     note = _wait_idle(args.wait_idle)
-                    code = NATIVE_CHILD.format(mesh=str(mesh), kind=kind, b=b, backend=backend, reader=reader, fast_exit=fast_exit)
+                    code = NATIVE_CHILD.format(mesh=str(mesh), kind=kind, b=b, backend=backend)
                     t, p = timed(lambda: subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True))
                     ph = next(line for line in p.stdout.splitlines() if line.startswith("PHASES")).split()
                     imp, load, solve_s, its = float(ph[1]), float(ph[2]), float(ph[3]), int(ph[4])
                     rows.append((label + note, t, f"{solve_s:.2f}", str(its)))
                     breakdown.append((kind, b, label, t, imp, load, solve_s))
-                if cli_backend:
-                    note = _wait_idle(args.wait_idle)
-                    out = os.path.join(tmp, "r.npz")
-                    cmd = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--backend", "native", "--out", out, "--quiet"]
-                    t, _ = timed(lambda: subprocess.run(cmd, check=True, capture_output=True))
-                    rows.append(("`fftorch solve --backend native` (writes the .npz)" + note, t, "", ""))
                 for name, t, solve_s, its in rows:
                     print(f"| {kind} | {b} | {name} | {t:.2f} | {b / t:.1f} | {t_sp / t:.2f} | {solve_s} | {its} |")
                 sys.stdout.flush()
     print("\nWhere the python processes spend their time (seconds; `solve` includes the initial fields, the")
-    print("L-BFGS runs, energies, singularities and twists of the results; the rest is interpreter start and exit).")
-    print("The what-if rows only show what the command line could save: the plain reader is a prototype here,")
-    print("checked against load_mesh on this mesh (same vertices and faces):\n")
+    print("L-BFGS runs, energies, singularities and twists of the results; the rest is interpreter start and")
+    print("exit, which `fftorch solve` shortens by ending with os._exit once its files are closed):\n")
     print("| graph | B | process | total | import fftorch (torch) | load mesh + graph | solve | start + exit |")
     print("|---|---|---|---|---|---|---|---|")
     for kind, b, label, t, imp, load, solve_s in breakdown:
@@ -364,6 +344,39 @@ def section_native(args):
             sys.stdout.flush()
 
 
+def section_agreement(args):
+    """Native against torch backend, full default runs from the same starts: same topology?"""
+    from fftorch import _native
+
+    if not _native.available():
+        print(f"native backend unavailable: {_native.unavailable_reason()}")
+        return
+    seeds = args.agreement_seeds
+    print(f"\n## Native and torch backends from the same {seeds} random starts, default options, to the end\n")
+    print("Same algorithm, different rounding (native: sin/cos per node and difference formulas; torch:")
+    print("sin/cos per edge). Seeds whose runs agree on the singularity count and every twist:\n")
+    print("| mesh | graph | seeds | same count and twist | same count | energy within 1e-6 (rel.) | energy within 1e-2 (rel.) | mean iterations native / torch | max iteration difference |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    total = same_total = 0
+    for name in ("duck", "rocker_arm_profile"):
+        mesh = fftorch.load_mesh(SHARED / f"{name}.obj")
+        for kind in ("primal", "dual"):
+            g, objective, x0 = problem(mesh, kind, seeds)
+            _, to_full = fftorch.field_objective(g)
+            ours = _native.lbfgs_field(g, x0)
+            ref = fftorch.lbfgs(objective, x0)
+            t_ours, t_ref = to_full(ours.x), to_full(ref.x)
+            count = fftorch.singularities(t_ours, g).count == fftorch.singularities(t_ref, g).count
+            same = count & (fftorch.twist(t_ours, g) == fftorch.twist(t_ref, g)).all(1)
+            rel = (ours.fun - ref.fun).abs() / ref.fun
+            total += seeds
+            same_total += int(same.sum())
+            print(f"| {name} | {kind} | {seeds} | {int(same.sum())} | {int(count.sum())} | {int((rel < 1e-6).sum())} | {int((rel < 1e-2).sum())} | "
+                  f"{ours.nit.double().mean():.1f} / {ref.nit.double().mean():.1f} | {int((ours.nit - ref.nit).abs().max())} |")
+            sys.stdout.flush()
+    print(f"\nIn all: {same_total} of {total} seeds end in the same topology on both backends.")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--section", default="throughput,process,profile,chunks,evals")
@@ -373,6 +386,8 @@ def main(argv=None) -> int:
     p.add_argument("--process-batches", default="256")
     p.add_argument("--baseline-seeds", type=int, default=8)
     p.add_argument("--max-work", type=float, default=6e6)
+    p.add_argument("--process-repeat", type=int, default=3, help="native section: runs of the SciPy and command-line processes (medians)")
+    p.add_argument("--agreement-seeds", type=int, default=32, help="agreement section: seeds per mesh and graph")
     p.add_argument("--wait-idle", type=float, default=60.0, help="native section: wait up to this many seconds for an idle CPU before each measurement")
     args = p.parse_args(argv)
     args.levels = [int(v) for v in args.levels.split(",")]
@@ -391,6 +406,7 @@ def main(argv=None) -> int:
         "chunks": section_chunks,
         "evals": section_evals,
         "native": section_native,
+        "agreement": section_agreement,
     }
     for name in args.section.split(","):
         if name not in sections:

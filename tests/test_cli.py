@@ -312,6 +312,24 @@ def test_subprocess_exit_code_and_stderr(tmp_path, tmp_mesh):
     assert not out.exists()
 
 
+def test_command_exits_at_once_with_everything_written(tmp_path, duck):
+    """The console command (``fftorch.cli:run``, also ``python -m fftorch``) ends with os._exit:
+    its stdout, its exit code and its result file must be those of ``main`` in this process."""
+    from importlib.metadata import entry_points
+
+    (script,) = [e for e in entry_points(group="console_scripts") if e.name == "fftorch"]
+    assert script.value == "fftorch.cli:run"
+    proc = subprocess.run([sys.executable, "-m", "fftorch", "info", str(duck)], capture_output=True, text=True, timeout=120)
+    assert (proc.returncode, proc.stdout, proc.stderr) == run(["info", duck])
+    out_sub, out_here = tmp_path / "sub.npz", tmp_path / "here.npz"
+    args = ["solve", str(duck), "--batch", "2", "--max-iter", "5", "--backend", "torch", "--quiet"]
+    proc = subprocess.run([sys.executable, "-m", "fftorch", *args, "--out", str(out_sub)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert run([*args, "--out", out_here])[0] == 0
+    a, b = load_npz(out_sub), load_npz(out_here)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 # --------------------------------------------------------------------------------------------
 # info and mesh
 

@@ -186,3 +186,67 @@ def test_shared_meshes_build(shared_meshes):
         assert p.n_holes == d.n_holes == len(p.twist_paths)
         assert mesh.n_vertices - p.n_edges + mesh.n_faces == 1 - p.n_holes, path.name
         assert int(d.cycle_len.min()) >= 3
+
+
+def scipy_twist_path(g, h):
+    """The twist path of hole ``h`` by scipy's Dijkstra (independent of fftorch's search)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    src, dst = g.loops[h + 1].numpy(), g.loops[0].numpy()
+    i, j = g.edge_index.numpy()
+    pos = g.pos.numpy()
+    w = np.hypot(*(pos[i] - pos[j]).T)
+    allowed = ~g.boundary.numpy()
+    allowed[src] = allowed[dst] = True
+    keep = allowed[i] & allowed[j] & ~((np.isin(i, src) & np.isin(j, src)) | (np.isin(i, dst) & np.isin(j, dst)))
+    n = g.n_nodes
+    adj = coo_matrix((w[keep], (i[keep], j[keep])), shape=(n, n)).tocsr()
+    dist, pred, _ = dijkstra(adj, directed=False, indices=src, min_only=True, return_predecessors=True)
+    path = [int(dst[np.argmin(dist[dst])])]
+    while pred[path[-1]] >= 0:
+        path.append(int(pred[path[-1]]))
+    return path[::-1], float(dist[dst].min())
+
+
+def test_twist_paths_are_scipy_dijkstra_paths(shared_meshes):
+    """On every real mesh with holes, both graphs: the same nodes as scipy's Dijkstra gives."""
+    checked = 0
+    for path in sorted(shared_meshes.glob("*.obj")):
+        mesh = fftorch.load_mesh(path)
+        for kind in ("primal", "dual"):
+            g = fftorch.build_graph(mesh, kind)
+            for h, ours in enumerate(g.twist_paths):
+                ref, length = scipy_twist_path(g, h)
+                assert ours.tolist() == ref, (path.name, kind, h)
+                checked += 1
+    assert checked >= 30
+
+
+def test_shortest_distances_match_dijkstra_exactly():
+    """Distances bit for bit as scipy's Dijkstra; pred is the lowest-index tight neighbour."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    from fftorch.graph import shortest_distances
+
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        n = int(rng.integers(2, 300))
+        e = int(rng.integers(1, 4 * n))
+        i, j = rng.integers(0, n, e), rng.integers(0, n, e)
+        ok = i != j
+        key = np.unique(np.minimum(i[ok], j[ok]) * n + np.maximum(i[ok], j[ok]))
+        i, j = key // n, key % n
+        # lattice-like lengths on half the trials: many exactly tied paths
+        w = rng.integers(1, 4, i.size).astype(float) if trial % 2 else rng.uniform(0.1, 2.0, i.size)
+        src = np.unique(rng.integers(0, n, int(rng.integers(1, 4))))
+        dist, pred = shortest_distances(n, i, j, w, src)
+        ref = dijkstra(coo_matrix((w, (i, j)), shape=(n, n)).tocsr(), directed=False, indices=src, min_only=True)
+        assert np.array_equal(dist, ref)
+        length = {}
+        for a, b, c in zip(i.tolist(), j.tolist(), w.tolist()):
+            length[a, b] = length[b, a] = c
+        for v in range(n):
+            tight = sorted(u for u in range(n) if (u, v) in length and np.isfinite(dist[u]) and dist[u] + length[u, v] == dist[v])
+            assert pred[v] == (tight[0] if tight and v not in src else -1)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -540,3 +542,117 @@ def test_shipped_mesh_keeps_file_order(path):
     np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
     check_face_correspondence(mesh, raw_f, areas(raw_v, raw_f))
     assert (areas(mesh.vertices, mesh.faces) > 0).all()
+
+
+# --------------------------------------------------------------------------------------------
+# the plain OBJ reader (no trimesh import) against trimesh itself
+
+
+def trimesh_obj(path):
+    import trimesh
+
+    tm = trimesh.load(str(path), process=False, force="mesh", maintain_order=True)
+    return np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int64)
+
+
+def test_plain_obj_reader_equals_trimesh_on_real_meshes(shared_meshes):
+    paths = sorted(shared_meshes.glob("*.obj")) + sorted(SHIPPED.glob("*.obj"))
+    assert len(paths) >= 10
+    for path in paths:
+        plain = fftorch.mesh._read_plain_obj(str(path))
+        assert plain is not None, path.name  # these files are all in the plain subset
+        v, f = trimesh_obj(path)
+        assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f), path.name
+
+
+SQUARE_OBJ_V = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+PLAIN_VARIANTS = {  # read directly, exactly as trimesh reads them
+    "comments_and_blank": "# a square\n\n" + SQUARE_OBJ_V + "# faces\nf 1 2 3\n\nf 1 3 4\n",
+    "crlf_spaces": (SQUARE_OBJ_V.replace(" ", "  ") + "f 1  2 3 \nf 1 3   4\n").replace("\n", "\r\n"),
+    "header_and_extras": "mtllib a.mtl\no square\ng part\nusemtl red\n" + SQUARE_OBJ_V + "vt 0 0\nvn 0 0 1\ns off\nf 1 2 3\ns 1\nf 1 3 4\n",
+    "exponents": "v 0e0 0 0\nv 1.0E+0 0 0\nv 10e-1 1 0\nv -0.0 1.0 0\nf 1 2 3\nf 1 3 4\n",
+    "interleaved": "v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1 2 3\nv 0 1 0\nf 1 3 4\n",
+}
+FORMAT_VARIANTS = {  # valid OBJ that trimesh misreads (drops lines, or fails): read as the format says
+    "tabs": SQUARE_OBJ_V.replace(" ", "\t") + "f\t1\t2\t3\nf 1\t3\t4\n",
+    "indented": SQUARE_OBJ_V.replace("v ", "  v ") + "f 1 2 3\n f 1 3 4\n",
+    "cr_line_ends": (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 4\n").replace("\n", "\r"),
+    "trailing_comments": SQUARE_OBJ_V.replace("\n", " # corner\n") + "f 1 2 3 # lower\nf 1 3 4#upper\n",
+}
+TRIMESH_VARIANTS = {  # outside the plain subset: left to trimesh
+    "quad": SQUARE_OBJ_V + "f 1 2 3 4\n",
+    "slashes": SQUARE_OBJ_V + "vt 0 0\nf 1/1 2/1 3/1\nf 1/1 3/1 4/1\n",
+    "relative": SQUARE_OBJ_V + "f -4 -3 -2\nf -4 -2 -1\n",
+    "colours": SQUARE_OBJ_V.replace(" 0\n", " 0 1 0 0\n") + "f 1 2 3\nf 1 3 4\n",
+    "group_between_faces": SQUARE_OBJ_V + "g a\nf 1 2 3\ng b\nf 1 3 4\n",
+    "continuation": SQUARE_OBJ_V + "f 1 2 \\\n3\nf 1 3 4\n",
+    "plus_sign": SQUARE_OBJ_V + "f +1 2 3\nf 1 3 4\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(PLAIN_VARIANTS))
+def test_plain_obj_variants_read_directly_like_trimesh(tmp_path, name):
+    path = tmp_path / f"{name}.obj"
+    path.write_bytes(PLAIN_VARIANTS[name].encode())
+    plain = fftorch.mesh._read_plain_obj(str(path))
+    assert plain is not None
+    v, f = trimesh_obj(path)
+    assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f)
+    mesh = load_mesh(path)
+    assert mesh.n_vertices == 4 and mesh.n_faces == 2
+
+
+@pytest.mark.parametrize("name", sorted(FORMAT_VARIANTS))
+def test_plain_obj_reader_follows_the_format_where_trimesh_misreads(tmp_path, name):
+    path = tmp_path / f"{name}.obj"
+    path.write_bytes(FORMAT_VARIANTS[name].encode())
+    mesh = load_mesh(path)
+    np.testing.assert_array_equal(mesh.vertices, [[0, 0], [1, 0], [1, 1], [0, 1]])
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [0, 2, 3]])
+
+
+@pytest.mark.parametrize("name", sorted(TRIMESH_VARIANTS))
+def test_obj_outside_the_plain_subset_goes_to_trimesh(tmp_mesh, name):
+    path = tmp_mesh(f"{name}.obj", TRIMESH_VARIANTS[name])
+    assert fftorch.mesh._read_plain_obj(str(path)) is None
+    try:
+        v, f = trimesh_obj(path)
+    except Exception:
+        v = None
+    try:
+        mesh = load_mesh(path)
+    except MeshError as exc:
+        assert str(exc).startswith(str(path))
+        return
+    assert v is not None  # load_mesh read it, so trimesh did
+    assert np.array_equal(mesh.vertices, v[:, :2])
+    assert mesh.n_faces == len(f)
+
+
+def test_plain_obj_load_imports_neither_trimesh_nor_scipy(shared_meshes):
+    code = (
+        "import sys, fftorch\n"
+        f"m = fftorch.load_mesh({str(shared_meshes / 'rocker_arm_profile.obj')!r})\n"
+        "for kind in ('primal', 'dual'): fftorch.build_graph(m, kind)\n"
+        "print(sorted(k for k in sys.modules if k.split('.')[0] in ('trimesh', 'scipy')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_component_roots_match_scipy():
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        n = int(rng.integers(1, 120))
+        e = int(rng.integers(0, 2 * n))
+        i, j = rng.integers(0, n, e), rng.integers(0, n, e)
+        root = fftorch.mesh.component_roots(n, i, j)
+        k, label = connected_components(coo_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
+        assert (root == np.arange(n)).sum() == k
+        for c in range(k):  # same partition, each labelled by its smallest node
+            nodes = np.flatnonzero(label == c)
+            assert (root[nodes] == nodes.min()).all()
+    n = 5000  # a long path in shuffled order: many hooking rounds
+    perm = rng.permutation(n)
+    root = fftorch.mesh.component_roots(n, perm[:-1], perm[1:])
+    assert (root == 0).all()

@@ -10,14 +10,16 @@ thread's cache, and nothing it computes depends on the other seeds or on the thr
 seed gives bitwise the same run alone, in any batch, with any number of threads).
 
 What differs from the torch path is rounding only: dot products and the per-node gradient sums
-are added in another order, and ``sin``/``cos`` come from a vectorised polynomial (within 2 ulp
-of libm); energies and gradients agree with :func:`fftorch.energy_and_grad` to 1e-16..3e-16
-relative. On the 1k-5k-node meshes of ``../shared/meshes``, runs capped at 20-30 iterations take
-the same iterations, evaluations and statuses as :func:`fftorch.lbfgs` with iterates within
-1e-12..4e-10; over full runs (hundreds of iterations) the differences grow like between any two
-implementations of a non-convex descent (counts differ by a few iterations, a few seeds in a
-hundred end in a neighbouring minimum) while singularity counts and twists agree
-(``tests/test_native.py``). float32 fields keep ``x``, ``g``, ``d`` and the history in float32 but
+are added in another order, and each edge's ``sin``/``cos`` of the angle difference come from
+the nodes' ``sin``/``cos`` of ``2 theta`` (a vectorised polynomial within 2 ulp of libm, once
+per node) by the difference formulas; energies and gradients agree with
+:func:`fftorch.energy_and_grad` to 1e-16..1e-15 relative, and with a 30-digit reference to 1e-14
+where float64 angle differences round (huge angles). On the 1k-5k-node meshes of
+``../shared/meshes``, runs capped at 20-30 iterations take the same iterations, evaluations and
+statuses as :func:`fftorch.lbfgs` with iterates within 1e-10; over full runs (hundreds of
+iterations) the differences grow like between any two implementations of a non-convex descent
+(counts differ by some iterations, about one seed in a hundred ends in a neighbouring minimum;
+``tests/test_native.py``, ``scripts/bench_lbfgs.py --section agreement``). float32 fields keep ``x``, ``g``, ``d`` and the history in float32 but
 sum the energy and the gradient in double: more accurate than the float32 torch path, so the two
 part ways where float32 rounding decides a line-search test.
 

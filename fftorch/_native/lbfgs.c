@@ -13,14 +13,17 @@
  * the thread count, so a seed gives bitwise the same run alone, in any batch, on any thread count.
  *
  * The energy  E = sum over edges 4 sin^2(2 (theta_i - theta_j))  (= 2 (1 - cos 4 delta), as
- * fftorch.energy) and its gradient 8 sin(4 (theta_i - theta_j)) per edge are computed per edge
- * from the angle difference with one vectorised polynomial sin/cos of 2 delta (within 2 ulp of
- * libm): the difference is exact for close angles, so small terms keep their relative accuracy,
- * like the torch path. Every edge with a free end is owned by one free end; a pass over the owned
- * edges (rows of neighbours, one gather per edge) writes each edge's term and the owner's part of
- * the gradient, a second pass subtracts the terms of the edges owned by the other end (a gather
- * per edge). Energy row sums are added with compensation: the energy is as accurate as torch's
- * pairwise sum.
+ * fftorch.energy) and its gradient 8 sin(4 (theta_i - theta_j)) = 16 sin(2 delta) cos(2 delta) per
+ * edge come from each node's sin and cos of 2 theta (one vectorised polynomial per free node and
+ * evaluation, within 2 ulp of libm; the fixed nodes' once) by the difference formulas
+ * sin(2 delta) = s_i c_j - c_i s_j, cos(2 delta) = c_i c_j + s_i s_j: a few multiplications per
+ * edge instead of a polynomial. Each term then carries an absolute error of a few 1e-16 (not a
+ * relative one for tiny delta), the size of what the torch path has anyway (its 1 - cos cancels,
+ * and a node's gradient sums terms of size up to 8). Every edge with a free end is owned by one
+ * free end; a pass over the owned edges (rows of neighbours, one gather of c and s per edge)
+ * writes each edge's term and the owner's part of the gradient, a second pass subtracts the terms
+ * of the edges owned by the other end (a gather per edge). Energy row sums are added with
+ * compensation: the energy is as accurate as torch's pairwise sum.
  *
  * The Python side (fftorch/_native/__init__.py) prepares the graph arrays: internal node ids put
  * the free nodes first (grouped by the number of edges they own; perm maps them to the columns of
@@ -87,16 +90,16 @@ int ff_max_threads(void) {
 #endif
 }
 
-/* ---- sin^2 and sin cos of a (|a| <= 2^20), vectorisable -------------------------------------
+/* ---- sin and cos of a (|a| <= 2^20), vectorisable ----------------------------------------
  * a = k pi/2 + r, |r| <= pi/4 (Cody-Waite with fused multiply-adds), Taylor polynomials to r^17
- * (sin) and r^16 (cos): the truncation error is below 5e-17 on |r| <= pi/4. Only the parity of k
- * matters: sin^2 a is sin^2 r or cos^2 r, sin a cos a is +-sin r cos r. */
+ * (sin) and r^16 (cos): the truncation error is below 5e-17 on |r| <= pi/4; the quadrant k mod 4
+ * picks and signs the pair. */
 #define TWO_OVER_PI 0x1.45f306dc9c883p-1
 #define PIO2_1 0x1.921fb54442d18p+0  /* pi/2 rounded to double */
 #define PIO2_2 0x1.1a62633145c07p-54 /* pi/2 - PIO2_1 rounded */
 #define REDUCE_MAX 0x1p20
 
-static inline void sq_sc(double a, double *sq, double *sc) {
+static inline void sin_cos(double a, double *sn, double *cs) {
   double kd = rint(a * TWO_OVER_PI);
   if (!(fabs(kd) <= 0x1p30)) kd = 0.0; /* non-finite or huge: recomputed by the caller */
   double r = fma(-kd, PIO2_1, a);
@@ -120,34 +123,49 @@ static inline void sq_sc(double a, double *sq, double *sc) {
   pc = fma(pc, z, 1.0 / 24.0);
   pc = fma(pc, z, -0.5);
   double c = fma(z, pc, 1.0);
-  int odd = (int)((int64_t)kd & 1);
-  double p = s * c;
-  *sq = odd ? c * c : s * s;
-  *sc = odd ? -p : p;
+  int q = (int)((int64_t)kd & 3); /* sin(r + q pi/2), cos(r + q pi/2) */
+  double s1 = (q & 1) ? c : s, c1 = (q & 1) ? s : c;
+  *sn = (q & 2) ? -s1 : s1;
+  *cs = ((q + 1) & 2) ? -c1 : c1;
 }
 
-/* Owned edge terms: te[p] = 8 sin(4 (theta_own - theta_nbr)) for the edge at position p, sum[k] =
- * the owned part of free node k's gradient. Returns sum over the listed edges of sin^2(2 delta).
- * theta: [n_nodes] in internal order. */
-/* One row of owned edges: te_row[i] = 8 sin(4 delta_i), out[i] (+)= it, returns the sum of
- * sin^2(2 delta_i) over the real lanes i < len (lp: len rounded up to whole vectors). */
-static inline double edge_row(const double *restrict own, const double *restrict th, const int32_t *restrict row, double *restrict trow,
-                              double *restrict out, int first, int len, int lp, int *wide) {
-  double racc = 0.0;
+/* cs[k], sn[k] = cos, sin of 2 theta[k] for the nodes lo..hi-1 (libm where |2 theta| is huge or
+ * not finite). */
+static void node_sin_cos(const double *restrict th, double *restrict cs, double *restrict sn, int lo, int hi) {
   int bad = 0;
-#pragma omp simd reduction(+ : racc) reduction(| : bad)
+#pragma omp simd reduction(| : bad)
+  for (int k = lo; k < hi; k++) {
+    double a = 2.0 * th[k], s, c;
+    sin_cos(a, &s, &c);
+    bad |= !(fabs(a) <= REDUCE_MAX);
+    sn[k] = s;
+    cs[k] = c;
+  }
+  if (bad)
+    for (int k = lo; k < hi; k++)
+      if (!(fabs(2.0 * th[k]) <= REDUCE_MAX)) {
+        sn[k] = sin(2.0 * th[k]);
+        cs[k] = cos(2.0 * th[k]);
+      }
+}
+
+/* One row of owned edges (own: the class's first node, lanes i < lp; row: the other ends):
+ * trow[i] = 8 sin(4 delta_i) = 16 sin(2 delta_i) cos(2 delta_i), out[i] (+)= it; returns the sum
+ * of sin^2(2 delta_i) over the real lanes i < len (lp: len rounded up to whole vectors).
+ * sin and cos of 2 delta = 2 (theta_own - theta_nbr) come from the nodes' by the difference
+ * formulas. */
+static inline double edge_row(const double *restrict co, const double *restrict so, const double *restrict cs, const double *restrict sn,
+                              const int32_t *restrict row, double *restrict trow, double *restrict out, int first, int len, int lp) {
+  double racc = 0.0;
+#pragma omp simd reduction(+ : racc)
   for (int i = 0; i < lp; i++) {
-    double a = 2.0 * (own[i] - th[row[i]]);
-    double sq, sc;
-    sq_sc(a, &sq, &sc);
-    int real = i < len;
-    bad |= real & !(fabs(a) <= REDUCE_MAX);
-    racc += real ? sq : 0.0;
-    double v = 16.0 * sc;
+    const int j = row[i];
+    const double s = so[i] * cs[j] - co[i] * sn[j], c = co[i] * cs[j] + so[i] * sn[j];
+    racc += i < len ? s * s : 0.0;
+    const double v = 16.0 * (s * c);
     trow[i] = v;
     out[i] = first ? v : out[i] + v;
   }
-  *wide |= bad;
   return racc;
 }
 
@@ -162,53 +180,28 @@ static inline void neumaier(double *s, double *c, double v) { /* compensated s +
   *s = t;
 }
 
-static double edge_terms(const ff_graph *G, const double *restrict th, double *restrict te, double *restrict sum) {
+/* Owned edge terms: te[p] = 8 sin(4 (theta_own - theta_nbr)) for the edge at position p, sum[k] =
+ * the owned part of free node k's gradient. Returns sum over the listed edges of sin^2(2 delta).
+ * theta: [n_nodes] in internal order; cs, sn: [n_nodes + lanes], those of the fixed nodes
+ * already set (they never change), the free ones are computed here. */
+static double edge_terms(const ff_graph *G, const double *restrict th, double *restrict cs, double *restrict sn, double *restrict te,
+                         double *restrict sum) {
   double acc = 0.0, comp = 0.0; /* row sums (short, in vector lanes) are added with compensation */
-  int wide = 0;
   const int lanes = G->lanes;
+  node_sin_cos(th, cs, sn, 0, G->n_free);
   for (int c = 0; c < G->n_classes; c++) {
     const int lo = G->class_start[c], len = G->class_start[c + 1] - lo, rows = G->class_owned[c];
     const int lp = (len + lanes - 1) / lanes * lanes;
     const int32_t *restrict nb = G->nbr + G->class_nbr[c];
     double *restrict out = sum + lo, *restrict tc = te + G->class_nbr[c];
-    const double *restrict own = th + lo;
     if (rows == 0) {
       for (int i = 0; i < len; i++) out[i] = 0.0;
       continue;
     }
     /* padding lanes i >= len write junk to out[] of the next class, which its own first row (or
-     * zero fill) overwrites; their energy and range flags are masked */
-    for (int r = 0; r < rows; r++) {
-      const int32_t *restrict row = nb + (size_t)r * lp;
-      double *restrict trow = tc + (size_t)r * lp;
-      neumaier(&acc, &comp, edge_row(own, th, row, trow, out, r == 0, len, lp, &wide));
-    }
-  }
-  if (wide) { /* some angle difference is huge or not finite: libm there, serial sums */
-    acc = comp = 0.0;
-    for (int c = 0; c < G->n_classes; c++) {
-      const int lo = G->class_start[c], len = G->class_start[c + 1] - lo, rows = G->class_owned[c];
-      const int lp = (len + lanes - 1) / lanes * lanes;
-      const int32_t *nb = G->nbr + G->class_nbr[c];
-      double *tc = te + G->class_nbr[c];
-      for (int i = 0; i < len; i++) sum[lo + i] = 0.0;
-      for (int r = 0; r < rows; r++)
-        for (int i = 0; i < len; i++) {
-          double a = 2.0 * (th[lo + i] - th[nb[(size_t)r * lp + i]]);
-          double sq, sc;
-          if (fabs(a) <= REDUCE_MAX) {
-            sq_sc(a, &sq, &sc);
-          } else {
-            double sn = sin(a), cs = cos(a);
-            sq = sn * sn;
-            sc = sn * cs;
-          }
-          neumaier(&acc, &comp, sq);
-          double v = 16.0 * sc;
-          tc[(size_t)r * lp + i] = v;
-          sum[lo + i] += v;
-        }
-    }
+     * zero fill) overwrites; their energy is masked */
+    for (int r = 0; r < rows; r++)
+      neumaier(&acc, &comp, edge_row(cs + lo, sn + lo, cs, sn, nb + (size_t)r * lp, tc + (size_t)r * lp, out, r == 0, len, lp));
   }
   return acc + comp;
 }
@@ -435,7 +428,7 @@ typedef struct {
   int *ring, spare;
   REAL *rho;
   REAL *al;
-  double *theta, *te, *sum;
+  double *theta, *te, *sum, *cs, *sn;
 } SFX(work);
 
 static void SFX(work_free)(SFX(work) *w) {
@@ -444,7 +437,7 @@ static void SFX(work_free)(SFX(work) *w) {
   if (w->S) for (int k = 0; k <= w->m; k++) free(w->S[k]);
   if (w->Y) for (int k = 0; k <= w->m; k++) free(w->Y[k]);
   free(w->S); free(w->Y); free(w->ring); free(w->rho); free(w->al);
-  free(w->theta); free(w->te); free(w->sum);
+  free(w->theta); free(w->te); free(w->sum); free(w->cs); free(w->sn);
   memset(w, 0, sizeof(*w));
 }
 
@@ -462,12 +455,16 @@ static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
   ok = ok && (w->ring = calloc(m1, sizeof(int))) && (w->rho = calloc(m1, sizeof(REAL))) && (w->al = calloc(m1, sizeof(REAL)));
   /* padding lanes read theta up to n_free + lanes past a class and write sum as far */
   ok = ok && (w->theta = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) &&
-       (w->te = aligned((size_t)G->n_terms + 1, sizeof(double))) && (w->sum = aligned((size_t)n + G->lanes, sizeof(double)));
+       (w->te = aligned((size_t)G->n_terms + 1, sizeof(double))) && (w->sum = aligned((size_t)n + G->lanes, sizeof(double))) &&
+       (w->cs = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) && (w->sn = aligned((size_t)G->n_nodes + G->lanes, sizeof(double)));
   if (!ok) {
     SFX(work_free)(w);
     return 0;
   }
   memcpy(w->theta + n, G->theta_fixed, (size_t)(G->n_nodes - n) * sizeof(double));
+  memset(w->theta, 0, (size_t)n * sizeof(double)); /* padding lanes read up to lanes past n_nodes */
+  memset(w->theta + G->n_nodes, 0, (size_t)G->lanes * sizeof(double));
+  node_sin_cos(w->theta, w->cs, w->sn, n, G->n_nodes + G->lanes); /* the fixed nodes', once */
   return 1;
 }
 
@@ -483,7 +480,7 @@ static double SFX(evaluate)(const ff_graph *G, SFX(work) *w, const REAL *restric
 #pragma omp simd
     for (int i = 0; i < n; i++) th[i] = (double)x[i];
   }
-  double acc = edge_terms(G, th, w->te, w->sum);
+  double acc = edge_terms(G, th, w->cs, w->sn, w->te, w->sum);
   other_terms(G, w->te, w->sum);
   const double *restrict sum = w->sum;
   if (gtd) {
