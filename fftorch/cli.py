@@ -505,12 +505,15 @@ def run() -> None:
     that cannot be flushed (a closed pipe) gives exit code 120, as Python's own exit does.
     The objects that exist at start (torch's modules, about a million) are moved out of the
     garbage collector's reach first (``gc.freeze``): they live as long as the process anyway, and
-    every later full collection would walk them all.
+    every later full collection would walk them all. ``os._exit`` skips ``atexit`` handlers, so
+    the command exits normally under coverage measurement or with ``FFTORCH_FAST_EXIT=0``.
     """
     import gc
 
     gc.freeze()
     code = main()
+    if os.environ.get("FFTORCH_FAST_EXIT", "1") == "0" or "coverage" in sys.modules:
+        sys.exit(code)
     try:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -331,19 +331,12 @@ def _loop_labels(mesh: Mesh, topo: _HalfEdges):
     return loops
 
 
-def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Shortest-path distances from the set ``src`` over undirected edges ``i - j`` of length ``w > 0``.
+SCIPY_NODES = 20000  # from this many nodes shortest_distances hands the distances to scipy
 
-    Returns ``(dist float64 [n], pred int64 [n])``: ``dist`` is inf where unreachable, ``pred[v]``
-    the lowest-index neighbour ``u`` with ``dist[u] + w_uv == dist[v]`` (-1 at sources and
-    unreachable nodes). Vectorised label correcting: each round relaxes the edges out of the nodes
-    whose distance fell in the round before, until none falls. The distances are the exact
-    minimum over paths of their rounded running sums, so they equal Dijkstra's bit for bit
-    (rounding is monotone); only the choice among exactly tied predecessors is this function's.
-    """
-    tail = np.concatenate([i, j]).astype(np.int64)
-    head = np.concatenate([j, i]).astype(np.int64)
-    length = np.concatenate([w, w]).astype(np.float64)
+
+def _label_correcting(n: int, tail: np.ndarray, head: np.ndarray, length: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """Distances from ``src`` over directed edges: rounds relax the edges out of the nodes whose
+    distance fell in the round before, until none falls."""
     order = np.argsort(tail, kind="stable")
     tail, head, length = tail[order], head[order], length[order]
     first = np.searchsorted(tail, np.arange(n + 1))
@@ -358,6 +351,33 @@ def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src:
         to, cand = to[better], cand[better]
         np.minimum.at(dist, to, cand)
         frontier = np.unique(to)
+    return dist
+
+
+def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray, engine: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """Shortest-path distances from the set ``src`` over undirected edges ``i - j`` of length ``w > 0``.
+
+    Returns ``(dist float64 [n], pred int64 [n])``: ``dist`` is inf where unreachable, ``pred[v]``
+    the lowest-index neighbour ``u`` with ``dist[u] + w_uv == dist[v]`` (-1 at sources and
+    unreachable nodes). Vectorised label correcting: each round relaxes the edges out of the nodes
+    whose distance fell in the round before, until none falls. The distances are the exact
+    minimum over paths of their rounded running sums, so they equal Dijkstra's bit for bit
+    (rounding is monotone); only the choice among exactly tied predecessors is this function's.
+    Each round costs a few vectorised passes, and there are about as many rounds as edges on the
+    longest shortest path, so from ``SCIPY_NODES`` nodes on scipy's Dijkstra (whose import costs
+    0.25 s) computes the same distances faster; ``engine`` forces one ("numpy" or "scipy").
+    """
+    tail = np.concatenate([i, j]).astype(np.int64)
+    head = np.concatenate([j, i]).astype(np.int64)
+    length = np.concatenate([w, w]).astype(np.float64)
+    if engine == "scipy" or (engine == "auto" and n >= SCIPY_NODES):
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        adj = coo_matrix((length, (tail, head)), shape=(n, n)).tocsr()
+        dist = dijkstra(adj, directed=True, indices=np.unique(src), min_only=True) if len(src) else np.full(n, np.inf)
+    else:
+        dist = _label_correcting(n, tail, head, length, src)
     tight = np.isfinite(dist[tail]) & (dist[tail] + length == dist[head])
     pred = np.full(n, n, dtype=np.int64)
     np.minimum.at(pred, head[tight], tail[tight])

@@ -151,8 +151,8 @@ def _read_plain_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
     if b"\\\n" in data or b"\\\r" in data:  # line continuation
         return None
     with _gc.paused():  # one list per line: without the pause, full collections cost 10x the parse
-        vertex_rows, face_rows = [], []
-        for line in data.splitlines():  # one mesh file, read once: not a hot path
+        vertex_rows, face_rows, face_lines = [], [], []
+        for number, line in enumerate(data.splitlines(), 1):  # one mesh file, read once: not a hot path
             tokens = line.split(b"#", 1)[0].split()
             if not tokens:
                 continue
@@ -161,21 +161,27 @@ def _read_plain_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
                 vertex_rows.append(tokens[1:])
             elif key == b"f" and len(tokens) == 4:
                 face_rows.append(tokens[1:])
+                face_lines.append(number)
             elif key in _OBJ_SKIPPED or (key in _OBJ_HEADER and not face_rows):
                 continue
             else:
                 return None
     if not vertex_rows or not face_rows:
         return None  # trimesh gives the usual "no triangles" verdict
-    if not b"".join(b"".join(row) for row in face_rows).isdigit():
-        return None  # signs (relative indices), slashes, anything but plain positive integers
+    digits = b"".join(b"".join(row) for row in face_rows)
+    if not digits.isdigit() or max(len(t) for row in face_rows for t in row) > 18:
+        return None  # signs (relative indices), slashes, indices beyond int64: not plain
+    if b"_" in b"".join(b"".join(row) for row in vertex_rows):
+        return None  # 1_0 is a number to Python, not in OBJ
     try:
         vertices = np.array(vertex_rows, dtype=np.float64)
     except ValueError:
         return None
     faces = np.array(face_rows, dtype=np.int64)
-    if (faces == 0).any():
-        _check_obj_face_indices(path)  # raises with the line number
+    zero = (faces == 0).any(axis=1)
+    if zero.any():  # trimesh would read vertex 1
+        line = face_lines[int(np.argmax(zero))]
+        raise MeshError(f"{path}: face indices out of range (line {line} uses index 0; OBJ indices start at 1)")
     return vertices, faces - 1
 
 
@@ -184,9 +190,11 @@ def _check_obj_face_indices(path: str) -> None:
     try:
         with open(path, "rb") as fh:
             for number, line in enumerate(fh, 1):
-                if line.startswith(b"f ") or line.startswith(b"f\t"):
-                    for token in line.split()[1:]:
-                        if token.split(b"/")[0] == b"0":
+                tokens = line.split(b"#", 1)[0].split()
+                if tokens[:1] == [b"f"]:
+                    for token in tokens[1:]:
+                        head = token.split(b"/")[0]
+                        if head.isdigit() and int(head) == 0:
                             raise MeshError(f"{path}: face indices out of range (line {number} uses index 0; OBJ indices start at 1)")
     except OSError as exc:
         raise MeshError(f"{path}: cannot read ({exc.strerror})") from None

@@ -56,3 +56,11 @@ def annulus(n_rings: int = 6, r_in: float = 0.5) -> fftorch.Mesh:
     c = p[tri].mean(axis=1)
     keep = np.hypot(c[:, 0], c[:, 1]) > r_in
     return fftorch.mesh_from_arrays(p, tri[keep], source="annulus")
+
+
+def random_graph(rng, min_nodes: int, max_nodes: int, edges_per_node: int, min_edges: int = 0):
+    """A random multigraph: ``(n, i, j)`` with ``n`` in [min_nodes, max_nodes) and up to
+    ``edges_per_node * n`` edges ``i - j`` (loops and repeats possible)."""
+    n = int(rng.integers(min_nodes, max_nodes))
+    e = int(rng.integers(min_edges, edges_per_node * n))
+    return n, rng.integers(0, n, e), rng.integers(0, n, e)

@@ -319,8 +319,13 @@ def test_command_exits_at_once_with_everything_written(tmp_path, duck):
 
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == "fftorch"]
     assert script.value == "fftorch.cli:run"
-    proc = subprocess.run([sys.executable, "-m", "fftorch", "info", str(duck)], capture_output=True, text=True, timeout=120)
-    assert (proc.returncode, proc.stdout, proc.stderr) == run(["info", duck])
+    expected = run(["info", duck])
+    for fast in ("1", "0"):  # FFTORCH_FAST_EXIT=0: the normal interpreter exit
+        env = {**os.environ, "FFTORCH_FAST_EXIT": fast}
+        proc = subprocess.run([sys.executable, "-m", "fftorch", "info", str(duck)], capture_output=True, text=True, timeout=120, env=env)
+        assert (proc.returncode, proc.stdout, proc.stderr) == expected
+    alive = subprocess.run([sys.executable, "-c", "import fftorch.__main__; print('alive')"], capture_output=True, text=True, timeout=120)
+    assert alive.stdout == "alive\n"  # importing the module runs nothing
     out_sub, out_here = tmp_path / "sub.npz", tmp_path / "here.npz"
     args = ["solve", str(duck), "--batch", "2", "--max-iter", "5", "--backend", "torch", "--quiet"]
     proc = subprocess.run([sys.executable, "-m", "fftorch", *args, "--out", str(out_sub)], capture_output=True, text=True, timeout=120)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import fftorch
-from _meshes import annulus, disk, fan, grid
+from _meshes import annulus, disk, fan, grid, random_graph
 
 
 def naive_primal(mesh):
@@ -212,7 +212,7 @@ def scipy_twist_path(g, h):
 def test_twist_paths_are_scipy_dijkstra_paths(shared_meshes):
     """On every real mesh with holes, both graphs: the same nodes as scipy's Dijkstra gives."""
     checked = 0
-    for path in sorted(shared_meshes.glob("*.obj")):
+    for path in sorted(shared_meshes.glob("*.obj")) + sorted(shared_meshes.glob("*.off")):
         mesh = fftorch.load_mesh(path)
         for kind in ("primal", "dual"):
             g = fftorch.build_graph(mesh, kind)
@@ -232,18 +232,20 @@ def test_shortest_distances_match_dijkstra_exactly():
 
     rng = np.random.default_rng(3)
     for trial in range(60):
-        n = int(rng.integers(2, 300))
-        e = int(rng.integers(1, 4 * n))
-        i, j = rng.integers(0, n, e), rng.integers(0, n, e)
+        n, i, j = random_graph(rng, 2, 300, 4, min_edges=1)
         ok = i != j
         key = np.unique(np.minimum(i[ok], j[ok]) * n + np.maximum(i[ok], j[ok]))
         i, j = key // n, key % n
         # lattice-like lengths on half the trials: many exactly tied paths
         w = rng.integers(1, 4, i.size).astype(float) if trial % 2 else rng.uniform(0.1, 2.0, i.size)
-        src = np.unique(rng.integers(0, n, int(rng.integers(1, 4))))
-        dist, pred = shortest_distances(n, i, j, w, src)
-        ref = dijkstra(coo_matrix((w, (i, j)), shape=(n, n)).tocsr(), directed=False, indices=src, min_only=True)
+        if trial % 7 == 0:  # no edges at all
+            i, j, w = i[:0], j[:0], w[:0]
+        src = rng.integers(0, n, int(rng.integers(1, 4)))  # may repeat a node
+        dist, pred = shortest_distances(n, i, j, w, src, engine="numpy")
+        ref = dijkstra(coo_matrix((w, (i, j)), shape=(n, n)).tocsr(), directed=False, indices=np.unique(src), min_only=True)
         assert np.array_equal(dist, ref)
+        dist_s, pred_s = shortest_distances(n, i, j, w, src, engine="scipy")  # large graphs' engine
+        assert np.array_equal(dist_s, dist) and np.array_equal(pred_s, pred)
         length = {}
         for a, b, c in zip(i.tolist(), j.tolist(), w.tolist()):
             length[a, b] = length[b, a] = c

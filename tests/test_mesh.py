@@ -19,6 +19,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 import fftorch
+from _meshes import random_graph
 from fftorch import MeshError, load_mesh, mesh_from_arrays
 
 # name: (V, F, boundary loops, winding), transcribed from ../shared/meshes/SOURCES.md
@@ -613,20 +614,46 @@ def test_plain_obj_reader_follows_the_format_where_trimesh_misreads(tmp_path, na
 
 @pytest.mark.parametrize("name", sorted(TRIMESH_VARIANTS))
 def test_obj_outside_the_plain_subset_goes_to_trimesh(tmp_mesh, name):
+    """load_mesh gives exactly trimesh's verdict: its mesh when trimesh reads a valid one, else a
+    one-line MeshError naming the file."""
     path = tmp_mesh(f"{name}.obj", TRIMESH_VARIANTS[name])
     assert fftorch.mesh._read_plain_obj(str(path)) is None
     try:
         v, f = trimesh_obj(path)
+        expected = mesh_from_arrays(v, f, source=str(path)) if len(v) and len(f) else None
     except Exception:
-        v = None
-    try:
+        expected = None
+    if expected is None:
+        with pytest.raises(MeshError, match=re.escape(str(path)) + ": "):
+            load_mesh(path)
+    else:
         mesh = load_mesh(path)
-    except MeshError as exc:
-        assert str(exc).startswith(str(path))
-        return
-    assert v is not None  # load_mesh read it, so trimesh did
-    assert np.array_equal(mesh.vertices, v[:, :2])
-    assert mesh.n_faces == len(f)
+        assert np.array_equal(mesh.vertices, expected.vertices) and np.array_equal(mesh.faces, expected.faces)
+
+
+@pytest.mark.parametrize(
+    "text,line",
+    [
+        (SQUARE_OBJ_V + "f 1 2 3\n  f 1 3 00\n", 6),  # indented, 00
+        ((SQUARE_OBJ_V + "f 1 2 3\nf 0 3 4\n").replace("\n", "\r"), 6),  # CR line ends
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1/1 3/1 0/1\n", 6),  # the trimesh path
+    ],
+)
+def test_obj_index_zero_names_its_line(tmp_path, text, line):
+    path = tmp_path / "zero.obj"
+    path.write_bytes(text.encode())
+    with pytest.raises(MeshError, match=re.escape(f"{path}: face indices out of range (line {line} uses index 0")):
+        load_mesh(path)
+
+
+@pytest.mark.parametrize("text", [SQUARE_OBJ_V + "f 1 2 3\nf 1 3 9223372036854775808\n", SQUARE_OBJ_V.replace("v 1 0 0", "v 1_0 0 0") + "f 1 2 3\nf 1 3 4\n"])
+def test_obj_numbers_python_reads_but_obj_does_not(tmp_path, text):
+    """An index beyond int64 and a 1_0 coordinate leave the plain reader (to trimesh's verdict)."""
+    path = tmp_path / "odd.obj"
+    path.write_text(text)
+    assert fftorch.mesh._read_plain_obj(str(path)) is None
+    with pytest.raises(MeshError, match=re.escape(str(path)) + ": "):
+        load_mesh(path)
 
 
 def test_plain_obj_load_imports_neither_trimesh_nor_scipy(shared_meshes):
@@ -643,9 +670,8 @@ def test_plain_obj_load_imports_neither_trimesh_nor_scipy(shared_meshes):
 def test_component_roots_match_scipy():
     rng = np.random.default_rng(7)
     for _ in range(200):
-        n = int(rng.integers(1, 120))
-        e = int(rng.integers(0, 2 * n))
-        i, j = rng.integers(0, n, e), rng.integers(0, n, e)
+        n, i, j = random_graph(rng, 1, 120, 2)
+        e = len(i)
         root = fftorch.mesh.component_roots(n, i, j)
         k, label = connected_components(coo_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
         assert (root == np.arange(n)).sum() == k

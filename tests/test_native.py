@@ -81,7 +81,7 @@ MESH_KINDS = [("duck", "primal"), ("duck", "dual"), ("rocker_arm_profile", "prim
 def test_energy_matches_torch(name, kind):
     g, objective, _, x = problem(name, kind, range(4))
     x = x.clone()
-    x[2, 5] = 3e7  # a huge angle takes the libm path (checked against long double below)
+    x[2, 5] = 3e7  # a huge angle takes the libm path (checked against a 30-digit reference below)
     f_ref, g_ref = objective(x)
     f, grad = _native.energy_and_grad_free(g, x)
     assert f.dtype == torch.float64 and grad.dtype == torch.float64

@@ -453,7 +453,8 @@ static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
   for (int k = 0; ok && k <= m; k++) ok = (w->S[k] = aligned(n, sizeof(REAL))) && (w->Y[k] = aligned(n, sizeof(REAL)));
   const int m1 = m > 0 ? m : 1;
   ok = ok && (w->ring = calloc(m1, sizeof(int))) && (w->rho = calloc(m1, sizeof(REAL))) && (w->al = calloc(m1, sizeof(REAL)));
-  /* padding lanes read theta up to n_free + lanes past a class and write sum as far */
+  /* padding lanes read cs and sn up to lanes past a class (theta, cs, sn: n_nodes + lanes, zeroed)
+   * and write sum as far */
   ok = ok && (w->theta = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) &&
        (w->te = aligned((size_t)G->n_terms + 1, sizeof(double))) && (w->sum = aligned((size_t)n + G->lanes, sizeof(double))) &&
        (w->cs = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) && (w->sn = aligned((size_t)G->n_nodes + G->lanes, sizeof(double)));
@@ -462,8 +463,6 @@ static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
     return 0;
   }
   memcpy(w->theta + n, G->theta_fixed, (size_t)(G->n_nodes - n) * sizeof(double));
-  memset(w->theta, 0, (size_t)n * sizeof(double)); /* padding lanes read up to lanes past n_nodes */
-  memset(w->theta + G->n_nodes, 0, (size_t)G->lanes * sizeof(double));
   node_sin_cos(w->theta, w->cs, w->sn, n, G->n_nodes + G->lanes); /* the fixed nodes', once */
   return 1;
 }
