@@ -27,3 +27,11 @@ def rowsum(x: torch.Tensor) -> torch.Tensor:
 def rowdot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Row-wise dot product ``[B, n], [B, n] -> [B]`` (see :func:`rowsum`)."""
     return rowsum(a * b)
+
+
+def rowamax(x: torch.Tensor) -> torch.Tensor:
+    """``max |x|`` per row, ``[B, n] -> [B]`` in float64 (0 for empty rows; a max is exact, so it
+    never depends on the other rows)."""
+    if x.shape[1] == 0:
+        return torch.zeros(x.shape[0], dtype=torch.float64, device=x.device)
+    return x.abs().amax(dim=1).double()

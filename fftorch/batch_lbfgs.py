@@ -29,7 +29,7 @@ import time
 
 import torch
 
-from ._rows import rowdot, rowsum
+from ._rows import rowamax, rowdot, rowsum
 from .optim import STATUS, LBFGSOptions, OptimizeResult
 
 __all__ = ["lbfgs", "auto_chunk_size"]
@@ -236,7 +236,7 @@ class _Run:
             self.head.index_fill_(0, use, self.head0 if self.uniform else 0)
             self.d.index_fill_(0, use, 0)
             # torch.optim.LBFGS returns at once when the start is already optimal
-            gmax = self._gmax(g)
+            gmax = rowamax(g)
             status = torch.where(gmax <= self.opt.tolerance_grad, GRAD, RUNNING)
             status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)  # amax keeps NaN/inf
             full = torch.full((self.rows.numel(),), RUNNING, dtype=torch.int64, device=self.device)
@@ -253,7 +253,7 @@ class _Run:
             rows = self.rows[idx]
             self.out_x.index_copy_(0, rows, self.x[idx])
             self.out_f.index_copy_(0, rows, self.f[idx])
-            self.out_gnorm.index_copy_(0, rows, self._gmax(self.g[idx]))
+            self.out_gnorm.index_copy_(0, rows, rowamax(self.g[idx]))
             self.out_nit.index_copy_(0, rows, self.nit[idx])
             self.out_nfev.index_copy_(0, rows, self.nfev[idx])
             self.out_status.index_copy_(0, rows, status[idx])
@@ -268,9 +268,6 @@ class _Run:
             setattr(self, name, getattr(self, name).index_select(0, keep))
         for name in self.HISTORY:
             setattr(self, name, getattr(self, name).index_select(1, keep))
-
-    def _gmax(self, g: torch.Tensor) -> torch.Tensor:
-        return g.abs().amax(dim=1).double() if self.n else torch.zeros(g.shape[0], dtype=torch.float64, device=g.device)
 
     # -- main loop ------------------------------------------------------------------------------
     def result(self) -> OptimizeResult:
@@ -388,9 +385,9 @@ class _Run:
         self.f = torch.where(live, f_new, self.f)
         self.g = g_new  # equals the old g on rows that were not evaluated
         # stopping tests, in torch's order, for rows that took a step
-        gmax = self._gmax(self.g)
+        gmax = rowamax(self.g)
         # max |t d| = |t| max |d| exactly (rounding is monotone), without a pass over t * d
-        step = (self._gmax(self.d).to(self.dtype) * self.t.to(self.dtype).abs()).double()
+        step = (rowamax(self.d).to(self.dtype) * self.t.to(self.dtype).abs()).double()
         tests = [
             (self.nit >= opt.max_iter, MAX_ITER),
             (self.nfev >= opt.eval_limit, MAX_EVAL),
@@ -448,7 +445,7 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
     w, dt, dev = x.shape[0], x.dtype, x.device
     n = x.shape[1]
     f64 = dict(dtype=torch.float64, device=dev)
-    d_norm = d.abs().amax(dim=1).double() if n else torch.zeros_like(f)
+    d_norm = rowamax(d)
     f_new, g_new = f_new.clone(), g_new.clone()
     evals = torch.zeros(w, dtype=torch.int64, device=dev)
     ls_iter = torch.zeros(w, dtype=torch.int64, device=dev)

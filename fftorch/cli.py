@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
-from pathlib import Path
+
+from ._io import atomic_write
 
 __all__ = ["main"]
 
@@ -206,22 +206,6 @@ def _check_out(path: str, suffix: str) -> str:
     return path
 
 
-def atomic_write(path: str, write) -> None:
-    """Call ``write(fileobj)`` on a temporary file beside ``path``, then rename it over ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _cmd_solve(args) -> None:
     import numpy as np
     import torch
@@ -383,12 +367,8 @@ def _cmd_sweep(args) -> None:
 
 def _cmd_stats(args) -> None:
     from .figures import draw_histograms
-    from .stats import summarize, summary_markdown
-    from .sweep import _atomic_bytes, read_rows
-
-    import json
-
-    from .sweep import config_from_folder, plan
+    from .stats import summarize, write_summary
+    from .sweep import config_from_folder, plan, read_rows
 
     config = config_from_folder(args.dir)
     rows = read_rows(args.dir)
@@ -398,8 +378,7 @@ def _cmd_stats(args) -> None:
     if len(rows) < planned:
         print(f"warning: {args.dir}: incomplete sweep ({len(rows)} of {planned} rows); statistics of the rows so far", file=sys.stderr)
     summary = summarize(rows)
-    _atomic_bytes(Path(args.dir) / "summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
-    _atomic_bytes(Path(args.dir) / "summary.md", (summary_markdown(summary) + "\n").encode())
+    write_summary(args.dir, summary)
     plots = draw_histograms(summary, args.dir, fmt=args.format)
     print(f"wrote {os.path.join(args.dir, 'summary.json')}, summary.md and {len(plots)} histogram plot(s) in {os.path.join(args.dir, 'figures')}")
 

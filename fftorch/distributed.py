@@ -40,16 +40,16 @@ def in_torchrun() -> bool:
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ
 
 
-def unit_costs(config, units) -> list[float]:
-    """Cost of each unit: nodes of its graph times its number of seeds (mesh sizes from the files)."""
+def unit_costs(config, units, meshes: dict | None = None) -> list[float]:
+    """Cost of each unit: nodes of its graph times its number of seeds (``meshes``: the loaded
+    meshes by name; default: read from the files)."""
     from .mesh import load_mesh
 
-    sizes = {}
-    paths = dict(zip(config.mesh_names, config.meshes))
-    for name in dict.fromkeys(u.mesh for u in units):
-        m = load_mesh(paths[name])
-        sizes[(name, "primal")], sizes[(name, "dual")] = m.n_vertices, m.n_faces
-    return [float(sizes[(u.mesh, u.graph)] * len(u.seeds)) for u in units]
+    if meshes is None:
+        paths = dict(zip(config.mesh_names, config.meshes))
+        meshes = {name: load_mesh(paths[name]) for name in dict.fromkeys(u.mesh for u in units)}
+    size = {"primal": lambda m: m.n_vertices, "dual": lambda m: m.n_faces}
+    return [float(size[u.graph](meshes[u.mesh]) * len(u.seeds)) for u in units]
 
 
 def assign(costs: list[float], world_size: int) -> list[list[int]]:
@@ -79,7 +79,8 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
     """
     import torch.distributed as dist
 
-    from .sweep import SweepError, done_keys, finalize, plan, prepare_folder, sweep
+    from .mesh import load_mesh
+    from .sweep import SweepError, complete_keys, finalize, pending, plan, prepare_folder, sweep
 
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     local = int(os.environ.get("LOCAL_RANK", rank))
@@ -113,10 +114,10 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
         message = [None]
         if rank == 0:
             try:
-                prepare_folder(config, out, device=device, batch=batch, extra={"world_size": world, "backend": backend})
-                done = done_keys(out)
-                units = [u for u in plan(config) if any(k not in done for k in u.keys())]
-                parts = assign(unit_costs(config, units), world)
+                meshes = {name: load_mesh(path) for name, path in zip(config.mesh_names, config.meshes)}  # once
+                prepare_folder(config, out, device=device, batch=batch, extra={"world_size": world, "backend": backend}, meshes=meshes)
+                units = [u for u, _ in pending(plan(config), complete_keys(out, config))]  # as sweep() decides
+                parts = assign(unit_costs(config, units, meshes), world)
                 message = [{"units": [[units[k].index for k in p] for p in parts]}]
             except (OSError, ValueError) as exc:
                 message = [{"error": str(exc)}]

@@ -67,13 +67,6 @@ def thin(pos: np.ndarray, max_points: int, area: float | None = None) -> np.ndar
     return np.sort(first)
 
 
-def _boundary_segments(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    b = uniq[counts == 1]
-    return vertices[b][:, :, :2]
-
-
 def _cross_segments(pos: np.ndarray, theta: np.ndarray, half: float) -> np.ndarray:
     segs = []
     for k in range(2):
@@ -83,23 +76,39 @@ def _cross_segments(pos: np.ndarray, theta: np.ndarray, half: float) -> np.ndarr
     return np.concatenate(segs)
 
 
-def _panel(ax, graph, mesh, theta, sing_cycle, sing_index, caption, max_crosses):
-    from matplotlib.collections import LineCollection
-
+def _layout(graph, mesh, max_crosses: int) -> dict:
+    """What every panel of one graph shares: node and cycle positions, the thinned crosses, the
+    boundary outline, the mesh wireframe (small meshes) and the axis limits."""
     from .mesh import signed_areas
+    from .shapes import _boundary_loops
 
     pos = graph.pos.detach().cpu().double().numpy()
     v = mesh.vertices[:, :2]
-    if mesh.n_faces <= 6000:
-        ax.triplot(v[:, 0], v[:, 1], mesh.faces, color="0.85", linewidth=0.25, zorder=0)
     area = float(np.abs(signed_areas(mesh.vertices, mesh.faces)).sum())
     keep = thin(pos, max_crosses, area)
-    lo, hi = pos.min(0), pos.max(0)
-    spacing = math.sqrt(area / max(len(keep), 1))
-    crosses = _cross_segments(pos[keep], theta[keep].astype(np.float64), 0.38 * spacing)
+    pad = 0.03 * float(max(pos.max(0) - pos.min(0)))
+    return {
+        "pos": pos[keep],
+        "keep": keep,
+        "half": 0.38 * math.sqrt(area / max(len(keep), 1)),
+        "outline": v[_boundary_loops(mesh.faces, mesh.n_vertices)[0]],
+        "wire": (v, mesh.faces) if mesh.n_faces <= 6000 else None,
+        "cycle_pos": graph.cycle_pos.detach().cpu().double().numpy(),
+        "xlim": (v[:, 0].min() - pad, v[:, 0].max() + pad),
+        "ylim": (v[:, 1].min() - pad, v[:, 1].max() + pad),
+    }
+
+
+def _panel(ax, layout: dict, theta, sing_cycle, sing_index, caption):
+    from matplotlib.collections import LineCollection
+
+    if layout["wire"] is not None:
+        v, faces = layout["wire"]
+        ax.triplot(v[:, 0], v[:, 1], faces, color="0.85", linewidth=0.25, zorder=0)
+    crosses = _cross_segments(layout["pos"], theta[layout["keep"]].astype(np.float64), layout["half"])
     ax.add_collection(LineCollection(crosses, colors="0.2", linewidths=0.6, zorder=1))
-    ax.add_collection(LineCollection(_boundary_segments(mesh.vertices, mesh.faces), colors="black", linewidths=1.2, zorder=2))
-    cpos = graph.cycle_pos.detach().cpu().double().numpy()
+    ax.add_collection(LineCollection(layout["outline"], colors="black", linewidths=1.2, zorder=2))
+    cpos = layout["cycle_pos"]
     for sign, colour, marker, label in ((1, POSITIVE, "o", "+1/4"), (-1, NEGATIVE, "s", "-1/4")):
         sel = np.sign(sing_index) == sign
         if sel.any():
@@ -107,9 +116,8 @@ def _panel(ax, graph, mesh, theta, sing_cycle, sing_index, caption, max_crosses)
             p = cpos[sing_cycle[sel]]
             ax.scatter(p[:, 0], p[:, 1], s=np.where(big, 90, 36), c=colour, marker=marker, edgecolors="white", linewidths=0.6, zorder=3, label=label)
     ax.set_aspect("equal")
-    pad = 0.03 * float(max(hi - lo))
-    ax.set_xlim(v[:, 0].min() - pad, v[:, 0].max() + pad)
-    ax.set_ylim(v[:, 1].min() - pad, v[:, 1].max() + pad)
+    ax.set_xlim(*layout["xlim"])
+    ax.set_ylim(*layout["ylim"])
     ax.set_xticks([])
     ax.set_yticks([])
     ax.set_xlabel(caption, fontsize=8)
@@ -156,7 +164,7 @@ def draw_fields(
     width = 4.2 if aspect < 0.7 else 3.6
     fig, axes = plt.subplots(len(rows), len(columns), figsize=(width * len(columns), (width * aspect + 0.7) * len(rows) + 0.5), squeeze=False)
     for i, kind in enumerate(rows):
-        graph = build_graph(m, kind)
+        layout = _layout(build_graph(m, kind), m, max_crosses)
         for j, col in enumerate(columns):
             f = load_fields(out_dir, mesh, kind, col)
             counts = np.bincount(f["sing_row"], minlength=len(f["seeds"]))
@@ -173,7 +181,7 @@ def draw_fields(
             sel = f["sing_row"] == k
             idx = f["sing_index"][sel].astype(np.int64)
             caption = f"E = {float(f['energy'][k]):.2f}, {int(sel.sum())} singularities (+{int((idx > 0).sum())}/-{int((idx < 0).sum())}){which}"
-            _panel(axes[i, j], graph, m, f["theta"][k], f["sing_cycle"][sel], idx, caption, max_crosses)
+            _panel(axes[i, j], layout, f["theta"][k], f["sing_cycle"][sel], idx, caption)
             if i == 0:
                 axes[i, j].set_title(_column_title(col), fontsize=10)
             if j == 0:
@@ -190,12 +198,8 @@ def draw_fields(
     fig.suptitle(f"{mesh}: cross fields and singularities", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     if path is None:
-        (out_dir / "figures").mkdir(exist_ok=True)
         path = out_dir / "figures" / f"fields_{mesh}.{fmt}"
-    path = Path(path)
-    _save(fig, path, dpi)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi)
 
 
 def _column_title(run: str) -> str:
@@ -208,12 +212,15 @@ def _column_title(run: str) -> str:
     return f"{name}, {start}" + (f" ({params})" if params else "")
 
 
-def _save(fig, path: Path, dpi: int) -> None:
-    import os
+def _save(fig, path: Path, dpi: int) -> Path:
+    """Write ``fig`` to ``path`` atomically (its folder created), close it, return the path."""
+    from ._io import atomic_write
 
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
-    os.replace(tmp, path)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda fh: fig.savefig(fh, dpi=dpi, format=path.suffix.lstrip(".") or "png"))
+    _plt().close(fig)
+    return path
 
 
 def draw_histograms(summary: dict, out_dir, *, fmt: str = "png", dpi: int = 130) -> list[Path]:
@@ -221,7 +228,6 @@ def draw_histograms(summary: dict, out_dir, *, fmt: str = "png", dpi: int = 130)
     (``out_dir/figures/hist_MESH.FMT``)."""
     plt = _plt()
     out_dir = Path(out_dir)
-    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
     paths = []
     meshes = list(dict.fromkeys(g["mesh"] for g in summary["groups"]))
     for mesh in meshes:
@@ -244,8 +250,5 @@ def draw_histograms(summary: dict, out_dir, *, fmt: str = "png", dpi: int = 130)
             ax.set_ylabel("share of seeds")
             ax.legend(fontsize=7, frameon=False)
         fig.tight_layout()
-        path = out_dir / "figures" / f"hist_{mesh}.{fmt}"
-        _save(fig, path, dpi)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(_save(fig, out_dir / "figures" / f"hist_{mesh}.{fmt}", dpi))
     return paths

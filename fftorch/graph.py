@@ -70,7 +70,7 @@ class Graph:
     cycle_of: torch.Tensor
     loops: tuple
     twist_paths: tuple
-    cycle_site: torch.Tensor | None = None
+    cycle_site: torch.Tensor
     mesh: Mesh | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 

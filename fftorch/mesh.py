@@ -180,9 +180,12 @@ def _read_plain_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
     faces = np.array(face_rows, dtype=np.int64)
     zero = (faces == 0).any(axis=1)
     if zero.any():  # trimesh would read vertex 1
-        line = face_lines[int(np.argmax(zero))]
-        raise MeshError(f"{path}: face indices out of range (line {line} uses index 0; OBJ indices start at 1)")
+        raise _index_zero(path, face_lines[int(np.argmax(zero))])
     return vertices, faces - 1
+
+
+def _index_zero(path: str, line: int) -> MeshError:
+    return MeshError(f"{path}: face indices out of range (line {line} uses index 0; OBJ indices start at 1)")
 
 
 def _check_obj_face_indices(path: str) -> None:
@@ -195,7 +198,7 @@ def _check_obj_face_indices(path: str) -> None:
                     for token in tokens[1:]:
                         head = token.split(b"/")[0]
                         if head.isdigit() and int(head) == 0:
-                            raise MeshError(f"{path}: face indices out of range (line {number} uses index 0; OBJ indices start at 1)")
+                            raise _index_zero(path, number)
     except OSError as exc:
         raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
 

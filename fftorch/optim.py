@@ -178,13 +178,13 @@ def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> Opti
     # torch.optim.LBFGS does not say why it stopped: label in the order of its tests
     if not finite:
         code = 5
-    elif nit == 0 and (grad.abs().max() if grad.numel() else 0.0) <= options.tolerance_grad:
+    elif nit == 0 and gmax.max() <= options.tolerance_grad:
         code = 0  # optimal at the start
     elif nit >= options.max_iter:
         code = 2
     elif nfev >= options.eval_limit:
         code = 3
-    elif (grad.abs().max() if grad.numel() else 0.0) <= options.tolerance_grad:
+    elif gmax.max() <= options.tolerance_grad:
         code = 0
     else:
         code = 1

@@ -42,18 +42,16 @@ import math
 import numpy as np
 import torch
 
-from ._rows import rowdot
+from ._rows import rowamax, rowdot
+from .batch_lbfgs import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING
 from .batch_lbfgs import lbfgs as _lbfgs
 from .energy import hessian_operator
+from .external import SCIPY_STOPPING
 from .graph import Graph
-from .optim import STATUS, LBFGSOptions, OptimizeResult, field_objective
+from .optim import LBFGSOptions, OptimizeResult, field_objective
 
 __all__ = ["OPTIMIZERS", "DEFAULTS", "smoothing_classes", "free_colouring"]
 
-RUNNING = -1
-GRAD, CHANGE, MAX_ITER, MAX_EVAL, LS_FAILED, NON_FINITE = (
-    STATUS.index(name) for name in ("converged_grad", "converged_change", "max_iter", "max_eval", "line_search_failed", "non_finite")
-)
 
 SMOOTH_MODES = ("jacobi", "gauss-seidel")
 
@@ -64,7 +62,7 @@ DEFAULTS = {
     "adam": dict(lr=0.01, iters=2000),
     "smooth": dict(mode="gauss-seidel", iters=5000, tol=1e-9),
     "newton": dict(max_iter=200, cg_iter=50),
-    "scipy-lbfgsb": dict(ftol=2.2e-9, gtol=1e-5, maxls=20),
+    "scipy-lbfgsb": dict(SCIPY_STOPPING),
 }
 
 ARMIJO_C1 = 1e-4  # newton: sufficient decrease constant
@@ -109,11 +107,6 @@ def _check(graph: Graph, x0: torch.Tensor, options) -> LBFGSOptions:
     if not isinstance(options, LBFGSOptions):
         raise TypeError(f"options must be a fftorch.LBFGSOptions, got {type(options).__name__}")
     return options
-
-
-def _gmax(g: torch.Tensor) -> torch.Tensor:
-    """float64 ``[B]`` ``max |g|`` over a row (0 for empty rows)."""
-    return g.abs().amax(dim=1).double() if g.shape[1] else torch.zeros(g.shape[0], dtype=torch.float64, device=g.device)
 
 
 class _Outputs:
@@ -231,7 +224,7 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
             break
         xa = x.detach().index_select(0, idx)
         f, g = _evaluate(objective, xa)
-        gmax = _gmax(g)
+        gmax = rowamax(g)
         status = torch.where(gmax <= options.tolerance_grad, GRAD, RUNNING)
         if k == iters:
             status = torch.where(status == RUNNING, MAX_ITER, status)
@@ -411,9 +404,9 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
             x = theta[idx][:, free]
             f, g = _evaluate(objective, x)
             status = torch.where(done[idx], CHANGE, MAX_ITER)
-            status = torch.where(torch.isfinite(f) & torch.isfinite(_gmax(g)), status, NON_FINITE)
+            status = torch.where(torch.isfinite(f) & torch.isfinite(rowamax(g)), status, NON_FINITE)
             k = torch.full_like(idx, nit)
-            out.write(seeds[idx], x, f, _gmax(g), k, k + 1, status)
+            out.write(seeds[idx], x, f, rowamax(g), k, k + 1, status)
             keep = torch.nonzero(~fin).reshape(-1)
             seeds, theta, c, s = seeds[keep], theta[keep], c[keep], s[keep]
     return out.result()
@@ -484,14 +477,14 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     f, g = _evaluate(objective, x)
     nit = torch.zeros(seeds.numel(), dtype=torch.int64, device=dev)
     nfev = torch.ones_like(nit)
-    gmax = _gmax(g)
+    gmax = rowamax(g)
     status = torch.where(gmax <= options.tolerance_grad, GRAD, RUNNING)
     status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
     while True:
         fin = status != RUNNING
         idx = torch.nonzero(fin).reshape(-1)  # one host sync per iteration
         if idx.numel():
-            out.write(seeds[idx], x[idx], f[idx], _gmax(g[idx]), nit[idx], nfev[idx], status[idx])
+            out.write(seeds[idx], x[idx], f[idx], rowamax(g[idx]), nit[idx], nfev[idx], status[idx])
             keep = torch.nonzero(~fin).reshape(-1)
             seeds, x, f, g, nit, nfev = seeds[keep], x[keep], f[keep], g[keep], nit[keep], nfev[keep]
         if seeds.numel() == 0:
@@ -534,8 +527,8 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
         f_prev = f
         f = torch.where(stepped, f_new, f)
         g = torch.where(stepped[:, None], g_new, g)
-        gmax = _gmax(g)
-        step = _gmax(d) * t
+        gmax = rowamax(g)
+        step = rowamax(d) * t
         status = torch.full((w,), RUNNING, dtype=torch.int64, device=dev)
         tests = [
             (no_descent, CHANGE),
@@ -607,7 +600,7 @@ def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = 
 
     Uses ``options.history_size`` (>= 1) and ``options.max_iter``.
     """
-    from .external import numpy_objective, scipy_lbfgsb_runs, scipy_status
+    from .external import scipy_lbfgsb_runs, scipy_status
 
     options = _check(graph, x0, options)
     p = _params("scipy-lbfgsb", params)
@@ -620,8 +613,7 @@ def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = 
     )
     x_np = x0.detach().cpu().double().numpy()
     runs = scipy_lbfgsb_runs(graph, x_np, history=options.history_size, max_iter=options.max_iter, **stopping)
-    fg = numpy_objective(graph)
-    final = [fg(r.x) for r in runs]  # fun/grad of the returned x (one more evaluation, not counted)
+    final = [(float(r.fun), r.jac) for r in runs]  # SciPy's fun and jac are those of r.x
     f64 = dict(dtype=torch.float64, device=x0.device)
     i64 = dict(dtype=torch.int64, device=x0.device)
     return OptimizeResult(

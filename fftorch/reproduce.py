@@ -8,13 +8,12 @@ and ends with ``report.md``: the figures, the tables, and the study's observatio
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .stats import bootstrap_diff_ci, group_rows, summarize, summary_markdown
+from .stats import bootstrap_diff_ci, group_rows, summarize, summary_markdown, write_summary
 
 __all__ = ["MESHES", "RUNS", "reproduce", "observations"]
 
@@ -48,11 +47,10 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
         g = described.get((mesh, kind, "dedicated", ""))
         return None if g is None else int(g["mean"])
 
-    def verdict(cases):
+    def observation(claim, criterion, cases):
         flags = [c["held"] for c in cases]
-        if not flags:
-            return None
-        return "yes" if all(flags) else ("no" if not any(flags) else "partly")
+        held = None if not flags else ("yes" if all(flags) else ("no" if not any(flags) else "partly"))
+        return {"claim": claim, "criterion": criterion, "cases": cases, "held": held}
 
     out = []
     # 1. primal, random starts: close to the dedicated topology
@@ -70,12 +68,11 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             }
         )
     out.append(
-        {
-            "claim": "Primal graph: L-BFGS from random starts finds a topology close to the dedicated solver's",
-            "criterion": "mean singularity count within max(2, 25%) of the dedicated count",
-            "cases": cases,
-            "held": verdict(cases),
-        }
+        observation(
+            "Primal graph: L-BFGS from random starts finds a topology close to the dedicated solver's",
+            "mean singularity count within max(2, 25%) of the dedicated count",
+            cases,
+        )
     )
     # 2. dual, random starts: far from it, and worse than primal
     cases = []
@@ -96,12 +93,11 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             }
         )
     out.append(
-        {
-            "claim": "Dual graph: L-BFGS from random starts stays far from the dedicated topology (and worse than on the primal graph)",
-            "criterion": "the interval of (dual count - dedicated) lies above max(2, 25%), and the interval of dual - primal above 0",
-            "cases": cases,
-            "held": verdict(cases),
-        }
+        observation(
+            "Dual graph: L-BFGS from random starts stays far from the dedicated topology (and worse than on the primal graph)",
+            "the interval of (dual count - dedicated) lies above max(2, 25%), and the interval of dual - primal above 0",
+            cases,
+        )
     )
     # 3. worse on the finer mesh (duck fine vs coarse)
     cases = []
@@ -123,12 +119,11 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
             }
         )
     out.append(
-        {
-            "claim": "Dual graph: the failure grows with resolution (more excess singularities on the fine duck)",
-            "criterion": "interval of (fine excess - coarse excess) above 0",
-            "cases": cases,
-            "held": verdict(cases),
-        }
+        observation(
+            "Dual graph: the failure grows with resolution (more excess singularities on the fine duck)",
+            "interval of (fine excess - coarse excess) above 0",
+            cases,
+        )
     )
     # 4. front start equal to dedicated
     cases = []
@@ -149,12 +144,11 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
                 }
             )
     out.append(
-        {
-            "claim": "L-BFGS from the advancing front gives the dedicated solver's topology",
-            "criterion": "the same singularities count, by sign, and the same twist as the dedicated solution (cases within max(2, 25%) are marked similar)",
-            "cases": cases,
-            "held": verdict(cases),
-        }
+        observation(
+            "L-BFGS from the advancing front gives the dedicated solver's topology",
+            "the same singularities count, by sign, and the same twist as the dedicated solution (cases within max(2, 25%) are marked similar)",
+            cases,
+        )
     )
     # 5. ring: L-BFGS from zero keeps the wrong global topology
     cases = []
@@ -175,14 +169,13 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
                 }
             )
     out.append(
-        {
-            "claim": "Ring: L-BFGS from the zero field cannot undo its global topology: the constant field's missing rotation "
+        observation(
+            "Ring: L-BFGS from the zero field cannot undo its global topology: the constant field's missing rotation "
             "around the hole stays as singularities near both boundaries (MATH.md section 5)",
-            "criterion": "the zero start ends with more singularities than the dedicated solution (the twist along the "
+            "the zero start ends with more singularities than the dedicated solution (the twist along the "
             "hole-to-outside path is reported too; it is the same for both starts)",
-            "cases": cases,
-            "held": verdict(cases),
-        }
+            cases,
+        )
     )
     return out
 
@@ -236,7 +229,8 @@ def reproduce(
 
     from .cli import resolve_mesh_path
     from .figures import draw_fields, draw_histograms
-    from .sweep import SweepConfig, _atomic_bytes, read_rows, sweep
+    from ._io import atomic_text
+    from .sweep import SweepConfig, read_rows, sweep
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -251,8 +245,7 @@ def reproduce(
     summary = summarize(rows)
     obs = observations(rows, summary)
     summary["observations"] = obs
-    _atomic_bytes(out / "summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
-    _atomic_bytes(out / "summary.md", (summary_markdown(summary) + "\n").encode())
+    write_summary(out, summary)
     hists = {p.stem[len("hist_") :]: p for p in draw_histograms(summary, out, fmt=fmt)}
     figures = {}
     for mesh in config.mesh_names:
@@ -271,6 +264,6 @@ def reproduce(
         "out": out,
     }
     report = out / "report.md"
-    _atomic_bytes(report, (report_markdown(summary, obs, figures, meta) + "\n").encode())
+    atomic_text(report, report_markdown(summary, obs, figures, meta) + "\n")
     log(f"wrote {report} ({seconds:.1f} s in all)")
     return report

@@ -34,9 +34,10 @@ Everything is deterministic: the same arguments give bit-identical arrays.
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
+
+from ._io import atomic_text
 
 __all__ = [
     "SHAPES",
@@ -806,14 +807,4 @@ def write_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, 
     fmt = f"%.{int(digits)}g"
     text = (f"v {fmt} {fmt} 0\n" * len(v)) % tuple(v.ravel().tolist())
     text += ("f %d %d %d\n" * len(f)) % tuple(f.ravel().tolist())
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".obj", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="ascii", newline="\n") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp creates the file private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_text(path, text)

@@ -20,6 +20,8 @@ from __future__ import annotations
 import hashlib
 from collections import Counter
 
+from pathlib import Path
+
 import numpy as np
 
 __all__ = ["bootstrap_mean_ci", "bootstrap_diff_ci", "describe", "compare", "group_rows", "summarize", "summary_markdown"]
@@ -178,6 +180,14 @@ def summarize(rows, *, n_boot: int = N_BOOT, level: float = LEVEL) -> dict:
 
 def _fmt_hist(h: dict) -> str:
     return " ".join(f"{k}:{v}" for k, v in h.items())
+
+
+def write_summary(folder, summary: dict) -> None:
+    """``summary.json`` (strict JSON) and ``summary.md`` (:func:`summary_markdown`) in ``folder``."""
+    from ._io import atomic_json, atomic_text
+
+    atomic_json(Path(folder) / "summary.json", summary)
+    atomic_text(Path(folder) / "summary.md", summary_markdown(summary) + "\n")
 
 
 def summary_markdown(summary: dict) -> str:

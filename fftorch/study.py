@@ -19,12 +19,13 @@ statistics, plots and ``OUT/report.md`` with one paragraph per finding, written 
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ._io import atomic_json, atomic_text
 
 __all__ = ["STUDIES", "run_study"]
 
@@ -56,23 +57,16 @@ def _history_runs() -> list[str]:
 OPTIMIZER_RUNS = ("dedicated", "lbfgs:random", "gd:random", "adam:random", "smooth:random", "newton:random", "scipy-lbfgsb:random")
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    from .sweep import _atomic_bytes
-
-    _atomic_bytes(path, text.encode())
-
-
 def _plt():
     from .figures import _plt as plt
 
     return plt()
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, out: Path, name: str) -> Path:
     from .figures import _save as save
 
-    save(fig, path, 130)
-    return path
+    return save(fig, out / "figures" / name, 130)
 
 
 def _sweep(config, out: Path, *, batch, device, progress, log):
@@ -175,9 +169,7 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
         ax.set_title(f"{kind} graph (dotted: dedicated)", fontsize=10)
         ax.legend(fontsize=8, frameon=False)
     fig.tight_layout()
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    plot = _save(fig, out / "figures" / "history.png")
-    plt.close(fig)
+    plot = _save(fig, out, "history.png")
 
     paras = []
     for mesh, kind, c, gd, rho, mean, ded in findings:
@@ -234,9 +226,7 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
         ax.set_title(f"{kind} graph, random starts", fontsize=10)
         ax.legend(fontsize=8, frameon=False)
     fig.tight_layout()
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    plot = _save(fig, out / "figures" / "optimizers.png")
-    plt.close(fig)
+    plot = _save(fig, out, "optimizers.png")
 
     def cmp(mesh, kind, a, b):
         ga, gb = groups[(mesh, kind) + tuple(a.split(":"))], groups[(mesh, kind) + tuple(b.split(":"))]
@@ -317,9 +307,7 @@ def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VER
                 h = RESOLUTION_SHAPES[shape] / math.sqrt(factor)
                 v, f = generate_mesh(shape, h)
                 m = mesh_from_arrays(v, f, source=str(path))
-                tmp = path.with_name(f".tmp-{path.name}")
-                write_obj(str(tmp), m.vertices, m.faces)
-                tmp.replace(path)
+                write_obj(str(path), m.vertices, m.faces)  # atomic
                 log(f"generated {path.name}: h = {h:.4f}, {m.n_vertices} vertices, {m.n_faces} triangles")
             paths.append(str(path))
     return paths
@@ -352,7 +340,9 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
                 f["sing_index"].astype(np.int64)
             )
             d = torch.cat(opposite_distances(index, g)).numpy()
-            dist[(mesh, kind)] = (g.n_nodes, d[np.isfinite(d)], g.n_cycles)
+            d = d[np.isfinite(d)]
+            quartiles = np.quantile(d, [0.25, 0.5, 0.75]) if d.size else np.full(3, np.nan)
+            dist[(mesh, kind)] = (g.n_nodes, quartiles, g.n_cycles)
     plt = _plt()
     fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.2))
     table = [
@@ -370,9 +360,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             err = _yerr(gs)
             axes[0, col].errorbar(nodes, mean, yerr=err, marker="o", capsize=3, label=f"{shape} L-BFGS")
             axes[0, col].plot(nodes, ded, linestyle=":", color=axes[0, col].lines[-1].get_color(), label=f"{shape} dedicated")
-            med = np.array([np.median(dist[(n, kind)][1]) if dist[(n, kind)][1].size else np.nan for n in names])
-            q1 = np.array([np.quantile(dist[(n, kind)][1], 0.25) if dist[(n, kind)][1].size else np.nan for n in names])
-            q3 = np.array([np.quantile(dist[(n, kind)][1], 0.75) if dist[(n, kind)][1].size else np.nan for n in names])
+            q1, med, q3 = np.array([dist[(n, kind)][1] for n in names]).T
             axes[1, col].errorbar(nodes * 1.04**si, med, yerr=[med - q1, q3 - med], marker="s", capsize=3, label=shape)
             excess = mean - ded
             ok = excess > 0
@@ -381,8 +369,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             cycles = np.array([dist[(n, kind)][2] for n in names], dtype=float)
             slopes[(shape, kind)] = (slope, dslope, nodes, mean, ded, med, mean / cycles)
             for k, n in enumerate(names):
-                d = dist[(n, kind)][1]
-                qs = f"{np.median(d):g} ({np.quantile(d, 0.25):g}-{np.quantile(d, 0.75):g})" if d.size else "-"
+                qs = "-" if np.isnan(med[k]) else f"{med[k]:g} ({q1[k]:g}-{q3[k]:g})"
                 table.append(f"| {shape} | L{k + 1} | {kind} | {int(nodes[k])} | {ded[k]:g} | {_ci(gs[k])} | {excess[k]:+.2f} | {qs} |")
         for row, ylab in ((0, "singularities (mean, 95% CI)"), (1, "edges to nearest opposite sign\n(median, quartiles)")):
             from matplotlib.ticker import NullFormatter
@@ -400,9 +387,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             ax.set_title(f"{kind} graph", fontsize=10)
             ax.legend(fontsize=7, frameon=False)
     fig.tight_layout()
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    plot = _save(fig, out / "figures" / "resolution.png")
-    plt.close(fig)
+    plot = _save(fig, out, "resolution.png")
 
     paras = []
     for shape in shapes:
@@ -458,7 +443,7 @@ def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, devi
     fn = {"history": _history, "optimizers": _optimizers, "resolution": _resolution}[name]
     summary, body = fn(out, seeds, batch, device, dtype, progress, log, **kw)
     seconds = time.perf_counter() - t0
-    _atomic_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    atomic_json(out / "summary.json", summary)
     head = [
         f"# fftorch study {name}",
         "",
@@ -469,6 +454,6 @@ def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, devi
         "",
     ]
     report = out / "report.md"
-    _atomic_text(report, "\n".join(head + body) + "\n")
+    atomic_text(report, "\n".join(head + body) + "\n")
     log(f"wrote {report} ({seconds:.1f} s)")
     return report

@@ -38,6 +38,7 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
+from ._io import atomic_text, atomic_write
 from .optim import LBFGSOptions
 
 __all__ = [
@@ -383,20 +384,20 @@ def plan(config: SweepConfig) -> list[WorkUnit]:
 # solving
 
 
-def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions):
-    """One :func:`fftorch.solve` call for ``seeds`` (``[None]`` for a seedless run)."""
+def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions, backend: str):
+    """One :func:`fftorch.solve` call for ``seeds`` (``[None]`` for a seedless run); ``lbfgs``
+    runs on ``backend``, the one the folder's configuration records."""
     from .solve import solve
 
     opts = run.options(options)
     values = [0 if s is None else s for s in seeds]
     if run.method == "dedicated":
         return solve(graph, "dedicated", "random", values[:1], opts)
-    if run.method not in ("lbfgs", "torch-lbfgs"):
-        return _solve_optimizer(graph, run, values, opts)
-    method = "torch-lbfgs" if run.method == "torch-lbfgs" and len(values) > 1 else (
-        "torch-lbfgs-seedwise" if run.method == "torch-lbfgs" else "lbfgs"
-    )
-    return solve(graph, method, run.init, values, opts)
+    if run.method == "lbfgs":
+        return solve(graph, "lbfgs", run.init, values, opts, backend=backend)
+    if run.method == "torch-lbfgs":  # one stack (a stack of one is the seed-by-seed reference)
+        return solve(graph, "torch-lbfgs", run.init, values, opts)
+    return _solve_optimizer(graph, run, values, opts)
 
 
 def _solve_optimizer(graph, run: RunSpec, seeds: list, options: LBFGSOptions):
@@ -544,19 +545,8 @@ class _RowFile:
         self.fh.close()
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _save_npz(path: Path, **arrays) -> None:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def _fields_part(out: Path, mesh: str, graph, run: RunSpec, seeds: list, result) -> None:
@@ -627,7 +617,7 @@ def _write_config(out: Path, config: SweepConfig, identity: dict, device, batch:
         }
     )
     record["mesh_paths"] = [os.path.abspath(p) for p in config.meshes]
-    _atomic_bytes(path, (json.dumps(record, indent=2) + "\n").encode())
+    atomic_text(path, json.dumps(record, indent=2) + "\n")
 
 
 def _check_folder(out: Path, identity: dict) -> None:
@@ -714,32 +704,30 @@ def sweep(
             raise SweepError(f'rows_file "{rows_file}" must be runs.csv or match {PART_GLOB}')
         writer = _RowFile(out / rows_file)
         done = done_keys(out)
-        with_fields = _field_keys(out, config)
+        complete = done & _field_keys(out, config)
     else:
-        with_fields = set()
-    complete = done & with_fields if out is not None else set()
-    todo = [(u, [s for s, k in zip(u.seeds, u.keys()) if k not in complete]) for u in chosen]
-    todo = [(u, missing) for u, missing in todo if missing]
+        complete = set()
+    todo = pending(chosen, complete)
     total = sum(len(u.seeds) for u in chosen)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=total - sum(len(m) for _, m in todo), unit="row", desc="sweep", dynamic_ncols=True)
-    graphs = {}
+    backend = config.lbfgs_backend()
+    graph_key, graph = None, None  # one graph in memory at a time
     try:
         for key, group in _groups(todo):
             mesh_name, kind = key[0], key[1]
-            if (mesh_name, kind) not in graphs:
-                graphs.clear()  # one graph in memory at a time
-                graphs[(mesh_name, kind)] = build_graph(meshes[mesh_name], kind, dtype=dtype, device=device)
-            graph = graphs[(mesh_name, kind)]
+            if graph_key != (mesh_name, kind):
+                graph_key, graph = (mesh_name, kind), None
+                graph = build_graph(meshes[mesh_name], kind, dtype=dtype, device=device)
             run = group[0][0].run
             for seeds in _calls(group, batch, run):
                 if bar is not None:
                     bar.set_postfix_str(f"{mesh_name} {kind} {run.text}")
                 t0 = time.perf_counter()
-                result = _solve_seeds(graph, run, seeds, config.options)
+                result = _solve_seeds(graph, run, seeds, config.options, backend)
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 seconds = time.perf_counter() - t0
@@ -790,6 +778,17 @@ def prepare_folder(config: SweepConfig, out, *, device="cpu", batch: int = 0, ex
                 SweepWarning,
                 stacklevel=2,
             )
+
+
+def complete_keys(out, config: SweepConfig) -> set:
+    """Row keys that count as done in ``out``: a row in a rows file and its fields on disk."""
+    return done_keys(out) & _field_keys(Path(out), config)
+
+
+def pending(units, complete: set) -> list[tuple[WorkUnit, list[int | None]]]:
+    """``(unit, its seeds without a complete row)`` for each unit that still has some."""
+    todo = [(u, [s for s, k in zip(u.seeds, u.keys()) if k not in complete]) for u in units]
+    return [(u, missing) for u, missing in todo if missing]
 
 
 def done_keys(out) -> set:
@@ -856,7 +855,7 @@ def finalize(out, config: SweepConfig | None = None) -> bool:
         r["seed"] = "" if r["seed"] is None else r["seed"]
         r["twist"] = ";".join(str(t) for t in r["twist"])
         w.writerow(_format_row(r))
-    _atomic_bytes(out / "runs.csv", buf.getvalue().encode())
+    atomic_text(out / "runs.csv", buf.getvalue())
     for extra in out.glob(PART_GLOB):
         extra.unlink()
     _merge_fields(out, config)
@@ -919,12 +918,15 @@ def _merge_fields(out: Path, config: SweepConfig) -> None:
                     continue
                 chunks = {}
                 for p in files:  # newest first: the solve whose rows were written last
-                    with np.load(p) as z:
-                        for k, s in enumerate(z["seeds"].tolist()):
-                            if s in chunks:
-                                continue
-                            sel = z["sing_row"] == k
-                            chunks[s] = (z["theta"][k], z["energy"][k], z["sing_cycle"][sel], z["sing_index"][sel])
+                    with np.load(p) as z:  # each access of an NpzFile member reads it again: once each
+                        seeds, theta, energy = z["seeds"].tolist(), z["theta"], z["energy"]
+                        row, cycle, index = z["sing_row"], z["sing_cycle"], z["sing_index"]
+                    order = np.argsort(row, kind="stable")
+                    bounds = np.searchsorted(row[order], np.arange(len(seeds) + 1))
+                    for k, s in enumerate(seeds):
+                        if s not in chunks:
+                            own = order[bounds[k] : bounds[k + 1]]
+                            chunks[s] = (theta[k], energy[k], cycle[own], index[own])
                 if any(s not in chunks for s in wanted):
                     continue  # incomplete: keep the parts
                 sing_row = np.concatenate([np.full(len(chunks[s][2]), k, dtype=np.int32) for k, s in enumerate(wanted)])

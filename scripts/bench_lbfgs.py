@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native,agreement] [--device cpu]
+    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -12,7 +12,8 @@ Sections:
               and SciPy L-BFGS-B run seed by seed (measured on --baseline-seeds seeds; a seed-by-seed
               method's seeds/s does not depend on B). Combinations with B * free nodes above
               --max-work are skipped (they take minutes on 2 cores) and say so.
-  process     whole processes (imports, mesh load, solve, write): `fftorch solve --batch B` against
+  process     whole processes (imports, mesh load, solve, write): `fftorch solve --batch B
+              --backend torch` (the batched torch path; section native has the C backend) against
               `scripts/scipy_baseline.py --seeds B` on the 2k-node mesh, side by side.
   profile     where the time goes (objective, two-loop recursion, line search, the rest), time per
               iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
@@ -29,6 +30,9 @@ Sections:
   agreement   native against torch backend on --agreement-seeds seeds per mesh (duck, rocker) and
               graph, full default runs from the same starts: how many end in the same topology
               (singularity count and twists), with the same energy, and the iteration counts.
+  sources     the native solver built from this lbfgs.c against --baseline-source FILE (another
+              version, e.g. `git show REV:fftorch/_native/lbfgs.c > old.c`), in separate
+              processes on the same starts, best of 3.
 """
 
 from __future__ import annotations
@@ -43,7 +47,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import fftorch
@@ -108,13 +111,13 @@ def section_throughput(args):
 def section_process(args):
     print("\n## Whole process, side by side (2k-node mesh, seeds 0..B-1)\n")
     mesh = SHARED / "rocker_arm_profile.obj"
-    print("| graph | B | `fftorch solve` s | SciPy script s | ratio (SciPy / fftorch) |")
+    print("| graph | B | `fftorch solve --backend torch` s | SciPy script s | ratio (SciPy / fftorch) |")
     print("|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for kind in ("primal", "dual"):
             for b in args.process_batches:
                 out = os.path.join(tmp, "r.npz")
-                cmd_ff = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--out", out, "--quiet"]
+                cmd_ff = [sys.executable, "-m", "fftorch", "solve", str(mesh), "--graph", kind, "--batch", str(b), "--backend", "torch", "--out", out, "--quiet"]
                 cmd_sp = [sys.executable, str(HERE / "scipy_baseline.py"), str(mesh), "--graph", kind, "--seeds", str(b)]
                 t_ff, _ = timed(lambda: subprocess.run(cmd_ff, check=True, capture_output=True))
                 t_sp, _ = timed(lambda: subprocess.run(cmd_sp, check=True, capture_output=True))
@@ -344,6 +347,59 @@ def section_native(args):
             sys.stdout.flush()
 
 
+SOURCE_CHILD = """
+import time
+from pathlib import Path
+import fftorch
+from fftorch import _native
+def _timed(fn):
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+_native.SOURCE = Path({source!r})
+assert _native.available(), _native.unavailable_reason()
+mesh = fftorch.load_mesh({mesh!r})
+for kind in ("primal", "dual"):
+    g = fftorch.build_graph(mesh, kind)
+    x0 = fftorch.initial_field(g, "random", range({b}))[:, g.free_index]
+    _native.lbfgs_field(g, x0[:2])
+    best = min(_timed(lambda: _native.lbfgs_field(g, x0)) for _ in range({repeat}))
+    print("TIME", kind, best, flush=True)
+"""
+
+
+def section_sources(args):
+    """The native solver built from this lbfgs.c against --baseline-source, side by side."""
+    if not args.baseline_source:
+        print("sources: give --baseline-source FILE (e.g. `git show REV:fftorch/_native/lbfgs.c > old.c`)", file=sys.stderr)
+        return
+    import shutil
+
+    from fftorch import _native
+
+    b = max(args.process_batches)
+    print(f"\n## Native solver: this lbfgs.c against {args.baseline_source}, {b} seeds, rocker profile, best of 3\n")
+    print("| graph | baseline s | this s | this / baseline |")
+    print("|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        times = {}
+        for label, src in (("baseline", args.baseline_source), ("this", str(_native.SOURCE))):
+            folder = Path(tmp) / label  # the file includes itself as "lbfgs.c"
+            folder.mkdir()
+            shutil.copy(src, folder / "lbfgs.c")
+            code = SOURCE_CHILD.format(source=str(folder / "lbfgs.c"), mesh=str(SHARED / "rocker_arm_profile.obj"), b=b, repeat=3)
+            env = {**os.environ, "FFTORCH_CACHE": str(Path(tmp) / f"cache-{label}")}
+            _wait_idle(args.wait_idle)
+            out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env).stdout
+            for line in out.splitlines():
+                if line.startswith("TIME"):
+                    _, kind, t = line.split()
+                    times[label, kind] = float(t)
+        for kind in ("primal", "dual"):
+            a, c = times["baseline", kind], times["this", kind]
+            print(f"| {kind} | {a:.3f} | {c:.3f} | {c / a:.2f} |")
+
+
 def section_agreement(args):
     """Native against torch backend, full default runs from the same starts: same topology?"""
     from fftorch import _native
@@ -385,8 +441,9 @@ def main(argv=None) -> int:
     p.add_argument("--batches", default="1,16,64,256")
     p.add_argument("--process-batches", default="256")
     p.add_argument("--baseline-seeds", type=int, default=8)
-    p.add_argument("--max-work", type=float, default=6e6)
+    p.add_argument("--max-work", type=float, default=3e6)
     p.add_argument("--process-repeat", type=int, default=3, help="native section: runs of the SciPy and command-line processes (medians)")
+    p.add_argument("--baseline-source", help="sources section: another lbfgs.c to time against this one")
     p.add_argument("--agreement-seeds", type=int, default=32, help="agreement section: seeds per mesh and graph")
     p.add_argument("--wait-idle", type=float, default=60.0, help="native section: wait up to this many seconds for an idle CPU before each measurement")
     args = p.parse_args(argv)
@@ -407,6 +464,7 @@ def main(argv=None) -> int:
         "evals": section_evals,
         "native": section_native,
         "agreement": section_agreement,
+        "sources": section_sources,
     }
     for name in args.section.split(","):
         if name not in sections:

@@ -10,7 +10,6 @@ import time
 from itertools import product
 from pathlib import Path
 
-import pytest
 
 from fftorch import distributed as D
 from fftorch import sweep as S
@@ -45,6 +44,9 @@ def test_assign_is_a_balanced_partition():
     parts = D.assign(costs, 3)
     assert sorted(k for p in parts for k in p) == list(range(len(costs)))
     assert parts == D.assign(costs, 3)  # deterministic
+    # LPT by hand: 9 (#1) -> r0, 9 (#3) -> r1, 7 (#6) -> r2, 5 (#0) -> r2, 3 (#4) -> r0, 3 (#5) -> r1,
+    # 1 (#2) -> r0 (all at 12: lowest rank)
+    assert parts == [[1, 2, 4], [3, 5], [0, 6]]
     loads = [sum(costs[k] for k in p) for p in parts]
     # LPT bound against the best split found by brute force
     best = min(max(sum(c for c, r in zip(costs, who) if r == q) for q in range(3)) for who in product(range(3), repeat=len(costs)))

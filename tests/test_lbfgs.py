@@ -197,6 +197,9 @@ def test_solve_methods_agree_on_topology_rules():
     for r in (batched, seedwise, stacked):
         assert r.theta.shape == (3, g.n_nodes)
         assert (r.singularities.index_sum == r.singularities.index_sum[0]).all()  # fixed by the boundary
+    assert batched.converged.all() and seedwise.converged.all()
+    start = fftorch.energy(fftorch.initial_field(g, "random", range(3)), g)
+    assert (batched.energy < start).all() and (stacked.energy < start).all()
     assert torch.allclose(batched.energy, seedwise.energy, rtol=1e-3)
     assert math.isfinite(stacked.energy.sum().item())
 

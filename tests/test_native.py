@@ -86,8 +86,8 @@ def test_energy_matches_torch(name, kind):
     f, grad = _native.energy_and_grad_free(g, x)
     assert f.dtype == torch.float64 and grad.dtype == torch.float64
     rows = [0, 1, 3]
-    assert ((f - f_ref).abs() / f_ref)[rows].max() < 1e-14
-    assert ((grad - g_ref).abs().amax(1) / g_ref.abs().amax(1))[rows].max() < 1e-14
+    assert ((f - f_ref).abs() / f_ref)[rows].max() < 2e-15
+    assert ((grad - g_ref).abs().amax(1) / g_ref.abs().amax(1))[rows].max() < 2e-15
     # at 3e7 the torch path's float64 angle difference is rounded (ulp 4e-9): exact reference
     f_ld, g_ld = energy_exact(g, x[2])
     assert abs(float(f[2]) - f_ld) / f_ld < 1e-14
@@ -231,10 +231,7 @@ def test_limits_and_statuses(options, expected):
 
 
 def test_history_zero_is_gradient_descent():
-    try:
-        options = LBFGSOptions(history_size=0, max_iter=20, max_eval=200)
-    except ValueError:
-        pytest.skip("LBFGSOptions does not take history_size=0 here")
+    options = LBFGSOptions(history_size=0, max_iter=20, max_eval=200)
     g, objective, _, x0 = problem("duck", "primal", range(3))
     ours = _native.lbfgs_field(g, x0, options)
     ref = fftorch.lbfgs(objective, x0, options)

@@ -183,7 +183,7 @@ def test_gd_hand_computation_on_a_quadratic():
     r2 = fftorch.lbfgs(quad, x0, LBFGSOptions(history_size=0, max_iter=2, max_eval=20))
     assert torch.allclose(r2.x, x2, rtol=0, atol=1e-15)
     m1 = fftorch.lbfgs(quad, x0, LBFGSOptions(history_size=1, max_iter=2, max_eval=20))
-    assert torch.equal(m1.x, r1.x) or (m1.x - r2.x).abs().max() > 1e-6  # m = 1 takes another second step
+    assert (m1.x - r2.x).abs().max() > 1e-6  # m = 1 takes another second step
 
 
 @pytest.mark.parametrize("kind", ["primal", "dual"])

@@ -76,6 +76,8 @@ def test_reproduce_small(tmp_path):
         for c in o["cases"]:
             assert f"{c['case']}: {c['numbers']}" in text
     assert summary["observations"] == R.observations(S.read_rows(tmp_path / "out"))
+    # cases: one per mesh (primal, dual), none without a fine/coarse duck, mesh x graph, ring graphs
+    assert [len(o["cases"]) for o in summary["observations"]] == [2, 2, 0, 4, 2]
 
 
 def test_cli_reproduce_rejects_bad_out(tmp_path):

@@ -57,6 +57,8 @@ def test_bootstrap_degenerate_and_deterministic():
     assert stats.bootstrap_mean_ci([7]) == (7.0, 7.0)
     x = np.arange(20) % 7
     assert stats.bootstrap_mean_ci(x, rng=np.random.default_rng(5)) == stats.bootstrap_mean_ci(x, rng=np.random.default_rng(5))
+    y = x + np.linspace(0, 0.1, x.size)  # off the grid of means, where quantiles of different draws differ
+    assert stats.bootstrap_mean_ci(y, rng=np.random.default_rng(5)) != stats.bootstrap_mean_ci(y, rng=np.random.default_rng(6))  # the rng is used
     with pytest.raises(ValueError):
         stats.bootstrap_mean_ci([])
 

@@ -230,7 +230,6 @@ def _declare(lib) -> None:
         e = getattr(lib, f"ff_energy_{sfx}")
         e.restype = ctypes.c_int
         e.argtypes = [p, i64, p, p, p, p]
-    lib.ff_max_threads.restype = ctypes.c_int
 
 
 def available() -> bool:
@@ -300,8 +299,7 @@ class _Prepared:
         n_other = np.bincount(nbr[is_free_nbr], minlength=n_nodes)[free]
         # classes by owned count only (few, long rows: the expensive pass); the cheap pass over
         # the other incidences pads each class to its largest count with the zero term
-        key = n_owned * (n_other.max(initial=0) + 1) + n_other
-        order = np.argsort(key, kind="stable")  # internal free node k = column order[k] of x
+        order = np.lexsort((n_other, n_owned))  # internal free node k = column order[k] of x
         key = n_owned
         iid = np.empty(n_nodes, dtype=np.int64)
         iid[free[order]] = np.arange(nf)
@@ -346,7 +344,6 @@ class _Prepared:
         self.class_oth = np.ascontiguousarray(c_oth, dtype=np.int32)
         self.nbr = nbr_arr
         self.other = other_arr
-        self.n_free = nf
         self.struct = _Graph(
             nf,
             n_nodes,

@@ -39,9 +39,6 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#ifdef _OPENMP
-#include <omp.h>
-#endif
 
 #define FF_ABI_VERSION 1
 
@@ -81,14 +78,6 @@ typedef struct {
 } ff_options;
 
 int ff_abi_version(void) { return FF_ABI_VERSION; }
-
-int ff_max_threads(void) {
-#ifdef _OPENMP
-  return omp_get_max_threads();
-#else
-  return 1;
-#endif
-}
 
 /* ---- sin and cos of a (|a| <= 2^20), vectorisable ----------------------------------------
  * a = k pi/2 + r, |r| <= pi/4 (Cody-Waite with fused multiply-adds), Taylor polynomials to r^17
@@ -422,7 +411,7 @@ static void SFX(k_pair)(REAL *restrict y, REAL *restrict s, const REAL *restrict
 
 /* ---- one thread's buffers ---------------------------------------------------------------------- */
 typedef struct {
-  int n, m;
+  int m;
   REAL *x, *g, *gp, *d, *pool[3]; /* pool: line-search copies of gradients */
   REAL **S, **Y;                 /* m + 1 buffers each: ring[0..m) and one spare */
   int *ring, spare;
@@ -444,7 +433,6 @@ static void SFX(work_free)(SFX(work) *w) {
 static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
   memset(w, 0, sizeof(*w));
   const int n = G->n_free;
-  w->n = n;
   w->m = m;
   int ok = (w->x = aligned(n, sizeof(REAL))) && (w->g = aligned(n, sizeof(REAL))) && (w->gp = aligned(n, sizeof(REAL))) &&
            (w->d = aligned(n, sizeof(REAL)));
