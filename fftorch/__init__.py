@@ -12,22 +12,24 @@ The public API, in the order a study uses it::
 
 __version__ = "0.1.0"
 
-from . import _gc
+from fftorch import _gc
 
 # Importing torch creates about a million objects, and the cyclic garbage collector would walk
 # them many times over (about 0.15 s of a 1.1 s import): it is paused while the modules load.
 with _gc.paused():
-    from .dedicated import DedicatedResult, solve_dedicated
-    from .energy import FrameFieldEnergy, energy, energy_and_grad
-    from .graph import Graph, build_graph
-    from .init import front_field, initial_field
-    from .batch_lbfgs import lbfgs
-    from .mesh import Mesh, MeshError, load_mesh, mesh_from_arrays
-    from .optim import LBFGSOptions, OptimizeResult, field_objective, torch_lbfgs
-    from .solve import SolveResult, solve
-    from .stats import summarize
-    from .sweep import SweepConfig, parse_run, read_rows
-    from .topology import Singularities, singularities, twist, wrap
+    from fftorch.solvers.dedicated import DedicatedResult, solve_dedicated
+    from fftorch.energy import FrameFieldEnergy, energy, energy_and_grad
+    from fftorch.graph import Graph, build_graph
+    from fftorch.init import front_field, initial_field
+    from fftorch.solvers.lbfgs import lbfgs
+    from fftorch.mesh.validate import Mesh, MeshError, load_mesh, mesh_from_arrays
+    from fftorch.solvers.base import LBFGSOptions, OptimizeResult
+    from fftorch.solvers.objective import field_objective
+    from fftorch.solvers.torch_lbfgs import torch_lbfgs
+    from fftorch.solvers.solve import SolveResult, solve
+    from fftorch.experiments.stats import summarize
+    from fftorch.experiments.sweep import SweepConfig, parse_run, read_rows
+    from fftorch.topology import Singularities, singularities, twist, wrap
 
 __all__ = [
     "__version__",

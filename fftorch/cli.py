@@ -11,7 +11,8 @@ import os
 import sys
 import time
 
-from ._io import atomic_write
+from fftorch._io import atomic_write
+from fftorch.data import resolve_mesh_path
 
 __all__ = ["main"]
 
@@ -26,14 +27,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from . import __version__
-    from .graph import GRAPH_KINDS
-    from .init import INITS
-    from .optim import LBFGSOptions
-    from .figures import FORMATS, MAX_CROSSES
-    from .reproduce import RUNS as DEFAULT_RUNS
-    from .study import STUDIES
-    from .solve import BACKENDS, METHODS
+    from fftorch import __version__
+    from fftorch.graph import GRAPH_KINDS
+    from fftorch.init import INITS
+    from fftorch.solvers.base import LBFGSOptions
+    from fftorch.experiments.figures import FORMATS, MAX_CROSSES
+    from fftorch.experiments.reproduce import RUNS as DEFAULT_RUNS
+    from fftorch.experiments.study import STUDIES
+    from fftorch.solvers.solve import BACKENDS, METHODS
 
     defaults = LBFGSOptions()
     p = _Parser(prog="fftorch", description="Frame-field design experiments (primal/dual graphs, L-BFGS, dedicated solver).")
@@ -138,7 +139,7 @@ def _add_device_args(p) -> None:
 
 
 def _options(args):
-    from .optim import LBFGSOptions
+    from fftorch.solvers.base import LBFGSOptions
 
     return LBFGSOptions(
         history_size=args.history,
@@ -167,14 +168,6 @@ _pos_int = _typed(int, lambda v: v > 0, "a positive integer")
 _nonneg_int = _typed(int, lambda v: v >= 0, "a non-negative integer")
 _pos_float = _typed(float, lambda v: v > 0 and v != float("inf"), "a positive number")
 _nonneg_float = _typed(float, lambda v: v >= 0 and v != float("inf"), "a non-negative number")
-
-
-def resolve_mesh_path(text: str) -> str:
-    """A path as given, or a shipped model name (``duck_coarse``) resolved in the package's meshes/."""
-    if os.path.exists(text) or os.sep in text or "." in os.path.basename(text):
-        return text
-    here = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "meshes", f"{text}.obj")
-    return here if os.path.exists(here) else text
 
 
 def _device(text: str | None):
@@ -210,9 +203,9 @@ def _cmd_solve(args) -> None:
     import numpy as np
     import torch
 
-    from .graph import build_graph
-    from .mesh import load_mesh
-    from .solve import solve
+    from fftorch.graph import build_graph
+    from fftorch.mesh.validate import load_mesh
+    from fftorch.solvers.solve import solve
 
     out = _check_out(args.out, ".npz")
     device = _device(args.device)
@@ -273,8 +266,8 @@ def _summary(mesh, graph, res, seconds, out) -> str:
 
 
 def _cmd_mesh(args) -> None:
-    from .mesh import mesh_from_arrays
-    from .shapes import EXTRA_SHAPES, SHAPES, generate_mesh, write_obj
+    from fftorch.mesh.validate import mesh_from_arrays
+    from fftorch.mesh.generate import EXTRA_SHAPES, SHAPES, generate_mesh, write_obj
 
     out = _check_out(args.out, ".obj")
     if args.name not in SHAPES + EXTRA_SHAPES:
@@ -286,8 +279,8 @@ def _cmd_mesh(args) -> None:
 
 
 def _cmd_info(args) -> None:
-    from .graph import build_graph
-    from .mesh import load_mesh
+    from fftorch.graph import build_graph
+    from fftorch.mesh.validate import load_mesh
 
     mesh = load_mesh(resolve_mesh_path(args.mesh))
     print(f"{mesh.source}: {mesh.n_vertices} vertices, {mesh.n_faces} triangles ({int(mesh.flipped.sum())} re-oriented), size {mesh.size:.4g}")
@@ -330,8 +323,8 @@ def _check_dir(path: str) -> str:
 def _cmd_sweep(args) -> None:
     import torch
 
-    from .distributed import distributed_sweep, in_torchrun
-    from .sweep import SweepConfig, sweep
+    from fftorch.experiments.distributed import distributed_sweep, in_torchrun
+    from fftorch.experiments.sweep import SweepConfig, sweep
 
     out = _check_dir(args.out)
     if in_torchrun():
@@ -366,9 +359,9 @@ def _cmd_sweep(args) -> None:
 
 
 def _cmd_stats(args) -> None:
-    from .figures import draw_histograms
-    from .stats import summarize, write_summary
-    from .sweep import config_from_folder, plan, read_rows
+    from fftorch.experiments.figures import draw_histograms
+    from fftorch.experiments.stats import summarize, write_summary
+    from fftorch.experiments.sweep import config_from_folder, plan, read_rows
 
     config = config_from_folder(args.dir)
     rows = read_rows(args.dir)
@@ -384,10 +377,10 @@ def _cmd_stats(args) -> None:
 
 
 def _cmd_figure(args) -> None:
-    from .figures import draw_fields
-    from .sweep import config_from_folder
+    from fftorch.experiments.figures import draw_fields
+    from fftorch.experiments.sweep import config_from_folder
 
-    from .sweep import parse_run
+    from fftorch.experiments.sweep import parse_run
 
     config = config_from_folder(args.dir)
     meshes = args.mesh or list(config.mesh_names)
@@ -401,7 +394,7 @@ def _cmd_figure(args) -> None:
 
 
 def _cmd_study(args) -> None:
-    from .study import run_study
+    from fftorch.experiments.study import run_study
 
     device = _device(args.device)
     if args.out is None:
@@ -420,7 +413,7 @@ def _cmd_study(args) -> None:
 
 
 def _cmd_reproduce(args) -> None:
-    from .reproduce import reproduce
+    from fftorch.experiments.reproduce import reproduce
 
     device = _device(args.device)
     out = _check_dir(args.out)
@@ -446,7 +439,7 @@ def _warning_line(message, category, filename, lineno, file=None, line=None):
 def main(argv=None) -> int:
     import warnings
 
-    from .mesh import MeshError
+    from fftorch.mesh.validate import MeshError
 
     warnings.showwarning = _warning_line
     try:

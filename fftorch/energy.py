@@ -20,8 +20,8 @@ import warnings
 
 import torch
 
-from ._rows import rowsum
-from .graph import Graph
+from fftorch._rows import rowsum
+from fftorch.graph import Graph
 
 __all__ = ["energy", "energy_and_grad", "hessian_operator", "hessian_vector_product", "FrameFieldEnergy", "ENERGY_FORMS"]
 

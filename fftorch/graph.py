@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .mesh import Mesh
+from fftorch.mesh.validate import Mesh
 
 __all__ = ["Graph", "build_graph", "GRAPH_KINDS"]
 

@@ -17,8 +17,8 @@ from typing import Iterable
 
 import torch
 
-from .dedicated import solve_dedicated
-from .graph import Graph
+from fftorch.solvers.dedicated import solve_dedicated
+from fftorch.graph import Graph
 
 __all__ = ["INITS", "initial_field", "front_field"]
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .energy import _check_theta
-from .graph import Graph
+from fftorch.energy import _check_theta
+from fftorch.graph import Graph
 
 __all__ = ["wrap", "Singularities", "singularities", "twist", "opposite_distances", "site_edges"]
 

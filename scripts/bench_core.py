@@ -21,7 +21,7 @@ import torch
 
 import fftorch
 from fftorch.energy import energy_and_grad
-from fftorch.mesh import subdivide
+from fftorch.mesh.validate import subdivide
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 

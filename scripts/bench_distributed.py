@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fftorch.sweep import COLUMNS, read_rows  # noqa: E402
+from fftorch.experiments.sweep import COLUMNS, read_rows  # noqa: E402
 
 
 def run(cmd, env):

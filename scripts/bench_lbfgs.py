@@ -50,7 +50,7 @@ from pathlib import Path
 import torch
 
 import fftorch
-from fftorch.mesh import subdivide
+from fftorch.mesh.validate import subdivide
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "meshes"
@@ -186,7 +186,7 @@ def section_profile(args):
             ls_objective = sum(ct for (file, _, name), (_, _, _, ct, _) in st.stats.items() if name == "_evaluate_rows")
             ls = cum["line_search"] - ls_objective
             rest = total - cum["objective"] - cum["two_loop"] - ls
-            flight = 256 if chunk is None else fftorch.batch_lbfgs.auto_chunk_size(g.n_free, 10, 8, torch.device("cpu"))
+            flight = 256 if chunk is None else fftorch.solvers.lbfgs.auto_chunk_size(g.n_free, 10, 8, torch.device("cpu"))
             print(
                 f"| {kind} | {flight} | {total:.2f} | {calls['steps']} | {1e3 * total / calls['steps']:.2f} | "
                 f"{cum['objective']:.2f} s ({100 * cum['objective'] / total:.0f}%) | {cum['two_loop']:.2f} s ({100 * cum['two_loop'] / total:.0f}%) | "
@@ -199,7 +199,7 @@ def section_profile(args):
             code = PROFILE_CHILD.format(kind=kind, b=b, chunk=chunk, mesh=str(SHARED / "rocker_arm_profile.obj"))
             out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
             before, peak, n_free = (int(v) for v in out[-3:])
-            flight = b if chunk is None else min(b, fftorch.batch_lbfgs.auto_chunk_size(n_free, 10, 8, torch.device("cpu")))
+            flight = b if chunk is None else min(b, fftorch.solvers.lbfgs.auto_chunk_size(n_free, 10, 8, torch.device("cpu")))
             hist = flight * 10 * n_free * 2 * 8
             print(f"| {kind} | {b} | {flight} | {hist / 2**20:.1f} MiB | {(peak - before) / 1024:.1f} MiB |")
 

@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 
 import fftorch
-from fftorch.cli import resolve_mesh_path
-from fftorch.optimizers import OPTIMIZERS
+from fftorch.data import resolve_mesh_path
+from fftorch.solvers.optimizers import OPTIMIZERS
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_MESH = HERE.parent.parent / "shared" / "meshes" / "duck.obj"

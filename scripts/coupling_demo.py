@@ -16,7 +16,7 @@ import sys
 import time
 
 import fftorch
-from fftorch.cli import resolve_mesh_path
+from fftorch.data import resolve_mesh_path
 
 
 def histogram(values) -> str:

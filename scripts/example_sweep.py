@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 import fftorch
-from fftorch.sweep import sweep
+from fftorch.experiments.sweep import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 

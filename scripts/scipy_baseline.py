@@ -20,8 +20,8 @@ T0 = time.perf_counter()
 import numpy as np  # noqa: E402
 
 import fftorch  # noqa: E402
-from fftorch.cli import resolve_mesh_path  # noqa: E402
-from fftorch.external import numpy_objective, scipy_lbfgsb_runs  # noqa: E402,F401  (numpy_objective: re-exported for scripts/bench_lbfgs.py)
+from fftorch.data import resolve_mesh_path  # noqa: E402
+from fftorch.solvers.scipy_lbfgsb import numpy_objective, scipy_lbfgsb_runs  # noqa: E402,F401  (numpy_objective: re-exported for scripts/bench_lbfgs.py)
 
 
 def run_scipy(graph, x0: np.ndarray, max_iter: int = 2000, history: int = 10):

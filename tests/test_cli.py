@@ -351,9 +351,9 @@ def test_info_duck(duck):
 
 def test_info_shipped_model_name(monkeypatch, tmp_path):
     """A bare name (no suffix, no folder) is looked up in the package's meshes/ folder."""
-    shipped = Path(fftorch.__file__).resolve().parents[1] / "meshes" / "duck_coarse.obj"
-    if not shipped.is_file():
-        pytest.skip(f"{shipped} not shipped")
+    from fftorch.data import model_path
+
+    shipped = model_path("duck_coarse")
     monkeypatch.chdir(tmp_path)  # resolution must not depend on the working directory
     rc, out, err = run(["info", "duck_coarse"])
     assert rc == 0, err
@@ -375,7 +375,7 @@ def test_version(capsys):
 
 
 def test_mesh_ring(tmp_path):
-    pytest.importorskip("fftorch.shapes")
+    pytest.importorskip("fftorch.mesh.generate")
     out = tmp_path / "X.obj"
     rc, stdout, err = run(["mesh", "ring", "--edge-length", "0.1", "--out", out])
     assert rc == 0, err
@@ -386,7 +386,7 @@ def test_mesh_ring(tmp_path):
 
 
 def test_mesh_unknown_name(tmp_path):
-    shapes = pytest.importorskip("fftorch.shapes")
+    shapes = pytest.importorskip("fftorch.mesh.generate")
     out = tmp_path / "X.obj"
     rc, stdout, err = run(["mesh", "nosuch", "--edge-length", "0.1", "--out", out])
     assert_one_error_line(rc, stdout, err, r'unknown model "nosuch"')
@@ -406,7 +406,7 @@ def test_mesh_unknown_name(tmp_path):
     ],
 )
 def test_mesh_argument_errors(tmp_path, monkeypatch, args, pattern):
-    pytest.importorskip("fftorch.shapes")
+    pytest.importorskip("fftorch.mesh.generate")
     monkeypatch.chdir(tmp_path)
     rc, stdout, err = run(["mesh", "ring", *args])
     assert_one_error_line(rc, stdout, err, pattern)

@@ -11,8 +11,8 @@ from itertools import product
 from pathlib import Path
 
 
-from fftorch import distributed as D
-from fftorch import sweep as S
+from fftorch.experiments import distributed as D
+from fftorch.experiments import sweep as S
 
 from _meshes import annulus, disk
 

@@ -4,8 +4,8 @@ the choice of the representative seed."""
 import numpy as np
 import pytest
 
-from fftorch import figures, stats
-from fftorch import sweep as S
+from fftorch.experiments import figures, stats
+from fftorch.experiments import sweep as S
 
 from _meshes import annulus
 

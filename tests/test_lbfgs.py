@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import fftorch
-from fftorch.optim import STATUS, LBFGSOptions
+from fftorch.solvers.base import STATUS, LBFGSOptions
 from _meshes import annulus, disk
 
 

@@ -560,7 +560,7 @@ def test_plain_obj_reader_equals_trimesh_on_real_meshes(shared_meshes):
     paths = sorted(shared_meshes.glob("*.obj")) + sorted(SHIPPED.glob("*.obj"))
     assert len(paths) >= 10
     for path in paths:
-        plain = fftorch.mesh._read_plain_obj(str(path))
+        plain = fftorch.mesh.validate._read_plain_obj(str(path))
         assert plain is not None, path.name  # these files are all in the plain subset
         v, f = trimesh_obj(path)
         assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f), path.name
@@ -595,7 +595,7 @@ TRIMESH_VARIANTS = {  # outside the plain subset: left to trimesh
 def test_plain_obj_variants_read_directly_like_trimesh(tmp_path, name):
     path = tmp_path / f"{name}.obj"
     path.write_bytes(PLAIN_VARIANTS[name].encode())
-    plain = fftorch.mesh._read_plain_obj(str(path))
+    plain = fftorch.mesh.validate._read_plain_obj(str(path))
     assert plain is not None
     v, f = trimesh_obj(path)
     assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f)
@@ -617,7 +617,7 @@ def test_obj_outside_the_plain_subset_goes_to_trimesh(tmp_mesh, name):
     """load_mesh gives exactly trimesh's verdict: its mesh when trimesh reads a valid one, else a
     one-line MeshError naming the file."""
     path = tmp_mesh(f"{name}.obj", TRIMESH_VARIANTS[name])
-    assert fftorch.mesh._read_plain_obj(str(path)) is None
+    assert fftorch.mesh.validate._read_plain_obj(str(path)) is None
     try:
         v, f = trimesh_obj(path)
         expected = mesh_from_arrays(v, f, source=str(path)) if len(v) and len(f) else None
@@ -651,7 +651,7 @@ def test_obj_numbers_python_reads_but_obj_does_not(tmp_path, text):
     """An index beyond int64 and a 1_0 coordinate leave the plain reader (to trimesh's verdict)."""
     path = tmp_path / "odd.obj"
     path.write_text(text)
-    assert fftorch.mesh._read_plain_obj(str(path)) is None
+    assert fftorch.mesh.validate._read_plain_obj(str(path)) is None
     with pytest.raises(MeshError, match=re.escape(str(path)) + ": "):
         load_mesh(path)
 
@@ -672,7 +672,7 @@ def test_component_roots_match_scipy():
     for _ in range(200):
         n, i, j = random_graph(rng, 1, 120, 2)
         e = len(i)
-        root = fftorch.mesh.component_roots(n, i, j)
+        root = fftorch.mesh.validate.component_roots(n, i, j)
         k, label = connected_components(coo_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
         assert (root == np.arange(n)).sum() == k
         for c in range(k):  # same partition, each labelled by its smallest node
@@ -680,5 +680,5 @@ def test_component_roots_match_scipy():
             assert (root[nodes] == nodes.min()).all()
     n = 5000  # a long path in shuffled order: many hooking rounds
     perm = rng.permutation(n)
-    root = fftorch.mesh.component_roots(n, perm[:-1], perm[1:])
+    root = fftorch.mesh.validate.component_roots(n, perm[:-1], perm[1:])
     assert (root == 0).all()

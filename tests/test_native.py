@@ -17,9 +17,9 @@ import pytest
 import torch
 
 import fftorch
-from fftorch import _native
-from fftorch.optim import STATUS, LBFGSOptions
-from fftorch.solve import solve
+from fftorch.solvers import native as _native
+from fftorch.solvers.base import STATUS, LBFGSOptions
+from fftorch.solvers.solve import solve
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
@@ -350,7 +350,7 @@ def test_unavailable_reasons(monkeypatch, tmp_path):
 
 
 BUILD = """
-import fftorch._native as n
+import fftorch.solvers.native as n
 ok = n.available()
 print(ok, n.library_path() if ok else n.unavailable_reason())
 """

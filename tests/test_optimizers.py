@@ -12,9 +12,9 @@ import torch
 
 import fftorch
 from fftorch.energy import hessian_operator, hessian_vector_product
-from fftorch.external import numpy_objective, scipy_status
-from fftorch.optim import STATUS, LBFGSOptions
-from fftorch.optimizers import DEFAULTS, OPTIMIZERS, _steihaug_cg, free_colouring, smoothing_classes
+from fftorch.solvers.scipy_lbfgsb import numpy_objective, scipy_status
+from fftorch.solvers.base import STATUS, LBFGSOptions
+from fftorch.solvers.optimizers import DEFAULTS, OPTIMIZERS, _steihaug_cg, free_colouring, smoothing_classes
 from _meshes import annulus, disk, fan, grid
 
 NAMES = ["gd", "adam", "smooth", "newton", "scipy-lbfgsb", "lbfgs"]

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from fftorch import reproduce as R
-from fftorch import sweep as S
+from fftorch.experiments import reproduce as R
+from fftorch.experiments import sweep as S
 
 from _meshes import annulus, disk
 from test_stats import _row

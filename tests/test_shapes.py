@@ -12,7 +12,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from fftorch import shapes
+from fftorch.mesh import generate as shapes
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MESH_DIR = os.path.join(REPO, "meshes")

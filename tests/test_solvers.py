@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import fftorch
-from fftorch.optim import LBFGSOptions
+from fftorch.solvers.base import LBFGSOptions
 from _meshes import annulus, disk, fan, grid
 
 

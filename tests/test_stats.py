@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from fftorch import stats
+from fftorch.experiments import stats
 
 
 def _row(mesh, graph, method, init, seed, count, energy=1.0, twist=(0,), converged=True, iterations=10, seconds=0.5):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import fftorch
-from fftorch import study as ST
-from fftorch import sweep as S
+from fftorch.experiments import study as ST
+from fftorch.experiments import sweep as S
 
 from _meshes import annulus
 
@@ -85,7 +85,7 @@ def test_optimizer_runs_reject(text, fragment):
 
 
 def test_optimizer_rows_equal_a_direct_call(small):
-    from fftorch.optimizers import OPTIMIZERS
+    from fftorch.solvers.optimizers import OPTIMIZERS
 
     cfg = S.SweepConfig(meshes=[small], graphs=("dual",), runs=["newton[max_iter=20]:random", "smooth:random"], seeds=3)
     rows = list(S.sweep(cfg, batch=2))

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import fftorch
-from fftorch import sweep as S
+from fftorch.experiments import sweep as S
 
 from _meshes import annulus, disk
 

@@ -79,8 +79,8 @@ def _cross_segments(pos: np.ndarray, theta: np.ndarray, half: float) -> np.ndarr
 def _layout(graph, mesh, max_crosses: int) -> dict:
     """What every panel of one graph shares: node and cycle positions, the thinned crosses, the
     boundary outline, the mesh wireframe (small meshes) and the axis limits."""
-    from .mesh import signed_areas
-    from .shapes import _boundary_loops
+    from fftorch.mesh.validate import signed_areas
+    from fftorch.mesh.generate import _boundary_loops
 
     pos = graph.pos.detach().cpu().double().numpy()
     v = mesh.vertices[:, :2]
@@ -142,8 +142,8 @@ def draw_fields(
         fmt: ``png``, ``pdf`` or ``svg`` (used when ``path`` is None:
             ``out_dir/figures/fields_MESH.FMT``).
     """
-    from .graph import build_graph
-    from .sweep import SweepError, config_from_folder, load_fields, load_mesh_copy, parse_run
+    from fftorch.graph import build_graph
+    from fftorch.experiments.sweep import SweepError, config_from_folder, load_fields, load_mesh_copy, parse_run
 
     if fmt not in FORMATS:
         raise SweepError(f'invalid figure format "{fmt}", expected one of {", ".join(FORMATS)}')
@@ -214,7 +214,7 @@ def _column_title(run: str) -> str:
 
 def _save(fig, path: Path, dpi: int) -> Path:
     """Write ``fig`` to ``path`` atomically (its folder created), close it, return the path."""
-    from ._io import atomic_write
+    from fftorch._io import atomic_write
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .graph import Graph
+from fftorch.graph import Graph
 
 __all__ = ["DedicatedResult", "solve_dedicated"]
 

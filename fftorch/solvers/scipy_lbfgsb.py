@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .graph import Graph
-from .optim import STATUS
+from fftorch.graph import Graph
+from fftorch.solvers.base import STATUS
 
 __all__ = ["SCIPY_STOPPING", "numpy_objective", "scipy_lbfgsb_runs", "scipy_status"]
 

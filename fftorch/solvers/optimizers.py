@@ -42,13 +42,14 @@ import math
 import numpy as np
 import torch
 
-from ._rows import rowamax, rowdot
-from .batch_lbfgs import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING
-from .batch_lbfgs import lbfgs as _lbfgs
-from .energy import hessian_operator
-from .external import SCIPY_STOPPING
-from .graph import Graph
-from .optim import LBFGSOptions, OptimizeResult, field_objective
+from fftorch._rows import rowamax, rowdot
+from fftorch.solvers.lbfgs import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING
+from fftorch.solvers.lbfgs import lbfgs as _lbfgs
+from fftorch.energy import hessian_operator
+from fftorch.solvers.scipy_lbfgsb import SCIPY_STOPPING
+from fftorch.graph import Graph
+from fftorch.solvers.base import LBFGSOptions, OptimizeResult
+from fftorch.solvers.objective import field_objective
 
 __all__ = ["OPTIMIZERS", "DEFAULTS", "smoothing_classes", "free_colouring"]
 
@@ -600,7 +601,7 @@ def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = 
 
     Uses ``options.history_size`` (>= 1) and ``options.max_iter``.
     """
-    from .external import scipy_lbfgsb_runs, scipy_status
+    from fftorch.solvers.scipy_lbfgsb import scipy_lbfgsb_runs, scipy_status
 
     options = _check(graph, x0, options)
     p = _params("scipy-lbfgsb", params)

@@ -7,14 +7,16 @@ from typing import Iterable
 
 import torch
 
-from .dedicated import solve_dedicated
-from .energy import energy
-from .graph import Graph
-from .init import INITS, _seeds_list, initial_field
-from . import _native
-from .batch_lbfgs import lbfgs
-from .optim import LBFGSOptions, field_objective, torch_lbfgs
-from .topology import Singularities, singularities, twist
+from fftorch.solvers.dedicated import solve_dedicated
+from fftorch.energy import energy
+from fftorch.graph import Graph
+from fftorch.init import INITS, _seeds_list, initial_field
+from fftorch.solvers import native as _native
+from fftorch.solvers.lbfgs import lbfgs
+from fftorch.solvers.base import LBFGSOptions
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.torch_lbfgs import torch_lbfgs
+from fftorch.topology import Singularities, singularities, twist
 
 __all__ = ["METHODS", "BACKENDS", "SolveResult", "solve"]
 

@@ -37,7 +37,7 @@ import os
 
 import numpy as np
 
-from ._io import atomic_text
+from fftorch._io import atomic_text
 
 __all__ = [
     "SHAPES",

@@ -29,8 +29,8 @@ import time
 
 import torch
 
-from ._rows import rowamax, rowdot, rowsum
-from .optim import STATUS, LBFGSOptions, OptimizeResult
+from fftorch._rows import rowamax, rowdot, rowsum
+from fftorch.solvers.base import STATUS, LBFGSOptions, OptimizeResult
 
 __all__ = ["lbfgs", "auto_chunk_size"]
 

@@ -38,8 +38,8 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
-from ._io import atomic_text, atomic_write
-from .optim import LBFGSOptions
+from fftorch._io import atomic_text, atomic_write
+from fftorch.solvers.base import LBFGSOptions
 
 __all__ = [
     "COLUMNS",
@@ -117,7 +117,7 @@ class SweepWarning(UserWarning):
 
 def _save_meshes(out: Path, config: SweepConfig, loaded: dict) -> None:
     """Copy each mesh's arrays into ``out/meshes/NAME.npz`` (figures need no original file)."""
-    from .mesh import load_mesh
+    from fftorch.mesh.validate import load_mesh
 
     folder = out / "meshes"
     folder.mkdir(exist_ok=True)
@@ -130,7 +130,7 @@ def _save_meshes(out: Path, config: SweepConfig, loaded: dict) -> None:
 
 def load_mesh_copy(out, name: str):
     """The mesh ``name`` of a sweep folder, from the copy the sweep made."""
-    from .mesh import mesh_from_arrays
+    from fftorch.mesh.validate import mesh_from_arrays
 
     path = Path(out) / "meshes" / f"{name}.npz"
     if not path.is_file():
@@ -196,7 +196,7 @@ class RunSpec:
 
 def parse_run(text: str) -> RunSpec:
     """Parse ``METHOD[key=value,...]:INIT`` (``dedicated`` takes no init)."""
-    from .init import INITS
+    from fftorch.init import INITS
 
     m = _RUN_RE.match(text.strip())
     if not m:
@@ -272,7 +272,7 @@ class SweepConfig:
     options: LBFGSOptions = field(default_factory=LBFGSOptions)
 
     def __post_init__(self):
-        from .graph import GRAPH_KINDS
+        from fftorch.graph import GRAPH_KINDS
 
         object.__setattr__(self, "meshes", tuple(str(p) for p in self.meshes))
         object.__setattr__(self, "graphs", tuple(self.graphs))
@@ -333,7 +333,7 @@ class SweepConfig:
     def lbfgs_backend(self) -> str:
         """Which backend ``lbfgs`` runs get (:func:`fftorch.solve`'s ``"auto"``): the rows of the
         two differ by rounding, so a folder's rows come from one of them."""
-        from . import _native
+        from fftorch.solvers import native as _native
 
         return "native" if self.device_type == "cpu" and _native.available() else "torch"
 
@@ -387,7 +387,7 @@ def plan(config: SweepConfig) -> list[WorkUnit]:
 def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions, backend: str):
     """One :func:`fftorch.solve` call for ``seeds`` (``[None]`` for a seedless run); ``lbfgs``
     runs on ``backend``, the one the folder's configuration records."""
-    from .solve import solve
+    from fftorch.solvers.solve import solve
 
     opts = run.options(options)
     values = [0 if s is None else s for s in seeds]
@@ -402,12 +402,12 @@ def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions, backen
 
 def _solve_optimizer(graph, run: RunSpec, seeds: list, options: LBFGSOptions):
     """A run of :data:`fftorch.optimizers.OPTIMIZERS`, as a :class:`fftorch.solve.SolveResult`."""
-    from .energy import energy
-    from .init import initial_field
-    from .optim import field_objective
-    from .optimizers import OPTIMIZERS
-    from .solve import SolveResult
-    from .topology import singularities, twist
+    from fftorch.energy import energy
+    from fftorch.init import initial_field
+    from fftorch.solvers.objective import field_objective
+    from fftorch.solvers.optimizers import OPTIMIZERS
+    from fftorch.solvers.solve import SolveResult
+    from fftorch.topology import singularities, twist
 
     theta0 = initial_field(graph, run.init, seeds)
     res = OPTIMIZERS[run.method](graph, theta0[:, graph.free_index], options, **run.optimizer_params())
@@ -595,7 +595,7 @@ def _write_config(out: Path, config: SweepConfig, identity: dict, device, batch:
     import scipy
     import trimesh
 
-    from . import __version__
+    from fftorch import __version__
 
     record["invocations"].append(
         {
@@ -680,8 +680,8 @@ def sweep(
         setup: check and record the configuration in ``out`` (:func:`prepare_folder`); a
             distributed runner does it once, on rank 0, and passes False on every rank.
     """
-    from .graph import build_graph
-    from .mesh import load_mesh
+    from fftorch.graph import build_graph
+    from fftorch.mesh.validate import load_mesh
 
     if batch < 1:
         raise SweepError(f"batch must be >= 1, got {batch}")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .stats import bootstrap_diff_ci, group_rows, summarize, summary_markdown, write_summary
+from fftorch.experiments.stats import bootstrap_diff_ci, group_rows, summarize, summary_markdown, write_summary
 
 __all__ = ["MESHES", "RUNS", "reproduce", "observations"]
 
@@ -227,10 +227,10 @@ def reproduce(
     """Run the study into ``out`` and return the path of ``report.md`` (see the module docstring)."""
     import torch
 
-    from .cli import resolve_mesh_path
-    from .figures import draw_fields, draw_histograms
-    from ._io import atomic_text
-    from .sweep import SweepConfig, read_rows, sweep
+    from fftorch.data import resolve_mesh_path
+    from fftorch.experiments.figures import draw_fields, draw_histograms
+    from fftorch._io import atomic_text
+    from fftorch.experiments.sweep import SweepConfig, read_rows, sweep
 
     t0 = time.perf_counter()
     out = Path(out)

@@ -43,7 +43,7 @@ def in_torchrun() -> bool:
 def unit_costs(config, units, meshes: dict | None = None) -> list[float]:
     """Cost of each unit: nodes of its graph times its number of seeds (``meshes``: the loaded
     meshes by name; default: read from the files)."""
-    from .mesh import load_mesh
+    from fftorch.mesh.validate import load_mesh
 
     if meshes is None:
         paths = dict(zip(config.mesh_names, config.meshes))
@@ -79,8 +79,8 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
     """
     import torch.distributed as dist
 
-    from .mesh import load_mesh
-    from .sweep import SweepError, complete_keys, finalize, pending, plan, prepare_folder, sweep
+    from fftorch.mesh.validate import load_mesh
+    from fftorch.experiments.sweep import SweepError, complete_keys, finalize, pending, plan, prepare_folder, sweep
 
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     local = int(os.environ.get("LOCAL_RANK", rank))

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _gc
+from fftorch import _gc
 
 __all__ = ["Mesh", "MeshError", "load_mesh", "mesh_from_arrays", "subdivide"]
 

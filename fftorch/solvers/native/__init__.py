@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..optim import LBFGSOptions, OptimizeResult
+from fftorch.solvers.base import LBFGSOptions, OptimizeResult
 
 __all__ = ["available", "unavailable_reason", "build_log", "library_path", "lbfgs_field", "energy_and_grad_free", "DTYPES"]
 

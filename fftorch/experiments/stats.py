@@ -184,7 +184,7 @@ def _fmt_hist(h: dict) -> str:
 
 def write_summary(folder, summary: dict) -> None:
     """``summary.json`` (strict JSON) and ``summary.md`` (:func:`summary_markdown`) in ``folder``."""
-    from ._io import atomic_json, atomic_text
+    from fftorch._io import atomic_json, atomic_text
 
     atomic_json(Path(folder) / "summary.json", summary)
     atomic_text(Path(folder) / "summary.md", summary_markdown(summary) + "\n")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_json, atomic_text
+from fftorch._io import atomic_json, atomic_text
 
 __all__ = ["STUDIES", "run_study"]
 
@@ -58,19 +58,19 @@ OPTIMIZER_RUNS = ("dedicated", "lbfgs:random", "gd:random", "adam:random", "smoo
 
 
 def _plt():
-    from .figures import _plt as plt
+    from fftorch.experiments.figures import _plt as plt
 
     return plt()
 
 
 def _save(fig, out: Path, name: str) -> Path:
-    from .figures import _save as save
+    from fftorch.experiments.figures import _save as save
 
     return save(fig, out / "figures" / name, 130)
 
 
 def _sweep(config, out: Path, *, batch, device, progress, log):
-    from .sweep import read_rows, sweep
+    from fftorch.experiments.sweep import read_rows, sweep
 
     t0 = time.perf_counter()
     n = sum(1 for _ in sweep(config, out / "sweep", batch=batch, device=device, progress=progress))
@@ -130,9 +130,9 @@ def _spearman(x, y) -> float:
 
 
 def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
-    from .cli import resolve_mesh_path
-    from .stats import compare, group_rows, summarize
-    from .sweep import SweepConfig
+    from fftorch.data import resolve_mesh_path
+    from fftorch.experiments.stats import compare, group_rows, summarize
+    from fftorch.experiments.sweep import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse")
     runs = _history_runs()
@@ -198,9 +198,9 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
 
 
 def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
-    from .cli import resolve_mesh_path
-    from .stats import compare, group_rows, summarize
-    from .sweep import SweepConfig
+    from fftorch.data import resolve_mesh_path
+    from fftorch.experiments.stats import compare, group_rows, summarize
+    from fftorch.experiments.sweep import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse", "ring_coarse")
     config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=OPTIMIZER_RUNS, seeds=seeds, dtype=dtype, device_type=device.type)
@@ -295,8 +295,8 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
 
 def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VERTEX_FACTORS, log=print) -> list[str]:
     """Generate (or reuse) the study's meshes in ``folder``: ``SHAPE_L{k}.obj`` for each factor."""
-    from .mesh import mesh_from_arrays
-    from .shapes import generate_mesh, write_obj
+    from fftorch.mesh.validate import mesh_from_arrays
+    from fftorch.mesh.generate import generate_mesh, write_obj
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -316,10 +316,10 @@ def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VER
 def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, factors=None):
     import torch
 
-    from .graph import build_graph
-    from .stats import summarize
-    from .sweep import SweepConfig, load_fields, load_mesh_copy
-    from .topology import opposite_distances
+    from fftorch.graph import build_graph
+    from fftorch.experiments.stats import summarize
+    from fftorch.experiments.sweep import SweepConfig, load_fields, load_mesh_copy
+    from fftorch.topology import opposite_distances
 
     shapes = shapes or tuple(RESOLUTION_SHAPES)
     factors = factors or VERTEX_FACTORS
@@ -431,7 +431,7 @@ def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, devi
     """Run the named study into ``out`` and return the path of its ``report.md``."""
     import torch
 
-    from .sweep import SweepError
+    from fftorch.experiments.sweep import SweepError
 
     if name not in STUDIES:
         raise SweepError(f'unknown study "{name}", expected one of {", ".join(STUDIES)}')
