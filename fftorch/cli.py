@@ -1,7 +1,10 @@
-"""Command line: ``fftorch reproduce``, ``sweep``, ``stats``, ``figure``, ``solve``, ``mesh``, ``info``.
+"""Command line: ``fftorch reproduce``, ``sweep``, ``stats``, ``figure``, ``study``, ``solve``,
+``mesh``, ``info``, ``native``.
 
 Thin by design: parse, call the library, write files. Every user error prints one line
 ``error: ...`` on stderr and exits with status 2, without a traceback and without an output file.
+Building the parser imports neither torch nor the numerical modules (each command imports what it
+needs), so ``fftorch --help`` and argument errors answer at once.
 """
 
 from __future__ import annotations
@@ -11,10 +14,27 @@ import os
 import sys
 import time
 
-from fftorch._io import atomic_write
-from fftorch.data import resolve_mesh_path
+from fftorch.data import resolve_mesh_path  # noqa: F401  (the sweep section's lookup)
 
-__all__ = ["main"]
+__all__ = ["main", "run"]
+
+# Choice lists and defaults of the options, kept here so that building the parser (``--help``,
+# argument errors) imports neither torch nor the numerical modules. tests/test_cli.py checks each
+# against the library's own constant (fftorch.graph.GRAPH_KINDS, fftorch.init.INITS, ...).
+GRAPH_KINDS = ("primal", "dual")  # fftorch.graph.GRAPH_KINDS
+INITS = ("random", "front", "zero", "dedicated")  # fftorch.init.INITS
+METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb")  # = fftorch.solvers.solve.METHODS (tested)
+BACKENDS = ("auto", "torch", "native")  # fftorch.solvers.solve.BACKENDS
+LINE_SEARCHES = ("strong_wolfe", "none")  # values of LBFGSOptions.line_search
+FORMATS = ("png", "pdf", "svg")  # fftorch.experiments.figures.FORMATS
+MAX_CROSSES = 700  # fftorch.experiments.figures.MAX_CROSSES
+DEFAULT_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")  # fftorch.experiments.reproduce.RUNS
+STUDIES = ("history", "optimizers", "resolution")  # fftorch.experiments.study.STUDIES
+MODELS = ("ring", "rocker", "duck", "disk")  # fftorch.mesh.SHAPES + fftorch.mesh.EXTRA_SHAPES
+#: the defaults of fftorch.solvers.base.LBFGSOptions, by attribute name
+LBFGS_DEFAULTS = argparse.Namespace(history_size=10, max_iter=2000, max_eval=None, tolerance_grad=1e-7, tolerance_change=1e-9, line_search="strong_wolfe")
+#: commands whose interrupted runs keep their finished rows and resume when rerun
+RESUMABLE = ("sweep", "reproduce", "study")
 
 
 class CLIError(Exception):
@@ -27,31 +47,26 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from fftorch import __version__
-    from fftorch.graph import GRAPH_KINDS
-    from fftorch.init import INITS
-    from fftorch.solvers.base import LBFGSOptions
-    from fftorch.experiments.figures import FORMATS, MAX_CROSSES
-    from fftorch.experiments.reproduce import RUNS as DEFAULT_RUNS
-    from fftorch.experiments.study import STUDIES
-    from fftorch.solvers.solve import BACKENDS, METHODS
+    from fftorch import __version__  # the package's __init__ is light: it loads submodules on first use
 
-    defaults = LBFGSOptions()
+    defaults = LBFGS_DEFAULTS
     p = _Parser(prog="fftorch", description="Frame-field design experiments (primal/dual graphs, L-BFGS, dedicated solver).")
     p.add_argument("--version", action="version", version=f"fftorch {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser, help="run 'fftorch COMMAND --help' for its options")
 
     s = sub.add_parser("solve", help="solve one mesh for a batch of seeds and write an .npz")
     s.add_argument("mesh", metavar="MESH", help="mesh file (.obj, .off, .ply, .stl) or a shipped model name (e.g. duck_coarse)")
-    s.add_argument("--graph", choices=GRAPH_KINDS, default="primal")
+    s.add_argument("--graph", choices=GRAPH_KINDS, default="primal", help="primal: one angle per vertex; dual: one per triangle (default primal)")
     s.add_argument(
         "--method",
         choices=METHODS,
         default="lbfgs",
         help="lbfgs: batched L-BFGS with per-seed state (default); torch-lbfgs: one torch.optim.LBFGS over the "
-        "stacked seeds (couples them); torch-lbfgs-seedwise: torch.optim.LBFGS seed by seed; dedicated",
+        "stacked seeds (couples them); torch-lbfgs-seedwise: torch.optim.LBFGS seed by seed; dedicated: the linear "
+        "dedicated solver (no initial field; one field repeated for each seed); gd, adam, smooth, newton, scipy-lbfgsb: "
+        "the other solvers of fftorch.solvers.SOLVERS with their default parameters (sweep runs take parameters)",
     )
-    s.add_argument("--init", choices=INITS, default="random", help="initial field for lbfgs (default: random)")
+    s.add_argument("--init", choices=INITS, default=None, help="initial field of the L-BFGS methods (default random; not for --method dedicated)")
     s.add_argument("--seed", type=_nonneg_int, default=0, help="first seed S; seeds S..S+B-1 are run (default 0)")
     s.add_argument("--batch", type=_pos_int, default=1, help="number of seeds B (default 1)")
     _add_lbfgs_args(s, defaults)
@@ -60,10 +75,10 @@ def _build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default="auto",
-        help="lbfgs: auto (native C backend on the CPU when it builds, else torch; default), torch (fftorch.lbfgs), "
-        "native (an error if it cannot run: no compiler, CUDA, float16)",
+        help="lbfgs: auto (the native C backend on the CPU when it is available, see 'fftorch native status'; else "
+        "torch; default), torch (fftorch.lbfgs), native (an error if it cannot run: not built, CUDA, float16)",
     )
-    s.add_argument("--threads", type=_pos_int, default=None, help="native backend: CPU threads over seeds (default: torch's)")
+    s.add_argument("--threads", type=_pos_int, default=None, help="native backend: CPU threads over seeds (default: torch's; results do not depend on it)")
     _add_device_args(s)
     s.add_argument("--out", required=True, metavar="FILE.npz", help="output file (written atomically)")
     s.add_argument("--quiet", action="store_true", help="print nothing on success (and no progress bar)")
@@ -80,47 +95,58 @@ def _build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per seeded run (default 64)")
     w.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
     w.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (rows do not depend on it; default 64)")
+    w.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="L-BFGS backend of the lbfgs runs: auto (the native C backend on the CPU where it runs, else torch; default), "
+        "torch, native (an error if it cannot run). Each row records the backend it used; a folder may be resumed with another",
+    )
     _add_lbfgs_args(w, defaults)
     _add_device_args(w)
     w.add_argument("--out", required=True, metavar="DIR", help="output folder (rerun the same command to resume)")
     w.add_argument("--quiet", action="store_true", help="no progress bar and no summary line")
 
     st = sub.add_parser("stats", help="statistics of a sweep folder: summary.json, summary.md, histogram plots")
-    st.add_argument("dir", metavar="DIR")
+    st.add_argument("dir", metavar="DIR", help="a sweep folder (its runs.csv and config.json)")
     st.add_argument("--format", choices=FORMATS, default="png", help="plot format (default png)")
 
     fg = sub.add_parser("figure", help="draw the study's grid of cross fields for the meshes of a sweep folder")
-    fg.add_argument("dir", metavar="DIR")
+    fg.add_argument("dir", metavar="DIR", help="a sweep folder (its runs.csv, config.json and saved fields)")
     fg.add_argument("--mesh", action="append", help="mesh name (repeatable; default every mesh of the sweep)")
     fg.add_argument("--runs", help="comma-separated columns (default dedicated,lbfgs:random,lbfgs:front, plus lbfgs:zero on a ring)")
     fg.add_argument("--seed", type=_nonneg_int, help="seed shown for random starts (default: each run's median-count seed)")
-    fg.add_argument("--format", choices=FORMATS, default="png")
+    fg.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
     fg.add_argument("--max-crosses", type=_pos_int, default=MAX_CROSSES, help=f"thin crosses to about this many per panel (default {MAX_CROSSES})")
 
     sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution) and write its report")
-    sy.add_argument("name", choices=STUDIES, metavar="{" + ",".join(STUDIES) + "}")
+    sy.add_argument("name", choices=STUDIES, metavar="{" + ",".join(STUDIES) + "}", help="the study to run")
     sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution)")
     sy.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
     _add_device_args(sy)
-    sy.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/study_NAME)")
-    sy.add_argument("--quiet", action="store_true")
+    sy.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/study_NAME; rerun to resume)")
+    sy.add_argument("--quiet", action="store_true", help="no progress bar and no log lines")
 
     r = sub.add_parser("reproduce", help="run the study on the shipped models: sweep, statistics, figures, report.md")
     r.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per graph and mesh (default 64)")
-    r.add_argument("--seed-offset", type=_nonneg_int, default=0)
+    r.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
     r.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
     _add_device_args(r)
     r.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
-    r.add_argument("--out", default="results", metavar="DIR", help="output folder (default results/)")
-    r.add_argument("--quiet", action="store_true")
+    r.add_argument("--out", default="results", metavar="DIR", help="output folder (default results/; rerun to resume)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar and no log lines")
 
-    m = sub.add_parser("mesh", help="generate a model (ring, rocker, duck, disk) at an edge length")
-    m.add_argument("name", metavar="NAME")
-    m.add_argument("--edge-length", type=_pos_float, required=True, metavar="H")
-    m.add_argument("--out", required=True, metavar="FILE.obj")
+    m = sub.add_parser("mesh", help=f"generate a model ({', '.join(MODELS)}) at an edge length")
+    m.add_argument("name", metavar="NAME", help=f"the model: {', '.join(MODELS)}")
+    m.add_argument("--edge-length", type=_pos_float, required=True, metavar="H", help="target edge length of the triangles (a positive number)")
+    m.add_argument("--out", required=True, metavar="FILE.obj", help="output .obj file (written atomically)")
 
     i = sub.add_parser("info", help="validate a mesh and describe its primal and dual graphs")
-    i.add_argument("mesh", metavar="MESH")
+    i.add_argument("mesh", metavar="MESH", help="mesh file (.obj, .off, .ply, .stl) or a shipped model name (e.g. duck_coarse)")
+
+    n = sub.add_parser("native", help="build the native C backend of L-BFGS now, or say whether it is built")
+    n.add_argument("action", choices=("build", "status"), help="build: compile the library (needs a C compiler); status: built or not, where, and why")
+    n.add_argument("--force", action="store_true", help="build: compile again even when a built library is present")
     return p
 
 
@@ -130,25 +156,24 @@ def _add_lbfgs_args(p, defaults) -> None:
     p.add_argument("--max-eval", type=_pos_int, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
     p.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad, help=f"stop when max |grad| <= G (default {defaults.tolerance_grad:g})")
     p.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change, help=f"stop when the step or energy change < C (default {defaults.tolerance_change:g})")
-    p.add_argument("--line-search", choices=("strong_wolfe", "none"), default=defaults.line_search)
+    p.add_argument(
+        "--line-search",
+        choices=LINE_SEARCHES,
+        default=defaults.line_search,
+        help=f"strong_wolfe (cubic interpolation) or none (unit steps) (default {defaults.line_search})",
+    )
 
 
 def _add_device_args(p) -> None:
-    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="floating-point type of the angles and the graph (default float64)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:K (default cpu; under torchrun: cuda:LOCAL_RANK when CUDA is available)")
 
 
 def _options(args):
     from fftorch.solvers.base import LBFGSOptions
 
-    return LBFGSOptions(
-        history_size=args.history,
-        max_iter=args.max_iter,
-        max_eval=args.max_eval,
-        tolerance_grad=args.tolerance_grad,
-        tolerance_change=args.tolerance_change,
-        line_search=args.line_search,
-    )
+    fields = ("history_size", "max_iter", "max_eval", "tolerance_grad", "tolerance_change", "line_search")
+    return LBFGSOptions(**{f: getattr(args, "history" if f == "history_size" else f) for f in fields})
 
 
 def _typed(conv, ok, what):
@@ -200,25 +225,30 @@ def _check_out(path: str, suffix: str) -> str:
 
 
 def _cmd_solve(args) -> None:
+    if args.method == "dedicated" and args.init is not None:
+        raise CLIError("--init does not apply to --method dedicated")
+    out = _check_out(args.out, ".npz")
+    path = _mesh_path(args.mesh)
+
     import numpy as np
     import torch
 
+    from fftorch._io import atomic_write
     from fftorch.graph import build_graph
-    from fftorch.mesh.validate import load_mesh
+    from fftorch.mesh import load_mesh
     from fftorch.solvers.solve import solve
 
-    out = _check_out(args.out, ".npz")
     device = _device(args.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[args.dtype]
     options = _options(args)
-    path = resolve_mesh_path(args.mesh)
+    init = "random" if args.init is None else args.init  # dedicated ignores it
     t0 = time.perf_counter()
     mesh = load_mesh(path)
     graph = build_graph(mesh, args.graph, dtype=dtype, device=device)
     seeds = range(args.seed, args.seed + args.batch)
     progress = not args.quiet and sys.stderr.isatty()
     res = solve(
-        graph, args.method, args.init, seeds, options, chunk_size=args.chunk_size or "auto", progress=progress, backend=args.backend, threads=args.threads
+        graph, args.method, init, seeds, options, chunk_size=args.chunk_size or "auto", progress=progress, backend=args.backend, threads=args.threads
     )
     seconds = time.perf_counter() - t0
     sing = res.singularities
@@ -255,8 +285,9 @@ def _summary(mesh, graph, res, seconds, out) -> str:
     e = res.energy.double()
     run = res.method + (f" from {res.init}" if res.init else "")
     lines = [
-        f"{mesh.source}: {graph.kind} graph, {graph.n_nodes} nodes ({graph.n_free} free), {graph.n_edges} edges, {graph.n_holes} holes",
-        f"{run}, {len(counts)} seed(s) {res.seeds[0].item()}..{res.seeds[-1].item()}, {seconds:.2f} s",
+        f"{mesh.source}: {graph.kind} graph, {_plural(graph.n_nodes, 'node')} ({graph.n_free} free), "
+        f"{_plural(graph.n_edges, 'edge')}, {_plural(graph.n_holes, 'hole')}",
+        f"{run}, {_plural(len(counts), 'seed')} {res.seeds[0].item()}..{res.seeds[-1].item()}, {seconds:.2f} s",
         f"energy min {e.min().item():.4f}  median {e.median().item():.4f}  max {e.max().item():.4f}",
         "singularities: " + ", ".join(f"{k} x{v}" for k, v in sorted(hist.items())),
         f"converged: {int(res.converged.sum())}/{len(counts)}  iterations median {int(res.iterations.median())}",
@@ -266,27 +297,78 @@ def _summary(mesh, graph, res, seconds, out) -> str:
 
 
 def _cmd_mesh(args) -> None:
-    from fftorch.mesh.validate import mesh_from_arrays
-    from fftorch.mesh.generate import EXTRA_SHAPES, SHAPES, generate_mesh, write_obj
-
     out = _check_out(args.out, ".obj")
-    if args.name not in SHAPES + EXTRA_SHAPES:
-        raise CLIError(f'unknown model "{args.name}", expected one of {", ".join(SHAPES + EXTRA_SHAPES)}')
+    if args.name not in MODELS:
+        raise CLIError(f'unknown model "{args.name}", expected one of {", ".join(MODELS)}')
+
+    from fftorch.mesh import generate_mesh, mesh_from_arrays, write_obj
     vertices, faces = generate_mesh(args.name, args.edge_length)
     mesh = mesh_from_arrays(vertices, faces, source=f"{args.name} (h={args.edge_length})")
     write_obj(out, mesh.vertices, mesh.faces)
-    print(f"{args.name}: {mesh.n_vertices} vertices, {mesh.n_faces} triangles -> {out}")
+    print(f"{args.name}: {_plural(mesh.n_vertices, 'vertex', 'vertices')}, {_plural(mesh.n_faces, 'triangle')} -> {out}")
 
 
 def _cmd_info(args) -> None:
-    from fftorch.graph import build_graph
-    from fftorch.mesh.validate import load_mesh
+    path = _mesh_path(args.mesh)
 
-    mesh = load_mesh(resolve_mesh_path(args.mesh))
-    print(f"{mesh.source}: {mesh.n_vertices} vertices, {mesh.n_faces} triangles ({int(mesh.flipped.sum())} re-oriented), size {mesh.size:.4g}")
-    for kind in ("primal", "dual"):
+    from fftorch.graph import build_graph
+    from fftorch.mesh import load_mesh
+
+    mesh = load_mesh(path)
+    print(
+        f"{mesh.source}: {_plural(mesh.n_vertices, 'vertex', 'vertices')}, {_plural(mesh.n_faces, 'triangle')} "
+        f"({int(mesh.flipped.sum())} re-oriented), size {mesh.size:.4g}"
+    )
+    for kind in GRAPH_KINDS:
         g = build_graph(mesh, kind)
-        print(f"  {kind}: {g.n_nodes} nodes ({g.n_free} free), {g.n_edges} edges, {g.n_cycles} cycles, {g.n_holes} holes")
+        print(
+            f"  {kind}: {_plural(g.n_nodes, 'node')} ({g.n_free} free), {_plural(g.n_edges, 'edge')}, "
+            f"{_plural(g.n_cycles, 'cycle')}, {_plural(g.n_holes, 'hole')}"
+        )
+
+
+def _cmd_native(args) -> None:
+    from fftorch.solvers import native
+
+    if args.action == "status":
+        for key, value in _status_items(native.status()):
+            print(f"{key}: {'-' if value is None or value == '' else value}")
+        return
+    try:
+        path = native.build(force=args.force)
+    except Exception as exc:  # the compiler's own message, whatever the exception type
+        raise CLIError(f"native backend build failed: {exc}") from None
+    print(f"built {path}")
+
+
+def _status_items(status) -> list[tuple[str, object]]:
+    """``(key, value)`` pairs of :func:`fftorch.solvers.native.status`'s answer (a mapping or a text)."""
+    if isinstance(status, dict):
+        return list(status.items())
+    return [("status", status)]
+
+
+def _plural(n: int, word: str, plural: str | None = None) -> str:
+    """``"1 hole"``, ``"0 holes"``, ``"2 holes"``; ``plural`` where adding "s" is wrong."""
+    return f"{n} {word if n == 1 else plural or word + 's'}"
+
+
+def _mesh_path(text: str) -> str:
+    """The file of a MESH argument: a path as given, or a shipped model name.
+
+    A bare name (no folder, no suffix) that is neither a file nor a shipped model is an error that
+    suggests the close shipped names (:func:`fftorch.data.close_models`), raised here so that the
+    mistake is reported without importing torch; other missing paths are left to the mesh
+    reader's ``no such file`` error.
+    """
+    from fftorch import data
+
+    bare = not (os.sep in text or (os.altsep and os.altsep in text) or "." in os.path.basename(text))
+    if bare and not os.path.exists(text) and text not in data.shipped_models():
+        close = data.close_models(text)
+        hint = f"did you mean {' or '.join(close)}?" if close else f"shipped models: {', '.join(data.shipped_models()) or 'none'}"
+        raise CLIError(f"{text}: no such file, nor a shipped model ({hint})")
+    return data.resolve_mesh_path(text)
 
 
 def _split(text: str, what: str) -> list[str]:
@@ -349,11 +431,12 @@ def _cmd_sweep(args) -> None:
     t0 = time.perf_counter()
     progress = not args.quiet and sys.stderr.isatty()
     if device is None:
-        n = distributed_sweep(config, out, batch=args.batch, device_type=device_type, progress=progress, log=(lambda *a: None) if args.quiet else print)
+        log = (lambda *a: None) if args.quiet else print
+        n = distributed_sweep(config, out, batch=args.batch, device_type=device_type, backend=args.backend, progress=progress, log=log)
         if not args.quiet and os.environ.get("RANK") == "0":
             print(f"{n} new rows in {time.perf_counter() - t0:.1f} s; {os.path.join(out, 'runs.csv')}")
         return
-    n = sum(1 for _ in sweep(config, out, batch=args.batch, device=device, progress=progress))
+    n = sum(1 for _ in sweep(config, out, batch=args.batch, device=device, backend=args.backend, progress=progress))
     if not args.quiet:
         print(f"{n} new rows in {time.perf_counter() - t0:.1f} s; {os.path.join(out, 'runs.csv')}")
 
@@ -373,7 +456,7 @@ def _cmd_stats(args) -> None:
     summary = summarize(rows)
     write_summary(args.dir, summary)
     plots = draw_histograms(summary, args.dir, fmt=args.format)
-    print(f"wrote {os.path.join(args.dir, 'summary.json')}, summary.md and {len(plots)} histogram plot(s) in {os.path.join(args.dir, 'figures')}")
+    print(f"wrote {os.path.join(args.dir, 'summary.json')}, summary.md and {_plural(len(plots), 'histogram plot')} in {os.path.join(args.dir, 'figures')}")
 
 
 def _cmd_figure(args) -> None:
@@ -437,15 +520,21 @@ def _warning_line(message, category, filename, lineno, file=None, line=None):
 
 
 def main(argv=None) -> int:
+    """Run the command of ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    0 on success, 2 for a user error (one ``error: ...`` line on stderr), 130 when interrupted.
+    Torch and the numerical modules are imported only by the commands that need them, so
+    ``--help`` and argument errors answer at once.
+    """
     import warnings
 
-    from fftorch.mesh.validate import MeshError
-
     warnings.showwarning = _warning_line
+    command = None
     try:
         parser = _build_parser()
         args = parser.parse_args(argv)
-        if args.command is None:
+        command = args.command
+        if command is None:
             parser.print_help()
             return 2
         commands = {
@@ -457,41 +546,24 @@ def main(argv=None) -> int:
             "figure": _cmd_figure,
             "reproduce": _cmd_reproduce,
             "study": _cmd_study,
+            "native": _cmd_native,
         }
-        commands[args.command](args)
+        commands[command](args)
         return 0
-    except (CLIError, MeshError, ValueError, TypeError, OSError) as exc:
+    except (CLIError, ValueError, TypeError, OSError) as exc:  # fftorch.mesh.MeshError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("error: interrupted (finished rows are kept; rerun the same command to resume)", file=sys.stderr)
+        if command in RESUMABLE:
+            print("error: interrupted (finished rows are kept; rerun the same command to resume)", file=sys.stderr)
+        else:
+            print("error: interrupted", file=sys.stderr)
         return 130
 
 
 def run() -> None:
-    """The ``fftorch`` command: :func:`main`, then an immediate exit with its code.
-
-    With torch loaded the interpreter's normal teardown takes about 0.5 s (it frees every module's
-    objects one by one). By the time :func:`main` returns, every file it wrote is closed, so the
-    command flushes the standard streams and ends the process at once (``os._exit``); a stream
-    that cannot be flushed (a closed pipe) gives exit code 120, as Python's own exit does.
-    The objects that exist at start (torch's modules, about a million) are moved out of the
-    garbage collector's reach first (``gc.freeze``): they live as long as the process anyway, and
-    every later full collection would walk them all. ``os._exit`` skips ``atexit`` handlers, so
-    the command exits normally under coverage measurement or with ``FFTORCH_FAST_EXIT=0``.
-    """
-    import gc
-
-    gc.freeze()
-    code = main()
-    if os.environ.get("FFTORCH_FAST_EXIT", "1") == "0" or "coverage" in sys.modules:
-        sys.exit(code)
-    try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-    except (OSError, ValueError):
-        code = code or 120
-    os._exit(code)
+    """The ``fftorch`` console command (and ``python -m fftorch``): exit with :func:`main`'s status."""
+    sys.exit(main())
 
 
 if __name__ == "__main__":

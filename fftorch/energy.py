@@ -1,6 +1,7 @@
 """The frame-field energy ``E(theta) = sum over edges 2 (1 - cos(4 theta_i - 4 theta_j))``.
 
-Two vectorised forms (MATH.md section 2), both batched over seeds (``theta [B, N] -> [B]``):
+Two vectorised forms (``docs/conventions.md`` section 6), both batched over seeds
+(``theta [B, N] -> [B]``):
 
 * ``"gather"`` (default): gather the two end angles of every edge, ``4 sin^2(2 (theta_i -
   theta_j))`` per edge (the same value as ``2 (1 - cos)``, without its cancellation near 0), and
@@ -12,34 +13,84 @@ Two vectorised forms (MATH.md section 2), both batched over seeds (``theta [B, N
 on the dual graph of that benchmark, within 20% of ``"sparse"`` on the primal one, more accurate
 in float32, and the form whose rows are bitwise independent of each other (the batched L-BFGS
 relies on that; a sparse product's kernel depends on the number of right-hand sides).
+
+As a loss in a pipeline: :class:`FrameFieldEnergy` (an ``nn.Module`` with a ``reduction`` and a
+``free_only`` mode that keeps the boundary fixed), and :func:`with_boundary`, the full field of
+given free angles.
 """
 
 from __future__ import annotations
-
-import warnings
 
 import torch
 
 from fftorch._rows import rowsum
 from fftorch.graph import Graph
+from fftorch.graph_derived import adjacency_csr, free_index
 
-__all__ = ["energy", "energy_and_grad", "hessian_operator", "hessian_vector_product", "FrameFieldEnergy", "ENERGY_FORMS"]
+__all__ = [
+    "energy",
+    "energy_and_grad",
+    "hessian_operator",
+    "hessian_vector_product",
+    "with_boundary",
+    "FrameFieldEnergy",
+    "ENERGY_FORMS",
+    "REDUCTIONS",
+]
 
 ENERGY_FORMS = ("gather", "sparse")
+REDUCTIONS = ("none", "sum", "mean")
+
+
+def _check_rows(x, n: int, device: torch.device, name: str, size: str, owner: str, fix: str) -> tuple[torch.Tensor, bool]:
+    """``x`` as ``[B, n]`` (a ``[n]`` input becomes ``B = 1``) and whether it was 1-D."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be a floating point tensor, got {x.dtype}")
+    squeeze = x.dim() == 1
+    t = x.unsqueeze(0) if squeeze else x
+    if t.dim() != 2 or t.shape[1] != n:
+        raise ValueError(f"{name} must be [{size}] or [B, {size}] with {size}={n}, got {list(x.shape)}")
+    if t.device != device:
+        raise ValueError(f"{name} is on {t.device} but the {owner} is on {device}: {fix}")
+    return t, squeeze
 
 
 def _check_theta(theta: torch.Tensor, graph: Graph) -> tuple[torch.Tensor, bool]:
-    if not isinstance(theta, torch.Tensor):
-        raise TypeError(f"theta must be a torch.Tensor, got {type(theta).__name__}")
-    if not theta.is_floating_point():
-        raise TypeError(f"theta must be a floating point tensor, got {theta.dtype}")
-    squeeze = theta.dim() == 1
-    t = theta.unsqueeze(0) if squeeze else theta
-    if t.dim() != 2 or t.shape[1] != graph.n_nodes:
-        raise ValueError(f"theta must be [N] or [B, N] with N={graph.n_nodes}, got {list(theta.shape)}")
-    if t.device != graph.device:
-        raise ValueError(f"theta is on {t.device} but the graph is on {graph.device}: use graph.to(theta.device)")
-    return t, squeeze
+    return _check_rows(theta, graph.n_nodes, graph.device, "theta", "N", "graph", "use graph.to(theta.device)")
+
+
+def _gather_energy(t: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+    i, j = edge_index
+    d = t[:, i] - t[:, j]  # [B, E]
+    return 4.0 * rowsum(torch.sin(2.0 * d).square())  # [B]
+
+
+def _sparse_energy(t: torch.Tensor, a: torch.Tensor, n_edges: int) -> torch.Tensor:
+    c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)  # [B, N]
+    ac, as_ = _adjacency_matmul(a, c, s)
+    return 2.0 * n_edges - rowsum(c * ac + s * as_)
+
+
+def _scatter_free(x: torch.Tensor, free: torch.Tensor, boundary_angle: torch.Tensor) -> torch.Tensor:
+    """``theta [B, N]``: ``boundary_angle`` (in ``x``'s dtype) with the columns ``free`` set to ``x``."""
+    full = boundary_angle.detach().to(x.dtype).expand(x.shape[0], -1).clone()  # [B, N]
+    full[:, free] = x
+    return full
+
+
+def with_boundary(x: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """The full field of free angles: ``x [B, n_free]`` (or ``[n_free]``) to ``theta [B, N]`` (or
+    ``[N]``), boundary nodes at ``graph.boundary_angle``, free nodes (``graph.free_index`` order)
+    from ``x``, in ``x``'s dtype.
+
+    Differentiable in ``x``: ``energy(with_boundary(x, graph), graph)`` is the energy with the
+    boundary held fixed, and autograd gives gradients for the free angles only.
+    """
+    t, squeeze = _check_rows(x, graph.n_free, graph.device, "x", "n_free", "graph", "use graph.to(x.device)")
+    full = _scatter_free(t, graph.free_index, graph.boundary_angle)
+    return full[0] if squeeze else full
 
 
 def energy(theta: torch.Tensor, graph: Graph, form: str = "gather") -> torch.Tensor:
@@ -55,13 +106,9 @@ def energy(theta: torch.Tensor, graph: Graph, form: str = "gather") -> torch.Ten
     """
     t, _ = _check_theta(theta, graph)
     if form == "gather":
-        i, j = graph.edge_index
-        d = t[:, i] - t[:, j]  # [B, E]
-        return 4.0 * rowsum(torch.sin(2.0 * d).square())  # [B]
+        return _gather_energy(t, graph.edge_index)
     if form == "sparse":
-        c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)  # [B, N]
-        ac, as_ = _adjacency_matmul(graph, c, s)
-        return 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
+        return _sparse_energy(t, graph.adjacency(), graph.n_edges)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
 
 
@@ -83,7 +130,7 @@ def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> 
         return e, grad
     if form == "sparse":
         c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)
-        ac, as_ = _adjacency_matmul(graph, c, s)
+        ac, as_ = _adjacency_matmul(graph.adjacency(), c, s)
         e = 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
         return e, 8.0 * (s * ac - c * as_)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
@@ -125,25 +172,8 @@ def hessian_vector_product(theta: torch.Tensor, v: torch.Tensor, graph: Graph) -
     return out[0] if squeeze else out
 
 
-def adjacency(graph: Graph) -> torch.Tensor:
-    """The symmetric adjacency matrix as a sparse CSR tensor ``[N, N]`` (cached on the graph)."""
-
-    def make():
-        i, j = graph.edge_index
-        idx = torch.cat([torch.stack([i, j]), torch.stack([j, i])], dim=1)
-        val = torch.ones(idx.shape[1], dtype=graph.dtype, device=graph.device)
-        n = graph.n_nodes
-        coo = torch.sparse_coo_tensor(idx, val, (n, n), check_invariants=False).coalesce()
-        with warnings.catch_warnings():  # "sparse CSR support is in beta"
-            warnings.simplefilter("ignore", UserWarning)
-            return coo.to_sparse_csr()
-
-    return graph._cached("adjacency_csr", make)
-
-
-def _adjacency_matmul(graph: Graph, c: torch.Tensor, s: torch.Tensor):
+def _adjacency_matmul(a: torch.Tensor, c: torch.Tensor, s: torch.Tensor):
     """``(A c^T)^T, (A s^T)^T`` for ``c, s [B, N]`` with one sparse product on ``[N, 2B]``."""
-    a = adjacency(graph)
     if a.dtype != c.dtype:
         a = a.to(c.dtype)
     b = c.shape[0]
@@ -152,34 +182,122 @@ def _adjacency_matmul(graph: Graph, c: torch.Tensor, s: torch.Tensor):
     return out[:b], out[b:]
 
 
-class FrameFieldEnergy(torch.nn.Module):
-    """The energy as a loss module: ``FrameFieldEnergy(graph)(theta) -> [B]``.
+def _version(t: torch.Tensor):
+    """The tensor's in-place version counter (None for inference tensors, which have none)."""
+    try:
+        return t._version
+    except RuntimeError:
+        return None
 
-    The graph's index tensors are registered as buffers, so ``module.to(device)`` moves them; the
-    float buffers follow ``module.to(dtype)`` too. Differentiable by autograd.
+
+class FrameFieldEnergy(torch.nn.Module):
+    """The energy as a loss module: ``FrameFieldEnergy(graph)(theta)`` -> ``[B]``.
+
+    Args:
+        graph: the graph whose tensors the module copies into its buffers.
+        form: ``"gather"`` (default) or ``"sparse"`` (see :func:`energy`).
+        reduction: ``"none"`` (default: one energy per seed, ``[B]``), ``"sum"`` or ``"mean"``
+            over the seeds (a scalar).
+        free_only: when True, ``forward`` takes the free angles ``x [B, n_free]`` (or
+            ``[n_free]``; columns in ``graph.free_index`` order) and puts the boundary at the
+            ``boundary_angle`` buffer (:meth:`full_field`): the boundary stays fixed and autograd
+            gives gradients for the free angles only. When False, ``forward`` takes every angle,
+            ``theta [B, N]``, and boundary nodes receive gradients like the others.
+
+    Buffers (what ``forward`` reads, so ``module.to(device, dtype)``, ``load_state_dict`` and
+    in-place edits of them take effect; ``state_dict`` holds them):
+
+    * ``edge_index`` long ``[2, E]``: the edges of the energy.
+    * ``boundary`` bool ``[N]``: the fixed nodes; the free angles of ``free_only`` are the other
+      nodes, in increasing order.
+    * ``boundary_angle`` float ``[N]``: the fixed angles (read by ``free_only`` and
+      :meth:`full_field`; follows ``module.to(dtype)``).
+
+    What the module derives from its buffers (the free-node index, the sparse adjacency) is
+    recomputed whenever a buffer is replaced or edited in place (its version counter moves;
+    edits through ``.data`` bypass the counter and are not seen). To keep the boundary fixed
+    while optimising every angle instead, zero the gradient's boundary entries, or use
+    :func:`with_boundary` on a free-angle parameter.
+
+    Example (``docs/conventions.md`` section 6)::
+
+        loss = FrameFieldEnergy(graph, free_only=True, reduction="sum")
+        x = loss.free_angles(initial_field(graph, "random", range(8))).requires_grad_(True)
+        loss(x).backward()                      # x.grad: [8, n_free]
+        theta = loss.full_field(x.detach())     # [8, N], boundary at graph.boundary_angle
     """
 
-    def __init__(self, graph: Graph, form: str = "gather"):
+    def __init__(self, graph: Graph, form: str = "gather", *, reduction: str = "none", free_only: bool = False):
         super().__init__()
         if form not in ENERGY_FORMS:
             raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
+        if reduction not in REDUCTIONS:
+            raise ValueError(f'Invalid reduction "{reduction}". Must be one of {set(REDUCTIONS)}')
         self.form = form
+        self.reduction = reduction
+        self.free_only = bool(free_only)
         self.kind = graph.kind
-        self.n_nodes = graph.n_nodes
         self.register_buffer("edge_index", graph.edge_index.clone())
         self.register_buffer("boundary", graph.boundary.clone())
         self.register_buffer("boundary_angle", graph.boundary_angle.clone())
-        self._graph = graph
+        self._memo = {}  # name -> (source buffer, its version, value derived from it)
 
-    def _current_graph(self) -> Graph:
-        g = self._graph
-        if g.device != self.edge_index.device or g.dtype != self.boundary_angle.dtype:
-            g = g.to(device=self.edge_index.device, dtype=self.boundary_angle.dtype)
-            self._graph = g
-        return g
+    @property
+    def n_nodes(self) -> int:
+        return int(self.boundary.shape[0])
 
-    def forward(self, theta: torch.Tensor) -> torch.Tensor:
-        return energy(theta, self._current_graph(), self.form)
+    def _derived(self, key, source: torch.Tensor, make):
+        """``make(source)``, memoised while ``source`` is the same tensor at the same version."""
+        version = _version(source)
+        hit = self._memo.get(key)
+        if hit is not None and hit[0] is source and version is not None and hit[1] == version:
+            return hit[2]
+        value = make(source)
+        self._memo[key] = (source, version, value)
+        return value
+
+    def free_index(self) -> torch.Tensor:
+        """long ``[n_free]``: the nodes not in the ``boundary`` buffer, increasing."""
+        return self._derived("free_index", self.boundary, free_index)
+
+    def _check(self, x: torch.Tensor, free_angles: bool) -> tuple[torch.Tensor, bool]:
+        device = self.edge_index.device
+        if free_angles:
+            return _check_rows(x, int(self.free_index().shape[0]), device, "x", "n_free", "module", "use module.to(x.device)")
+        return _check_rows(x, self.n_nodes, device, "theta", "N", "module", "use module.to(theta.device)")
+
+    def full_field(self, x: torch.Tensor) -> torch.Tensor:
+        """Free angles ``x [B, n_free]`` (or ``[n_free]``) to the full field ``[B, N]`` (or
+        ``[N]``), boundary at the ``boundary_angle`` buffer, in ``x``'s dtype; differentiable."""
+        t, squeeze = self._check(x, True)
+        full = _scatter_free(t, self.free_index(), self.boundary_angle)
+        return full[0] if squeeze else full
+
+    def free_angles(self, theta: torch.Tensor) -> torch.Tensor:
+        """The free columns ``[B, n_free]`` (or ``[n_free]``) of a full field ``[B, N]`` (or ``[N]``)."""
+        t, squeeze = self._check(theta, False)
+        x = t[:, self.free_index()]
+        return x[0] if squeeze else x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Energies ``[B]`` (``[1]`` for a 1-D input) or their sum/mean, per ``reduction``; ``x``
+        is ``theta [B, N]``, or the free angles ``[B, n_free]`` when ``free_only``."""
+        t, _ = self._check(x, self.free_only)
+        if self.free_only:
+            t = _scatter_free(t, self.free_index(), self.boundary_angle)
+        if self.form == "gather":
+            e = _gather_energy(t, self.edge_index)
+        else:
+            a = self._derived(("adjacency", t.dtype), self.edge_index, lambda ei: adjacency_csr(ei, self.n_nodes, t.dtype))
+            e = _sparse_energy(t, a, int(self.edge_index.shape[1]))
+        if self.reduction == "sum":
+            return e.sum()
+        if self.reduction == "mean":
+            return e.mean()
+        return e
 
     def extra_repr(self) -> str:
-        return f"kind={self.kind!r}, nodes={self.n_nodes}, edges={self.edge_index.shape[1]}, form={self.form!r}"
+        return (
+            f"kind={self.kind!r}, nodes={self.n_nodes}, edges={self.edge_index.shape[1]}, form={self.form!r}, "
+            f"reduction={self.reduction!r}, free_only={self.free_only}"
+        )

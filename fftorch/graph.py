@@ -35,16 +35,37 @@ twist_paths       list of long ``[k]`` one node path per hole, from a node on th
 ================  ==================  =========================================================
 
 Tensors live on one device; float tensors share one dtype (``graph.to(device, dtype)``).
+
+Derived data, computed from the fields above on first use and memoised on the graph (by
+:func:`functools.cached_property`; the code is in :mod:`fftorch.graph_derived`). Nothing else
+writes on a graph, and ``graph.to(...)`` returns a copy that computes its own on its device/dtype:
+
+==============================  ==================  ===============================================
+member                          shape / dtype       meaning
+==============================  ==================  ===============================================
+``free_index``                  long ``[n_free]``   the free nodes, increasing (the columns of the
+                                                    solvers' ``x [B, n_free]``)
+``adjacency()``                 sparse CSR          symmetric 0/1 adjacency ``[N, N]`` in the
+                                                    graph's dtype (the ``"sparse"`` energy form)
+``free_colouring()``            long ``[N]``        greedy colouring of the free nodes, -1 on fixed
+                                                    nodes (Gauss-Seidel smoothing)
+``smoothing_classes(mode)``     tuple of triples    the smoothing solver's update classes, for
+                                                    ``mode`` in ``SMOOTH_MODES``
+``site_edges()``                long ``[2, S]``     edges between the sites where singularities sit
+                                                    (distances between singularities)
+==============================  ==================  ===============================================
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+import functools
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from fftorch import graph_derived
 from fftorch.mesh.validate import Mesh
 
 __all__ = ["Graph", "build_graph", "GRAPH_KINDS"]
@@ -72,7 +93,6 @@ class Graph:
     twist_paths: tuple
     cycle_site: torch.Tensor
     mesh: Mesh | None = None
-    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_edges(self) -> int:
@@ -99,22 +119,65 @@ class Graph:
         """bool ``[N]``: the nodes an optimiser may change."""
         return ~self.boundary
 
-    @property
+    @functools.cached_property
     def free_index(self) -> torch.Tensor:
-        """long ``[n_free]``: indices of the free nodes, increasing."""
-        return self._cached("free_index", lambda: torch.nonzero(~self.boundary).reshape(-1))
+        """long ``[n_free]``: indices of the free nodes, increasing (memoised)."""
+        return graph_derived.free_index(self.boundary)
 
     @property
     def n_free(self) -> int:
         return int(self.free_index.shape[0])
 
-    def _cached(self, key, make):
-        if key not in self._cache:
-            self._cache[key] = make()
-        return self._cache[key]
+    # -- derived data: computed on first use, memoised (see the module docstring) ------------------
+    def adjacency(self) -> torch.Tensor:
+        """The symmetric adjacency matrix as a sparse CSR tensor ``[N, N]`` of ones in the graph's
+        dtype, on its device (memoised)."""
+        return self._adjacency
+
+    def free_colouring(self) -> torch.Tensor:
+        """long ``[N]``: a greedy colouring of the free nodes, -1 on fixed nodes (memoised; see
+        :func:`fftorch.graph_derived.free_colouring`)."""
+        return self._free_colouring
+
+    def smoothing_classes(self, mode: str = "gauss-seidel") -> tuple:
+        """The smoothing solver's update classes for ``mode`` in ``SMOOTH_MODES`` (``"jacobi"`` or
+        ``"gauss-seidel"``), memoised per mode; see :func:`fftorch.graph_derived.smoothing_classes`."""
+        if mode == "jacobi":
+            return self._jacobi_classes
+        if mode == "gauss-seidel":
+            return self._gauss_seidel_classes
+        raise ValueError(f'Invalid smoothing mode "{mode}". Must be one of {set(graph_derived.SMOOTH_MODES)}')
+
+    def site_edges(self) -> torch.Tensor:
+        """long ``[2, S]``: edges between the sites where singularities sit, the triangles (primal)
+        or the mesh vertices (dual); memoised, see :func:`fftorch.graph_derived.site_edges`. Needs
+        the mesh (graphs from :func:`build_graph`)."""
+        return self._site_edges
+
+    @functools.cached_property
+    def _adjacency(self) -> torch.Tensor:
+        return graph_derived.adjacency_csr(self.edge_index, self.n_nodes, self.dtype)
+
+    @functools.cached_property
+    def _free_colouring(self) -> torch.Tensor:
+        return graph_derived.free_colouring(self.edge_index, self.boundary)
+
+    @functools.cached_property
+    def _jacobi_classes(self) -> tuple:
+        return graph_derived.smoothing_classes(self.edge_index, self.boundary, "jacobi")
+
+    @functools.cached_property
+    def _gauss_seidel_classes(self) -> tuple:
+        return graph_derived.smoothing_classes(self.edge_index, self.boundary, "gauss-seidel", self.free_colouring())
+
+    @functools.cached_property
+    def _site_edges(self) -> torch.Tensor:
+        return graph_derived.site_edges(self.mesh, self.kind, self.device)
 
     def to(self, device=None, dtype: torch.dtype | None = None) -> "Graph":
-        """A copy on ``device`` with float tensors in ``dtype`` (either may be None: unchanged)."""
+        """A copy on ``device`` with float tensors in ``dtype`` (either may be None: unchanged).
+
+        The copy starts with no derived data: it computes its own, on its device and dtype."""
         if dtype is not None and not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating point dtype, got {dtype}")
         changes = {}
@@ -124,7 +187,6 @@ class Graph:
                 changes[f.name] = value.to(device=device, dtype=dtype if value.is_floating_point() else None)
             elif f.name in ("loops", "twist_paths"):
                 changes[f.name] = tuple(t.to(device=device) for t in value)
-        changes["_cache"] = {}
         return dataclasses.replace(self, **changes)
 
     def __repr__(self) -> str:
@@ -331,53 +393,22 @@ def _loop_labels(mesh: Mesh, topo: _HalfEdges):
     return loops
 
 
-SCIPY_NODES = 20000  # from this many nodes shortest_distances hands the distances to scipy
-
-
-def _label_correcting(n: int, tail: np.ndarray, head: np.ndarray, length: np.ndarray, src: np.ndarray) -> np.ndarray:
-    """Distances from ``src`` over directed edges: rounds relax the edges out of the nodes whose
-    distance fell in the round before, until none falls."""
-    order = np.argsort(tail, kind="stable")
-    tail, head, length = tail[order], head[order], length[order]
-    first = np.searchsorted(tail, np.arange(n + 1))
-    dist = np.full(n, np.inf)
-    dist[src] = 0.0
-    frontier = np.unique(src)
-    while frontier.size:
-        count = first[frontier + 1] - first[frontier]
-        edge = np.repeat(first[frontier] - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
-        to, cand = head[edge], dist[tail[edge]] + length[edge]
-        better = cand < dist[to]
-        to, cand = to[better], cand[better]
-        np.minimum.at(dist, to, cand)
-        frontier = np.unique(to)
-    return dist
-
-
-def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray, engine: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shortest-path distances from the set ``src`` over undirected edges ``i - j`` of length ``w > 0``.
 
-    Returns ``(dist float64 [n], pred int64 [n])``: ``dist`` is inf where unreachable, ``pred[v]``
-    the lowest-index neighbour ``u`` with ``dist[u] + w_uv == dist[v]`` (-1 at sources and
-    unreachable nodes). Vectorised label correcting: each round relaxes the edges out of the nodes
-    whose distance fell in the round before, until none falls. The distances are the exact
-    minimum over paths of their rounded running sums, so they equal Dijkstra's bit for bit
-    (rounding is monotone); only the choice among exactly tied predecessors is this function's.
-    Each round costs a few vectorised passes, and there are about as many rounds as edges on the
-    longest shortest path, so from ``SCIPY_NODES`` nodes on scipy's Dijkstra (whose import costs
-    0.25 s) computes the same distances faster; ``engine`` forces one ("numpy" or "scipy").
+    Returns ``(dist float64 [n], pred int64 [n])``: ``dist`` (scipy's Dijkstra from all of ``src``
+    at once) is inf where unreachable, ``pred[v]`` the lowest-index neighbour ``u`` with
+    ``dist[u] + w_uv == dist[v]`` (-1 at sources and unreachable nodes), so among exactly tied
+    shortest paths the choice is this rule's, not the search order's.
     """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
     tail = np.concatenate([i, j]).astype(np.int64)
     head = np.concatenate([j, i]).astype(np.int64)
     length = np.concatenate([w, w]).astype(np.float64)
-    if engine == "scipy" or (engine == "auto" and n >= SCIPY_NODES):
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import dijkstra
-
-        adj = coo_matrix((length, (tail, head)), shape=(n, n)).tocsr()
-        dist = dijkstra(adj, directed=True, indices=np.unique(src), min_only=True) if len(src) else np.full(n, np.inf)
-    else:
-        dist = _label_correcting(n, tail, head, length, src)
+    adj = coo_matrix((length, (tail, head)), shape=(n, n)).tocsr()
+    dist = dijkstra(adj, directed=True, indices=np.unique(src), min_only=True) if len(src) else np.full(n, np.inf)
     tight = np.isfinite(dist[tail]) & (dist[tail] + length == dist[head])
     pred = np.full(n, n, dtype=np.int64)
     np.minimum.at(pred, head[tight], tail[tight])

@@ -3,11 +3,13 @@
 * ``random``: free nodes uniform in ``[0, pi/2)``; seed ``s`` draws from its own
   ``torch.Generator`` seeded with ``s`` (float64, on the CPU), so seed ``s`` gives the same field
   whatever batch it is in and whatever device the field goes to.
-* ``front``: the advancing front of MATH.md section 7, by breadth-first layers from the boundary:
-  every node of a new layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its
-  neighbours set in earlier layers.
+* ``front``: an advancing front, by breadth-first layers from the boundary: every node of a new
+  layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its neighbours set in earlier
+  layers (the 4-fold average of ``docs/conventions.md`` section 5, unweighted).
 * ``zero``: free nodes at 0.
-* ``dedicated``: the dedicated solver's field (:func:`fftorch.solve_dedicated`).
+* ``dedicated``: the dedicated solver's field (:func:`fftorch.solve_dedicated`, ``docs/dedicated.md``).
+
+Device and dtype conventions: ``docs/conventions.md`` section 7.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from typing import Iterable
 
 import torch
 
-from fftorch.solvers.dedicated import solve_dedicated
 from fftorch.graph import Graph
 
 __all__ = ["INITS", "initial_field", "front_field"]
@@ -59,6 +60,9 @@ def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> to
     elif init == "front":
         base = front_field(graph)
     else:
+        # imported here: fftorch.solvers imports this module (solve builds its starts with it)
+        from fftorch.solvers.dedicated import solve_dedicated
+
         base = solve_dedicated(graph).theta
     return base.unsqueeze(0).repeat(b, 1)
 

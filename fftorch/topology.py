@@ -1,9 +1,10 @@
 """Field topology: singularities (with their indices) and the twist of the field around holes.
 
-Conventions (MATH.md sections 4 and 5): ``wrap`` maps an angle difference into ``[-pi/4, pi/4)``;
-the index of an oriented cycle ``n_0 .. n_{k-1}`` is ``sum_t step(n_t -> n_{t+1}) / (2 pi)``, a
-multiple of 1/4, reported here as an integer number of quarter turns. ``step`` is ``wrap`` of the
-angle difference made exactly antisymmetric at the tie (see :func:`edge_step`).
+Conventions (``docs/topology.md`` sections 1 to 5): ``wrap`` maps an angle difference into
+``[-pi/4, pi/4)``; the index of an oriented cycle ``n_0 .. n_{k-1}`` is
+``sum_t step(n_t -> n_{t+1}) / (2 pi)``, a multiple of 1/4, reported here as an integer number of
+quarter turns. ``step`` is ``wrap`` of the angle difference made exactly antisymmetric at the tie
+(see :func:`edge_step`).
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> torc
     The step is computed on the edge's canonical direction (lower node index first) and negated
     for the other one, so ``step(a -> b) == -step(b -> a)`` holds even at the tie ``+-pi/4``
     (plain ``wrap`` gives ``-pi/4`` both ways there). Ties do occur: the zero initialisation next
-    to a boundary angle of exactly ``pi/4``. With this rule the index-sum identity of MATH.md
-    section 4 is exact for every field.
+    to a boundary angle of exactly ``pi/4``. With this rule the index-sum identity of
+    ``docs/topology.md`` section 4 is exact for every field.
     """
     sign = torch.where(src < dst, 1.0, -1.0).to(theta.dtype)  # [M]
     return sign * wrap(sign * (theta[:, dst] - theta[:, src]))
@@ -112,25 +113,9 @@ def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
 def site_edges(graph: Graph) -> torch.Tensor:
     """Edges ``[2, S]`` between the sites where the graph's singularities sit: on the primal graph
     the triangles (adjacent across a mesh edge), on the dual graph the mesh vertices (the mesh
-    edges). Distances between singularities are counted in these edges."""
-    import numpy as np
-
-    def make():
-        if graph.mesh is None:
-            raise ValueError("site_edges needs a graph built by build_graph (it keeps its mesh)")
-        f = graph.mesh.faces
-        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        if graph.kind == "dual":  # sites are vertices: the mesh edges
-            pairs = np.unique(e, axis=0)
-        else:  # sites are triangles: two faces sharing an edge
-            face = np.tile(np.arange(len(f)), 3)
-            order = np.lexsort((e[:, 1], e[:, 0]))
-            e, face = e[order], face[order]
-            same = np.all(e[1:] == e[:-1], axis=1)
-            pairs = np.stack([face[:-1][same], face[1:][same]], axis=1)
-        return torch.from_numpy(np.ascontiguousarray(pairs.T)).to(graph.device)
-
-    return graph._cached("site_edges", make)
+    edges). Distances between singularities are counted in these edges (``docs/topology.md``
+    section 6). The same as ``graph.site_edges()``, memoised on the graph."""
+    return graph.site_edges()
 
 
 def opposite_distances(index: torch.Tensor, graph: Graph) -> list[torch.Tensor]:

@@ -21,7 +21,8 @@ import torch
 
 import fftorch
 from fftorch.energy import energy_and_grad
-from fftorch.mesh.validate import subdivide
+from fftorch.mesh import subdivide
+from fftorch.solvers.dedicated import solve_dedicated
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
         meshes[levels] = mesh
         for kind in ("primal", "dual"):
             tb, g = timed(lambda: fftorch.build_graph(mesh, kind), lambda: None)
-            td, r = timed(lambda: fftorch.solve_dedicated(g), lambda: None)
+            td, r = timed(lambda: solve_dedicated(g), lambda: None)
             print(f"| link2holes x{levels} | {mesh.n_vertices} | {mesh.n_faces} | {kind} | {g.n_nodes} | {tb:.2f} | {td:.2f} | {r.residual:.1e} |")
 
     print("\n## Energy + gradient, gather/scatter vs sparse adjacency product\n")

@@ -19,20 +19,25 @@ Sections:
               iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
   chunks      seeds/s against the number of seeds in flight (--chunk-size).
   evals       cost of one objective evaluation per seed: batched torch against the NumPy baseline.
-  native      the native C backend (fftorch._native) in one run: whole processes side by side
+  native      the native C backend (fftorch.solvers.native) in one run: whole processes side by side
               (scripts/scipy_baseline.py; `fftorch solve --backend native --batch B`; a python
               process that imports fftorch, loads the mesh, builds the graph and solves
               --process-batches seeds with backend native, and the same with backend torch),
               where the python processes spend their time, then native seeds/s for B in
               --batches and microseconds per seed-iteration, on the 2k-node mesh.
               --wait-idle S waits up to S seconds for an idle CPU before each timed measurement
-              (the machine may be shared); the library is built first (the build time is shown).
+              (the machine may be shared); the library is built first (the build time is shown,
+              measured in a fresh process with an empty cache).
   agreement   native against torch backend on --agreement-seeds seeds per mesh (duck, rocker) and
               graph, full default runs from the same starts: how many end in the same topology
               (singularity count and twists), with the same energy, and the iteration counts.
   sources     the native solver built from this lbfgs.c against --baseline-source FILE (another
-              version, e.g. `git show REV:fftorch/_native/lbfgs.c > old.c`), in separate
-              processes on the same starts, best of 3.
+              version, e.g. `git show REV:fftorch/solvers/native/lbfgs.c > old.c`), in separate
+              processes on the same starts, best of 3. Each process sets
+              fftorch.solvers.native.library.SOURCE to its copy and calls library.build(). The
+              loader refuses a library whose ABI version is not this one's (2: lbfgs.c with
+              ff_status_codes), so a baseline source older than ABI 2 (FF_ABI_VERSION 1, e.g. every
+              fftorch/_native/lbfgs.c) cannot be timed: the section says so and stops.
 """
 
 from __future__ import annotations
@@ -50,7 +55,13 @@ from pathlib import Path
 import torch
 
 import fftorch
-from fftorch.mesh.validate import subdivide
+from fftorch.mesh import subdivide
+from fftorch.solvers import lbfgs as lbfgs_module
+from fftorch.solvers import native as _native
+from fftorch.solvers.lbfgs import auto_chunk_size
+from fftorch.solvers.native import library
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.torch_lbfgs import torch_lbfgs
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "meshes"
@@ -65,7 +76,7 @@ def meshes(levels):
 
 def problem(mesh, kind, b, device="cpu"):
     g = fftorch.build_graph(mesh, kind, device=device)
-    objective, _ = fftorch.field_objective(g)
+    objective, _ = field_objective(g)
     x0 = fftorch.initial_field(g, "random", range(b))[:, g.free_index]
     return g, objective, x0
 
@@ -92,7 +103,7 @@ def section_throughput(args):
     for lv, mesh in meshes(args.levels).items():
         for kind in ("primal", "dual"):
             g, objective, xb = problem(mesh, kind, args.baseline_seeds, args.device)
-            t_torch, _ = timed(lambda: fftorch.torch_lbfgs(objective, xb))
+            t_torch, _ = timed(lambda: torch_lbfgs(objective, xb))
             torch_rate = args.baseline_seeds / t_torch
             x_np = xb.cpu().numpy()
             t_sp, _ = timed(lambda: run_scipy(g, x_np))
@@ -127,12 +138,13 @@ def section_process(args):
 
 PROFILE_CHILD = """
 import sys, threading, time, torch, fftorch
+from fftorch.solvers.objective import field_objective
 def rss():
     with open("/proc/self/status") as fh:
         return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS"))  # KiB
 kind, b = {kind!r}, {b}
 g = fftorch.build_graph(fftorch.load_mesh({mesh!r}), kind)
-objective, _ = fftorch.field_objective(g)
+objective, _ = field_objective(g)
 x0 = fftorch.initial_field(g, "random", range(b))[:, g.free_index]
 fftorch.lbfgs(objective, x0[:1], fftorch.LBFGSOptions(max_iter=2))  # warm the allocator
 before, peak, done = rss(), [0], []
@@ -158,35 +170,33 @@ def section_profile(args):
         g, objective, x0 = problem(mesh, kind, 256)
         for chunk in (None, "auto"):
             calls = {"steps": 0}
-            from fftorch import batch_lbfgs
-
-            orig = batch_lbfgs._Run._iterate
+            orig = lbfgs_module._Run._iterate
 
             def counting(self, _orig=orig):
                 calls["steps"] += 1
                 return _orig(self)
 
-            batch_lbfgs._Run._iterate = counting
+            lbfgs_module._Run._iterate = counting
             prof = cProfile.Profile()
             t = time.perf_counter()
             prof.enable()
             fftorch.lbfgs(objective, x0, chunk_size=chunk)
             prof.disable()
             total = time.perf_counter() - t
-            batch_lbfgs._Run._iterate = orig
+            lbfgs_module._Run._iterate = orig
             st = pstats.Stats(prof)
             cum = {}
             for (file, _, name), (_, _, _, ct, _) in st.stats.items():
-                if file.endswith("optim.py") and name == "objective":
+                if file.endswith("objective.py") and name == "objective":
                     cum["objective"] = cum.get("objective", 0) + ct
                 if name == "_two_loop":
                     cum["two_loop"] = ct
-                if name == "_line_search":
+                if file.endswith("line_search.py") and name == "strong_wolfe":
                     cum["line_search"] = ct
             ls_objective = sum(ct for (file, _, name), (_, _, _, ct, _) in st.stats.items() if name == "_evaluate_rows")
             ls = cum["line_search"] - ls_objective
             rest = total - cum["objective"] - cum["two_loop"] - ls
-            flight = 256 if chunk is None else fftorch.solvers.lbfgs.auto_chunk_size(g.n_free, 10, 8, torch.device("cpu"))
+            flight = 256 if chunk is None else auto_chunk_size(g.n_free, 10, 8, torch.device("cpu"))
             print(
                 f"| {kind} | {flight} | {total:.2f} | {calls['steps']} | {1e3 * total / calls['steps']:.2f} | "
                 f"{cum['objective']:.2f} s ({100 * cum['objective'] / total:.0f}%) | {cum['two_loop']:.2f} s ({100 * cum['two_loop'] / total:.0f}%) | "
@@ -199,7 +209,7 @@ def section_profile(args):
             code = PROFILE_CHILD.format(kind=kind, b=b, chunk=chunk, mesh=str(SHARED / "rocker_arm_profile.obj"))
             out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
             before, peak, n_free = (int(v) for v in out[-3:])
-            flight = b if chunk is None else min(b, fftorch.solvers.lbfgs.auto_chunk_size(n_free, 10, 8, torch.device("cpu")))
+            flight = b if chunk is None else min(b, auto_chunk_size(n_free, 10, 8, torch.device("cpu")))
             hist = flight * 10 * n_free * 2 * 8
             print(f"| {kind} | {b} | {flight} | {hist / 2**20:.1f} MiB | {(peak - before) / 1024:.1f} MiB |")
 
@@ -239,6 +249,7 @@ NATIVE_CHILD = """
 import time
 t0 = time.perf_counter()
 import fftorch
+import torch  # fftorch loads its modules lazily: the import phase still includes torch, as it always did
 t1 = time.perf_counter()
 mesh = fftorch.load_mesh({mesh!r})
 g = fftorch.build_graph(mesh, {kind!r})
@@ -276,17 +287,37 @@ def _wait_idle(seconds: float, threshold: float = 0.1) -> str:
     return " (CPU busy)"
 
 
-def section_native(args):
-    from fftorch import _native
+def _native_unavailable() -> str:
+    """``""`` when the native library is loaded (built now if need be), else why not, in one line."""
+    try:
+        _native.ensure_built()
+    except RuntimeError as exc:
+        return str(exc)
+    return ""
 
-    print("\n## Native backend (fftorch._native): whole processes and throughput, 2k-node mesh\n")
+
+BUILD_CHILD = """
+import time
+from fftorch.solvers import native as n
+t = time.perf_counter()
+try:
+    n.ensure_built()
+    ok, why = True, ""
+except RuntimeError as exc:
+    ok, why = False, str(exc)
+print(ok, time.perf_counter() - t, why)
+"""
+
+
+def section_native(args):
+    print("\n## Native backend (fftorch.solvers.native): whole processes and throughput, 2k-node mesh\n")
     with tempfile.TemporaryDirectory() as tmp:  # build time, in an empty cache
         env = {**os.environ, "FFTORCH_CACHE": tmp}
-        code = "import time, fftorch._native as n; t = time.perf_counter(); ok = n.available(); print(ok, time.perf_counter() - t, n.unavailable_reason())"
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.split(maxsplit=2)
+        out = subprocess.run([sys.executable, "-c", BUILD_CHILD], env=env, capture_output=True, text=True).stdout.split(maxsplit=2)
         print(f"library build at first use: {float(out[1]):.2f} s (cached afterwards in $FFTORCH_CACHE or ~/.cache/fftorch)")
-    if not _native.available():
-        print(f"native backend unavailable: {_native.unavailable_reason()}")
+    why = _native_unavailable()
+    if why:
+        print(f"native backend unavailable: {why}")
         return
     print(f"library: {_native.library_path()}; {torch.get_num_threads()} threads\n")
     mesh = SHARED / "rocker_arm_profile.obj"
@@ -326,8 +357,7 @@ def section_native(args):
                     print(f"| {kind} | {b} | {name} | {t:.2f} | {b / t:.1f} | {t_sp / t:.2f} | {solve_s} | {its} |")
                 sys.stdout.flush()
     print("\nWhere the python processes spend their time (seconds; `solve` includes the initial fields, the")
-    print("L-BFGS runs, energies, singularities and twists of the results; the rest is interpreter start and")
-    print("exit, which `fftorch solve` shortens by ending with os._exit once its files are closed):\n")
+    print("L-BFGS runs, energies, singularities and twists of the results; the rest is interpreter start and exit):\n")
     print("| graph | B | process | total | import fftorch (torch) | load mesh + graph | solve | start + exit |")
     print("|---|---|---|---|---|---|---|---|")
     for kind, b, label, t, imp, load, solve_s in breakdown:
@@ -351,13 +381,14 @@ SOURCE_CHILD = """
 import time
 from pathlib import Path
 import fftorch
-from fftorch import _native
+from fftorch.solvers import native as _native
+from fftorch.solvers.native import library
 def _timed(fn):
     t = time.perf_counter()
     fn()
     return time.perf_counter() - t
-_native.SOURCE = Path({source!r})
-assert _native.available(), _native.unavailable_reason()
+library.SOURCE = Path({source!r})  # read by library.build(); must be set before the first build
+library.build()  # RuntimeError with the reason (no compiler, an ABI version other than library.ABI_VERSION)
 mesh = fftorch.load_mesh({mesh!r})
 for kind in ("primal", "dual"):
     g = fftorch.build_graph(mesh, kind)
@@ -369,28 +400,42 @@ for kind in ("primal", "dual"):
 
 
 def section_sources(args):
-    """The native solver built from this lbfgs.c against --baseline-source, side by side."""
+    """The native solver built from this lbfgs.c against --baseline-source, side by side.
+
+    Each side runs in its own process, which sets ``fftorch.solvers.native.library.SOURCE`` to its
+    copy of the file and calls ``library.build()``. The loader refuses a library whose ABI version
+    differs from ``library.ABI_VERSION`` (2), so a baseline source older than ABI 2
+    (``FF_ABI_VERSION 1``, every ``fftorch/_native/lbfgs.c``) cannot be compared.
+    """
     if not args.baseline_source:
-        print("sources: give --baseline-source FILE (e.g. `git show REV:fftorch/_native/lbfgs.c > old.c`)", file=sys.stderr)
+        print("sources: give --baseline-source FILE (e.g. `git show REV:fftorch/solvers/native/lbfgs.c > old.c`)", file=sys.stderr)
         return
+    import re
     import shutil
 
-    from fftorch import _native
-
+    m = re.search(r"^#define FF_ABI_VERSION (\d+)", Path(args.baseline_source).read_text(errors="replace"), re.M)
+    if m is None or int(m.group(1)) != library.ABI_VERSION:
+        found = f"ABI {m.group(1)}" if m else "no FF_ABI_VERSION"
+        print(f"sources: {args.baseline_source} has {found}; the loader accepts ABI {library.ABI_VERSION} only (older sources are refused)", file=sys.stderr)
+        return
     b = max(args.process_batches)
     print(f"\n## Native solver: this lbfgs.c against {args.baseline_source}, {b} seeds, rocker profile, best of 3\n")
     print("| graph | baseline s | this s | this / baseline |")
     print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         times = {}
-        for label, src in (("baseline", args.baseline_source), ("this", str(_native.SOURCE))):
+        for label, src in (("baseline", args.baseline_source), ("this", str(library.SOURCE))):
             folder = Path(tmp) / label  # the file includes itself as "lbfgs.c"
             folder.mkdir()
             shutil.copy(src, folder / "lbfgs.c")
             code = SOURCE_CHILD.format(source=str(folder / "lbfgs.c"), mesh=str(SHARED / "rocker_arm_profile.obj"), b=b, repeat=3)
             env = {**os.environ, "FFTORCH_CACHE": str(Path(tmp) / f"cache-{label}")}
             _wait_idle(args.wait_idle)
-            out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env).stdout
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+            if proc.returncode:
+                print(f"sources: the {label} process failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}", file=sys.stderr)
+                return
+            out = proc.stdout
             for line in out.splitlines():
                 if line.startswith("TIME"):
                     _, kind, t = line.split()
@@ -402,10 +447,9 @@ def section_sources(args):
 
 def section_agreement(args):
     """Native against torch backend, full default runs from the same starts: same topology?"""
-    from fftorch import _native
-
-    if not _native.available():
-        print(f"native backend unavailable: {_native.unavailable_reason()}")
+    why = _native_unavailable()
+    if why:
+        print(f"native backend unavailable: {why}")
         return
     seeds = args.agreement_seeds
     print(f"\n## Native and torch backends from the same {seeds} random starts, default options, to the end\n")
@@ -418,7 +462,7 @@ def section_agreement(args):
         mesh = fftorch.load_mesh(SHARED / f"{name}.obj")
         for kind in ("primal", "dual"):
             g, objective, x0 = problem(mesh, kind, seeds)
-            _, to_full = fftorch.field_objective(g)
+            _, to_full = field_objective(g)
             ours = _native.lbfgs_field(g, x0)
             ref = fftorch.lbfgs(objective, x0)
             t_ours, t_ref = to_full(ours.x), to_full(ref.x)

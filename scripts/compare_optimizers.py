@@ -1,10 +1,10 @@
-"""Every optimiser of fftorch.optimizers on one mesh, both graphs, from the same random starts.
+"""Every optimiser of fftorch.solvers.registry on one mesh, both graphs, from the same random starts.
 
     python scripts/compare_optimizers.py [MESH] [--seeds N] [--graphs primal,dual] [--run NAME[:k=v,...] ...] [--threads T]
 
 Prints one Markdown row per (graph, run): mean and median final energy, mean singularity count,
 iterations (min-max), mean evaluations, statuses, largest final ``max |grad|`` and seconds. The
-defaults of ``fftorch.optimizers.DEFAULTS`` were chosen with it (issue 6), as
+defaults of the solvers (``fftorch.solvers.registry.SOLVERS[name].defaults``) were chosen with it (issue 6), as
 
     OPENBLAS_NUM_THREADS=1 python scripts/compare_optimizers.py --threads 1
 
@@ -25,9 +25,13 @@ import torch
 
 import fftorch
 from fftorch.data import resolve_mesh_path
-from fftorch.solvers.optimizers import OPTIMIZERS
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.registry import SOLVERS
 
 HERE = Path(__file__).resolve().parent
+#: the seeded optimisers compared by default (the registry's others: torch-lbfgs couples the seeds,
+#: torch-lbfgs-seedwise is the reference of lbfgs, dedicated takes no start)
+OPTIMIZERS = ["lbfgs", "gd", "adam", "smooth", "newton", "scipy-lbfgsb"]
 DEFAULT_MESH = HERE.parent.parent / "shared" / "meshes" / "duck.obj"
 
 
@@ -60,11 +64,11 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for kind in args.graphs.split(","):
         graph = fftorch.build_graph(mesh, kind)
-        _, to_full = fftorch.field_objective(graph)
+        _, to_full = field_objective(graph)
         x0 = fftorch.initial_field(graph, "random", range(args.seeds))[:, graph.free_index]
         for name, params in runs:
             t = time.perf_counter()
-            r = OPTIMIZERS[name](graph, x0, None, **params)
+            r = SOLVERS[name].fn(graph, x0, None, **params)
             seconds = time.perf_counter() - t
             count = fftorch.singularities(to_full(r.x), graph).count.double().mean().item()
             statuses = ", ".join(f"{k}: {v}" for k, v in sorted(collections.Counter(r.status_names()).items()))

@@ -11,8 +11,8 @@ that reach the dedicated solution's count. Rerunning it resumes where it stopped
 import argparse
 from pathlib import Path
 
-import fftorch
-from fftorch.experiments.sweep import sweep
+from fftorch.experiments.stats import summarize
+from fftorch.experiments.sweep import SweepConfig, read_rows, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,11 +25,11 @@ def main():
 
     duck = ROOT.parent / "shared" / "meshes" / "duck.obj"
     mesh = duck if duck.exists() else ROOT / "meshes" / "duck_coarse.obj"
-    config = fftorch.SweepConfig(meshes=[mesh], graphs=("primal", "dual"), runs=("dedicated", "lbfgs:random"), seeds=args.seeds)
+    config = SweepConfig(meshes=[mesh], graphs=("primal", "dual"), runs=("dedicated", "lbfgs:random"), seeds=args.seeds)
     for _ in sweep(config, args.out, batch=64, progress=True):
         pass  # rows are written to OUT/runs.csv as batches finish; they are also yielded here
 
-    summary = fftorch.summarize(fftorch.read_rows(args.out))
+    summary = summarize(read_rows(args.out))
     for g in summary["groups"]:
         if g["method"] == "dedicated":
             continue

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Regenerate the shipped model meshes ``meshes/{ring,rocker,duck}_{coarse,fine}.obj``.
 
-Thin wrapper around :mod:`fftorch.shapes`: each mesh is :func:`fftorch.shapes.default_mesh`
-(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``), written with :func:`fftorch.shapes.write_obj`.
+Thin wrapper around :mod:`fftorch.mesh`: each mesh is :func:`fftorch.mesh.default_mesh`
+(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``), written with :func:`fftorch.mesh.write_obj`.
 Prints, per file, the vertex and face counts, the minimum angle, the number of boundary loops
 and the generation time. The output is deterministic, so rerunning it leaves the files unchanged.
 
@@ -18,7 +18,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir))
 
-from fftorch import shapes  # noqa: E402
+from fftorch import mesh  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "meshes")
 
@@ -26,19 +26,19 @@ DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=DEFAULT_OUT, help="output directory (default: the repo's meshes/)")
-    parser.add_argument("--only", nargs="+", choices=shapes.SHAPES, help="regenerate only these shapes")
+    parser.add_argument("--only", nargs="+", choices=mesh.SHAPES, help="regenerate only these shapes")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     print(f"{'file':<22}{'h':>8}{'V':>7}{'F':>7}{'min angle':>11}{'loops':>7}{'time s':>8}{'KB':>7}")
-    for name in args.only or shapes.SHAPES:
-        for resolution in shapes.RESOLUTIONS:
+    for name in args.only or mesh.SHAPES:
+        for resolution in mesh.RESOLUTIONS:
             start = time.perf_counter()
-            vertices, faces = shapes.default_mesh(name, resolution)
+            vertices, faces = mesh.default_mesh(name, resolution)
             elapsed = time.perf_counter() - start
-            stats = shapes.mesh_stats(vertices, faces)
+            stats = mesh.mesh_stats(vertices, faces)
             path = os.path.join(args.out, f"{name}_{resolution}.obj")
-            shapes.write_obj(path, vertices, faces)
-            print(f"{os.path.basename(path):<22}{shapes.DEFAULT_EDGE_LENGTHS[name][resolution]:>8.4g}"
+            mesh.write_obj(path, vertices, faces)
+            print(f"{os.path.basename(path):<22}{mesh.DEFAULT_EDGE_LENGTHS[name][resolution]:>8.4g}"
                   f"{stats['n_vertices']:>7}{stats['n_faces']:>7}{stats['min_angle_deg']:>11.2f}"
                   f"{stats['n_boundary_loops']:>7}{elapsed:>8.2f}{os.path.getsize(path) / 1024:>7.0f}")
     return 0

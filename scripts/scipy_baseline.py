@@ -5,7 +5,7 @@
 Same random starts as fftorch (``fftorch.initial_field(graph, "random", seeds)``), history 10
 (``maxcor``), SciPy's default stopping rule (``ftol=2.2e-9``, ``gtol=1e-5``, ``maxls=20``) and the
 same iteration limit as fftorch's default. The energy and gradient use ``np.sin`` per edge and two
-``np.bincount`` scatters (both in :mod:`fftorch.external`). Prints seeds per second for the whole
+``np.bincount`` scatters (both in :mod:`fftorch.solvers.scipy_lbfgsb`). Prints seeds per second for the whole
 process.
 """
 

@@ -1,11 +1,16 @@
-"""Shared fixtures: devices (cuda only when present), dtypes, and the real meshes beside the project."""
+"""Shared fixtures: devices (cuda only when present), dtypes, and the real meshes beside the project.
+
+The core tests use the shipped models (``_meshes.SHIPPED_FILES``); the meshes of ``../shared/meshes``
+are an extra layer where that folder exists (``shared_meshes`` skips otherwise). Set
+``FFTORCH_NO_SHARED=1`` to run as a plain clone would, without ``../shared``.
+"""
 
 from pathlib import Path
 
 import pytest
 import torch
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+from _meshes import SHARED_MESHES, shared_available
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -20,11 +25,20 @@ def dtype(request):
     return request.param
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny problems: one thread is faster, and immune to a second thread being starved on a busy CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture
 def shared_meshes():
-    """Path of ../shared/meshes, or skip when the folder is not there."""
-    if not SHARED_MESHES.is_dir():
-        pytest.skip(f"{SHARED_MESHES} not found")
+    """Path of ../shared/meshes, or skip when the folder is not there (or FFTORCH_NO_SHARED=1)."""
+    if not shared_available():
+        pytest.skip(f"{SHARED_MESHES} not found" if not SHARED_MESHES.is_dir() else "FFTORCH_NO_SHARED=1")
     return SHARED_MESHES
 
 

@@ -1,8 +1,11 @@
-"""The command line: ``fftorch solve``, ``info`` and ``mesh``, called in-process through
-``fftorch.cli.main`` (one subprocess test checks the real exit code and stderr).
+"""The command line: ``fftorch solve``, ``info``, ``mesh`` and ``native``, called in-process through
+``fftorch.cli.main`` (subprocess tests check the console command's exit code, stderr, and that
+``--help`` and argument errors import no torch).
 
-Solves use ``../shared/meshes/duck.obj`` (skipped when that folder is absent) with few L-BFGS
-iterations; error paths use tiny meshes written to ``tmp_path``.
+Solves use the shipped ``duck_coarse`` with few L-BFGS iterations (its vertex and triangle counts
+are read from the file here, independently of the mesh reader); error paths use tiny meshes
+written to ``tmp_path``. ``../shared/meshes/duck.obj`` (a clockwise file) adds one ``info`` case
+when that folder is present.
 """
 
 from __future__ import annotations
@@ -21,9 +24,34 @@ import torch
 
 import fftorch
 from fftorch.cli import main
+from fftorch.data import model_path
+from _meshes import SHARED_MESHES, shared_available
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
-DUCK_V, DUCK_F = 1082, 1991
+MESHES_DIR = Path(__file__).resolve().parents[1] / "meshes"  # the checkout's shipped models
+
+
+def obj_arrays(path):
+    """``(vertices [V, 2], faces [F, 3] 0-based)`` of a plain ``v``/``f`` OBJ file, read here."""
+    v, f = [], []
+    for line in Path(path).read_text().splitlines():
+        parts = line.split()
+        if parts and parts[0] == "v":
+            v.append([float(parts[1]), float(parts[2])])
+        elif parts and parts[0] == "f":
+            f.append([int(t.split("/")[0]) - 1 for t in parts[1:4]])
+    return np.array(v), np.array(f)
+
+
+def clockwise_faces(path) -> int:
+    """Number of faces of an OBJ file listed clockwise (negative signed area)."""
+    v, f = obj_arrays(path)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    return int((cross < 0).sum())
+
+
+DUCK_PATH = model_path("duck_coarse")
+DUCK_V, DUCK_F = (len(a) for a in obj_arrays(DUCK_PATH))
 SQUARE_OBJ = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n"
 BAD_OBJ = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 9\n"  # face index 9 of 4 vertices
 
@@ -72,10 +100,7 @@ def assert_one_error_line(rc, out, err, pattern):
 
 @pytest.fixture(scope="module")
 def duck():
-    path = SHARED_MESHES / "duck.obj"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return path
+    return Path(DUCK_PATH)
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +118,7 @@ def graphs(duck):
 
 @pytest.fixture(scope="module")
 def solved(duck, tmp_path_factory):
-    """``solved(*args)``: run ``fftorch solve duck.obj *args --out F.npz`` once, return (arrays, stdout)."""
+    """``solved(*args)``: run ``fftorch solve duck_coarse.obj *args --out F.npz`` once, return (arrays, stdout)."""
     folder = tmp_path_factory.mktemp("solves")
     cache = {}
 
@@ -228,7 +253,7 @@ def _error_cases():
         pytest.param(lambda t: ["solve", "nosuch_model", "--out", t / "o.npz"], r"nosuch_model: no such file", id="missing-model-name"),
         pytest.param(lambda t: ["solve", t / "bad.obj", "--out", t / "o.npz"], r"bad\.obj: face indices out of range", id="bad-mesh"),
         pytest.param(lambda t: ["solve", t / "sq.obj", "--graph", "tree", "--out", t / "o.npz"], r"--graph: invalid choice: 'tree'", id="unknown-graph"),
-        pytest.param(lambda t: ["solve", t / "sq.obj", "--method", "newton", "--out", t / "o.npz"], r"--method: invalid choice: 'newton'", id="unknown-method"),
+        pytest.param(lambda t: ["solve", t / "sq.obj", "--method", "sgd", "--out", t / "o.npz"], r"--method: invalid choice: 'sgd'", id="unknown-method"),
         pytest.param(lambda t: ["solve", t / "sq.obj", "--batch", "0", "--out", t / "o.npz"], r"--batch: expected a positive integer, got '0'", id="batch-0"),
         pytest.param(lambda t: ["solve", t / "sq.obj", "--batch", "two", "--out", t / "o.npz"], r"--batch: expected a positive integer", id="batch-text"),
         pytest.param(lambda t: ["solve", t / "sq.obj", "--seed", "-1", "--out", t / "o.npz"], r"--seed: expected a non-negative integer", id="seed-negative"),
@@ -312,17 +337,17 @@ def test_subprocess_exit_code_and_stderr(tmp_path, tmp_mesh):
     assert not out.exists()
 
 
-def test_command_exits_at_once_with_everything_written(tmp_path, duck):
-    """The console command (``fftorch.cli:run``, also ``python -m fftorch``) ends with os._exit:
-    its stdout, its exit code and its result file must be those of ``main`` in this process."""
+def test_console_command_exits_with_mains_status(tmp_path, duck):
+    """The console command (``fftorch.cli:run``, also ``python -m fftorch``) exits with ``main``'s
+    status, after a normal interpreter exit: its stdout, stderr and result file are those of
+    ``main`` in this process."""
     from importlib.metadata import entry_points
 
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == "fftorch"]
     assert script.value == "fftorch.cli:run"
-    expected = run(["info", duck])
-    for fast in ("1", "0"):  # FFTORCH_FAST_EXIT=0: the normal interpreter exit
-        env = {**os.environ, "FFTORCH_FAST_EXIT": fast}
-        proc = subprocess.run([sys.executable, "-m", "fftorch", "info", str(duck)], capture_output=True, text=True, timeout=120, env=env)
+    for argv in (["info", str(duck)], ["solve", str(duck), "--batch", "0", "--out", "x.npz"]):
+        expected = run(argv)
+        proc = subprocess.run([sys.executable, "-m", "fftorch", *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert (proc.returncode, proc.stdout, proc.stderr) == expected
     alive = subprocess.run([sys.executable, "-c", "import fftorch.__main__; print('alive')"], capture_output=True, text=True, timeout=120)
     assert alive.stdout == "alive\n"  # importing the module runs nothing
@@ -335,18 +360,48 @@ def test_command_exits_at_once_with_everything_written(tmp_path, duck):
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.parametrize("code", [0, 2, 130])
+def test_run_exits_with_mains_code(monkeypatch, code):
+    import fftorch.cli as cli
+
+    monkeypatch.setattr(cli, "main", lambda argv=None: code)
+    with pytest.raises(SystemExit) as info:
+        cli.run()
+    assert info.value.code == code
+
+
+def test_no_process_time_tricks():
+    """No os._exit, gc.freeze nor collector pauses in the command's path."""
+    import fftorch.cli as cli
+
+    source = Path(cli.__file__).read_text()
+    for trick in ("os._exit", "gc.freeze", "gc.disable", "FFTORCH_FAST_EXIT", "_gc"):
+        assert trick not in source, trick
+    assert "_gc" not in Path(fftorch.__file__).read_text()
+    import importlib.util
+
+    assert importlib.util.find_spec("fftorch._gc") is None  # the collector-pause helper is gone
+
+
 # --------------------------------------------------------------------------------------------
 # info and mesh
 
 
-def test_info_duck(duck):
+@pytest.mark.parametrize("where", ["shipped"] + (["shared"] if shared_available() else []))
+def test_info_duck(where):
+    """Counts read from the file here; ``re-oriented`` = the faces listed clockwise (all of the
+    shared duck.obj, a clockwise file)."""
+    duck = Path(DUCK_PATH) if where == "shipped" else SHARED_MESHES / "duck.obj"
+    if not duck.is_file():
+        pytest.skip(f"{duck} not found")
+    v, f = obj_arrays(duck)
     rc, out, err = run(["info", duck])
     assert rc == 0 and err == ""
     lines = out.splitlines()
-    assert lines[0].startswith(f"{duck}: {DUCK_V} vertices, {DUCK_F} triangles")
-    assert f"({DUCK_F} re-oriented)" in lines[0]  # duck.obj is clockwise
-    assert any(re.match(rf"\s+primal: {DUCK_V} nodes", line) for line in lines)
-    assert any(re.match(rf"\s+dual: {DUCK_F} nodes", line) for line in lines)
+    assert lines[0].startswith(f"{duck}: {len(v)} vertices, {len(f)} triangles")
+    assert f"({clockwise_faces(duck)} re-oriented)" in lines[0]
+    assert any(re.match(rf"\s+primal: {len(v)} nodes", line) for line in lines)
+    assert any(re.match(rf"\s+dual: {len(f)} nodes", line) for line in lines)
 
 
 def test_info_shipped_model_name(monkeypatch, tmp_path):
@@ -375,7 +430,6 @@ def test_version(capsys):
 
 
 def test_mesh_ring(tmp_path):
-    pytest.importorskip("fftorch.mesh.generate")
     out = tmp_path / "X.obj"
     rc, stdout, err = run(["mesh", "ring", "--edge-length", "0.1", "--out", out])
     assert rc == 0, err
@@ -386,11 +440,11 @@ def test_mesh_ring(tmp_path):
 
 
 def test_mesh_unknown_name(tmp_path):
-    shapes = pytest.importorskip("fftorch.mesh.generate")
+    import fftorch.mesh as shapes
     out = tmp_path / "X.obj"
     rc, stdout, err = run(["mesh", "nosuch", "--edge-length", "0.1", "--out", out])
     assert_one_error_line(rc, stdout, err, r'unknown model "nosuch"')
-    for name in shapes.SHAPES:
+    for name in shapes.SHAPES + shapes.EXTRA_SHAPES:
         assert name in err
     assert "ring" in err
     assert not out.exists()
@@ -406,7 +460,6 @@ def test_mesh_unknown_name(tmp_path):
     ],
 )
 def test_mesh_argument_errors(tmp_path, monkeypatch, args, pattern):
-    pytest.importorskip("fftorch.mesh.generate")
     monkeypatch.chdir(tmp_path)
     rc, stdout, err = run(["mesh", "ring", *args])
     assert_one_error_line(rc, stdout, err, pattern)
@@ -454,5 +507,297 @@ def test_solve_chunk_size_does_not_change_results(tmp_path, duck):
 
 def test_solve_rejects_unknown_method(tmp_path, duck):
     out = tmp_path / "x.npz"
-    assert_one_error_line(*run(["solve", duck, "--method", "adam", "--out", out]), r"invalid choice: 'adam'")
+    assert_one_error_line(*run(["solve", duck, "--method", "sgd", "--out", out]), r"invalid choice: 'sgd'")
     assert not out.exists()
+
+
+# --------------------------------------------------------------------------------------------
+# the parser: light (no torch), every option explained, constants equal to the library's
+
+
+def _parsers(parser):
+    """``parser`` and every subparser below it."""
+    import argparse
+
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _parsers(sub)
+
+
+def test_every_option_has_help():
+    import argparse
+
+    import fftorch.cli as cli
+
+    missing = []
+    for parser in _parsers(cli._build_parser()):
+        parser.format_help()  # a stray % in a help text fails here
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            if isinstance(action, argparse._SubParsersAction):
+                missing += [f"{parser.prog} {c.dest}" for c in action._choices_actions if not (c.help or "").strip()]
+            if not (action.help or "").strip():
+                missing.append(f"{parser.prog} {'/'.join(action.option_strings) or action.dest}")
+    assert missing == []
+
+
+def test_cli_constants_equal_the_librarys():
+    """cli.py keeps its choice lists locally (the parser must not import torch); they must be the library's."""
+    import dataclasses
+    import importlib
+
+    import fftorch.cli as cli
+    from fftorch.experiments import figures, reproduce, study
+    from fftorch.graph import GRAPH_KINDS
+    from fftorch.init import INITS
+    from fftorch.mesh import EXTRA_SHAPES, SHAPES
+    from fftorch.solvers.base import LBFGSOptions
+
+    solve_module = importlib.import_module("fftorch.solvers.solve")  # (fftorch.solvers.solve is also the function)
+    assert cli.GRAPH_KINDS == tuple(GRAPH_KINDS)
+    assert cli.INITS == tuple(INITS)
+    assert cli.METHODS == tuple(solve_module.METHODS)  # the command offers every solver of the registry
+    assert cli.BACKENDS == tuple(solve_module.BACKENDS)
+    assert cli.FORMATS == tuple(figures.FORMATS)
+    assert cli.MAX_CROSSES == figures.MAX_CROSSES
+    assert cli.DEFAULT_RUNS == tuple(reproduce.RUNS)
+    assert cli.STUDIES == tuple(study.STUDIES)
+    assert cli.MODELS == tuple(SHAPES) + tuple(EXTRA_SHAPES)
+    defaults = {f.name: f.default for f in dataclasses.fields(LBFGSOptions)}
+    for name, value in vars(cli.LBFGS_DEFAULTS).items():
+        assert defaults[name] == value, name
+    for line_search in cli.LINE_SEARCHES:
+        assert LBFGSOptions(line_search=line_search).line_search == line_search
+
+
+LIGHT_PARSER = """
+import sys
+import fftorch.cli
+fftorch.cli._build_parser()
+print('torch' in sys.modules, 'numpy' in sys.modules)
+print(' '.join(sorted(m for m in sys.modules if m.startswith('fftorch'))))
+"""
+
+
+def test_building_the_parser_imports_no_torch():
+    proc = subprocess.run([sys.executable, "-c", LIGHT_PARSER], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    flags, modules = proc.stdout.splitlines()
+    assert flags == "False False"
+    assert set(modules.split()) <= {"fftorch", "fftorch.cli", "fftorch.data"}
+
+
+MAIN_IN_SUBPROCESS = """
+import sys
+import fftorch.cli
+try:
+    code = fftorch.cli.main(sys.argv[2:])
+except SystemExit as exc:  # --help, --version
+    code = exc.code
+with open(sys.argv[1], "w") as fh:
+    fh.write(f"{code} {'torch' in sys.modules} {'numpy' in sys.modules}")
+"""
+
+
+@pytest.mark.parametrize(
+    "argv, code",
+    [
+        ([], 2),
+        (["--help"], 0),
+        (["--version"], 0),
+        *[([command, "--help"], 0) for command in ("solve", "sweep", "stats", "figure", "study", "reproduce", "mesh", "info", "native")],
+        (["frobnicate"], 2),
+        (["solve", "x.obj", "--batch", "0", "--out", "o.npz"], 2),
+        (["solve", "x.obj", "--graph", "tree", "--out", "o.npz"], 2),
+        (["solve", "x.obj", "--method", "dedicated", "--init", "zero", "--out", "o.npz"], 2),
+        (["solve", "x.obj", "--out", "o.txt"], 2),
+        (["solve", "duck", "--out", "o.npz"], 2),  # not a file nor a shipped model
+        (["info", "duck"], 2),
+        (["sweep", "x.obj"], 2),
+        (["native", "compile"], 2),
+    ],
+)
+def test_help_and_argument_errors_import_no_torch(tmp_path, argv, code):
+    result = tmp_path / "result.txt"
+    proc = subprocess.run([sys.executable, "-c", MAIN_IN_SUBPROCESS, str(result), *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert result.read_text() == f"{code} False False", (proc.stdout, proc.stderr)
+    if code == 2 and argv:
+        assert proc.stderr.startswith("error: ") and len(proc.stderr.splitlines()) == 1, proc.stderr
+
+
+def test_console_help_imports_no_torch(tmp_path):
+    """``python -m fftorch --help`` as the user runs it: ``-X importtime`` lists no torch module."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "fftorch", "--help"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage: fftorch" in proc.stdout
+    imported = [line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")]
+    assert "fftorch.cli" in imported
+    assert not [m for m in imported if m == "torch" or m.startswith("torch.") or m == "numpy"]
+
+
+# --------------------------------------------------------------------------------------------
+# output wording, mesh names, --init with dedicated, interrupts
+
+
+SINGLE_TRIANGLE_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+WRONG_PLURAL = re.compile(r"(?<![\d.])1 (vertices|triangles|nodes|edges|cycles|holes|seeds)\b")
+
+
+def test_counts_are_pluralised(tmp_mesh):
+    """``1 triangle``, ``1 node``, ``0 holes``: on a single triangle, whose counts are known."""
+    mesh = tmp_mesh("tri.obj", SINGLE_TRIANGLE_OBJ)
+    rc, out, err = run(["info", mesh])
+    assert (rc, err) == (0, "")
+    assert not WRONG_PLURAL.search(out), out
+    first, primal, dual = out.splitlines()
+    assert "3 vertices, 1 triangle (" in first
+    assert re.match(r"\s+primal: 3 nodes \(0 free\), 3 edges, 1 cycle, 0 holes$", primal), primal
+    assert re.match(r"\s+dual: 1 node \(0 free\), 0 edges, 0 cycles, 0 holes$", dual), dual
+
+
+def test_one_hole_and_one_seed(tmp_path):
+    """The shipped ring has one hole (boundary loops counted here, minus the outer one)."""
+    ring = model_path("ring_coarse")
+    v, f = obj_arrays(ring)
+    assert boundary_loops(f, len(v)) - 1 == 1
+    rc, out, err = run(["info", ring])
+    assert (rc, err) == (0, "")
+    assert not WRONG_PLURAL.search(out), out
+    assert out.count(", 1 hole\n") == 2
+    rc, out, err = run(["solve", ring, "--method", "dedicated", "--graph", "dual", "--out", tmp_path / "r.npz"])
+    assert (rc, err) == (0, "")
+    assert not WRONG_PLURAL.search(out), out
+    assert ", 1 hole\n" in out and ", 1 seed 0..0," in out
+
+
+def test_init_with_dedicated_is_an_error(tmp_path, tmp_mesh):
+    mesh = tmp_mesh("sq.obj", SQUARE_OBJ)
+    before = sorted(os.listdir(tmp_path))
+    for init in ("random", "zero"):
+        rc, out, err = run(["solve", mesh, "--method", "dedicated", "--init", init, "--out", tmp_path / "o.npz"])
+        assert_one_error_line(rc, out, err, r"^error: --init does not apply to --method dedicated$")
+    assert sorted(os.listdir(tmp_path)) == before
+    rc, _, err = run(["solve", mesh, "--method", "dedicated", "--quiet", "--out", tmp_path / "d.npz"])
+    assert rc == 0, err
+    assert str(load_npz(tmp_path / "d.npz")["init"]) == ""
+    rc, _, err = run(["solve", mesh, "--init", "zero", "--quiet", "--out", tmp_path / "z.npz"])
+    assert rc == 0, err
+    assert str(load_npz(tmp_path / "z.npz")["init"]) == "zero"
+
+
+def test_default_init_is_random(tmp_path, duck):
+    """No --init is --init random (the same npz)."""
+    args = ["solve", duck, "--batch", "2", "--max-iter", "5", "--quiet"]
+    assert run([*args, "--out", tmp_path / "a.npz"])[0] == 0
+    assert run([*args, "--init", "random", "--out", tmp_path / "b.npz"])[0] == 0
+    a, b = load_npz(tmp_path / "a.npz"), load_npz(tmp_path / "b.npz")
+    assert str(a["init"]) == "random"
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("command", ["solve", "info"])
+def test_unknown_model_name_suggests_close_shipped_names(tmp_path, monkeypatch, command):
+    if not MESHES_DIR.is_dir():
+        pytest.skip(f"{MESHES_DIR} not found")
+    shipped = sorted(p.stem for p in MESHES_DIR.glob("*.obj"))  # listed here, not by fftorch.data
+    monkeypatch.chdir(tmp_path)
+    extra = ["--out", "o.npz"] if command == "solve" else []
+    rc, out, err = run([command, "duck", *extra])
+    assert_one_error_line(rc, out, err, r"^error: duck: no such file")
+    ducks = [n for n in shipped if n.startswith("duck_")]
+    assert ducks and all(n in err for n in ducks)
+    assert not [n for n in shipped if n not in ducks and n in err]
+    rc, out, err = run([command, "qqq", *extra])  # nothing close: every shipped name
+    assert_one_error_line(rc, out, err, r"^error: qqq: no such file")
+    assert all(n in err for n in shipped)
+    assert os.listdir(tmp_path) == []
+
+
+RESUME_WORDS = re.compile(r"rows|resume")
+
+
+@pytest.mark.parametrize(
+    "argv, resumable",
+    [
+        (["solve", "x.obj", "--out", "o.npz"], False),
+        (["info", "x.obj"], False),
+        (["stats", "d"], False),
+        (["sweep", "x.obj", "--out", "d"], True),
+        (["reproduce"], True),
+        (["study", "history"], True),
+    ],
+)
+def test_interrupt_message_depends_on_the_command(monkeypatch, argv, resumable):
+    import fftorch.cli as cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, f"_cmd_{argv[0]}", interrupted)
+    rc, out, err = run(argv)
+    assert (rc, out) == (130, "")
+    assert err.startswith("error: interrupted") and len(err.splitlines()) == 1, err
+    assert bool(RESUME_WORDS.search(err)) == resumable, err
+
+
+# --------------------------------------------------------------------------------------------
+# fftorch native {build,status}
+
+
+@pytest.fixture
+def native(monkeypatch):
+    from fftorch.solvers import native as module
+
+    def no_build(force=False):
+        raise AssertionError("status must not build")
+
+    monkeypatch.setattr(module, "build", no_build, raising=False)
+    return module
+
+
+def test_native_status_prints_each_field(monkeypatch, native):
+    fake = {"built": False, "path": "/cache/libfftorch.so", "reason": "no C compiler found"}
+    monkeypatch.setattr(native, "status", lambda: dict(fake), raising=False)
+    rc, out, err = run(["native", "status"])
+    assert (rc, err) == (0, "")
+    assert out.splitlines() == [f"{k}: {v}" for k, v in fake.items()]
+
+
+def test_native_build_prints_the_library(monkeypatch, native):
+    calls = []
+
+    def build(force=False):
+        calls.append(force)
+        return Path("/cache/libfftorch.so")
+
+    monkeypatch.setattr(native, "build", build)
+    assert run(["native", "build"]) == (0, "built /cache/libfftorch.so\n", "")
+    assert run(["native", "build", "--force"])[0] == 0
+    assert calls == [False, True]
+
+
+def test_native_build_failure_is_exit_2_with_the_compilers_message(monkeypatch, native):
+    def build(force=False):
+        raise RuntimeError("gcc: error: unrecognized command-line option '-mfoo'")
+
+    monkeypatch.setattr(native, "build", build)
+    rc, out, err = run(["native", "build"])
+    assert (rc, out) == (2, "")
+    assert err.startswith("error: native backend build failed: ") and "gcc: error: unrecognized" in err
+
+
+def test_native_status_never_compiles(tmp_path, monkeypatch):
+    """The real ``status()``: with an empty cache it reports, and the cache stays empty."""
+    from fftorch.solvers import native
+
+    if not hasattr(native, "status"):
+        pytest.skip("fftorch.solvers.native.status() not there yet")
+    monkeypatch.setenv("FFTORCH_CACHE", str(tmp_path))
+    rc, out, err = run(["native", "status"])
+    assert rc == 0, err
+    assert out.strip()
+    assert list(tmp_path.rglob("*.so")) == []

@@ -65,7 +65,7 @@ def test_unit_costs(tmp_path):
 
 def test_two_ranks_equal_one_process(tmp_path):
     meshes = [_write(tmp_path, "ann.obj", annulus(6)), _write(tmp_path, "dsk.obj", disk(5))]
-    args = [*meshes, "--runs", "dedicated,lbfgs:random,lbfgs:zero,torch-lbfgs[stack=2]:random", "--seeds", "5", "--batch", "2", "--quiet"]
+    args = [*meshes, "--runs", "dedicated,lbfgs:random,lbfgs:zero,torch-lbfgs[stack=2]:random", "--seeds", "5", "--batch", "2", "--backend", "torch", "--quiet"]
     one = _local(*args, "--out", str(tmp_path / "one"))
     assert one.returncode == 0, one.stderr
     two = _torchrun(2, *args, "--out", str(tmp_path / "two"))
@@ -74,8 +74,11 @@ def test_two_ranks_equal_one_process(tmp_path):
     assert _strip(S.read_rows(tmp_path / "two")) == _strip(S.read_rows(tmp_path / "one"))
     assert sorted(p.name for p in (tmp_path / "two").glob("runs*.csv")) == ["runs.csv"]
     assert sorted(p.name for p in (tmp_path / "two" / "fields").iterdir()) == sorted(p.name for p in (tmp_path / "one" / "fields").iterdir())
+    rows = S.read_rows(tmp_path / "two")
+    assert {r["backend"] for r in rows if r["method"] == "lbfgs"} == {"torch"} and {r["backend"] for r in rows if r["method"] != "lbfgs"} == {""}
     rec = S.load_config(tmp_path / "two")
     assert rec["invocations"][-1]["world_size"] == 2 and rec["invocations"][-1]["backend"] == "gloo"
+    assert rec["invocations"][-1]["lbfgs_backend"] == "torch"
 
 
 def _children(pid):

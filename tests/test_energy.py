@@ -1,4 +1,5 @@
-"""The energy: naive loop reference, both vectorised forms, autograd, gradcheck, dtypes, devices."""
+"""The energy: naive loop reference, both vectorised forms, autograd, gradcheck, dtypes, devices,
+and the loss module (buffers, reductions, the free-angle mode)."""
 
 import math
 
@@ -6,15 +7,28 @@ import pytest
 import torch
 
 import fftorch
-from fftorch.energy import energy_and_grad
+from fftorch.energy import FrameFieldEnergy, energy_and_grad, with_boundary
 from _meshes import annulus, disk
 
 
-def naive_energy(theta, graph):
-    """Plain loop over edges, in Python floats: sum 2 (1 - cos(4 ti - 4 tj))."""
+def naive_energy(theta, graph, edges=None):
+    """Plain loop over edges (``graph``'s, or the list ``edges``), in Python floats:
+    sum 2 (1 - cos(4 ti - 4 tj))."""
+    edges = graph.edge_index.T.tolist() if edges is None else edges
     out = []
     for row in theta.tolist():
-        out.append(sum(2 * (1 - math.cos(4 * row[i] - 4 * row[j])) for i, j in graph.edge_index.T.tolist()))
+        out.append(sum(2 * (1 - math.cos(4 * row[i] - 4 * row[j])) for i, j in edges))
+    return torch.tensor(out, dtype=torch.float64)
+
+
+def naive_full(x, graph, boundary_angle=None):
+    """The full field of free angles, entry by entry: fixed nodes at their angle, free ones from x."""
+    angle = (graph.boundary_angle if boundary_angle is None else boundary_angle).tolist()
+    fixed = graph.boundary.tolist()
+    out = []
+    for row in x.tolist():
+        it = iter(row)
+        out.append([angle[k] if fixed[k] else next(it) for k in range(graph.n_nodes)])
     return torch.tensor(out, dtype=torch.float64)
 
 
@@ -127,3 +141,137 @@ def test_input_validation():
         fftorch.energy(torch.zeros(g.n_nodes, dtype=torch.float64), g, "dense")
     with pytest.raises(ValueError, match='Invalid energy form "dense"'):
         fftorch.FrameFieldEnergy(g, form="dense")
+    loss = fftorch.FrameFieldEnergy(g, free_only=True)
+    with pytest.raises(ValueError, match=rf"x must be \[n_free\] or \[B, n_free\] with n_free={g.n_free}, got \[{g.n_nodes}\]"):
+        loss(torch.zeros(g.n_nodes, dtype=torch.float64))
+    with pytest.raises(TypeError, match="theta must be a floating point tensor"):
+        fftorch.FrameFieldEnergy(g)(torch.zeros(g.n_nodes, dtype=torch.int64))
+
+
+# -- the loss module --------------------------------------------------------------------------------
+def test_module_state_dict_holds_the_buffers_and_loads():
+    g = fftorch.build_graph(annulus(3), "primal")
+    loss = FrameFieldEnergy(g)
+    assert set(loss.state_dict()) == {"edge_index", "boundary", "boundary_angle"}
+    theta = random_theta(g, 3)
+    # another edge list of the same size: the first edge replaced by a copy of the last one
+    edges = g.edge_index.T.tolist()
+    edges[0] = edges[-1]
+    state = loss.state_dict()
+    state["edge_index"] = torch.tensor(edges).T.contiguous()
+    for form in ("gather", "sparse"):
+        other = FrameFieldEnergy(g, form)
+        before = other(theta)
+        other.load_state_dict(state)
+        assert torch.allclose(other(theta), naive_energy(theta, g, edges), rtol=1e-12, atol=1e-10)
+        assert not torch.allclose(other(theta), before)
+
+
+@pytest.mark.parametrize("form", ["gather", "sparse"])
+def test_module_sees_in_place_edits_of_its_buffers(form):
+    g = fftorch.build_graph(disk(4), "dual")
+    theta = random_theta(g, 2)
+    loss = FrameFieldEnergy(g, form)
+    assert torch.allclose(loss(theta), naive_energy(theta, g), rtol=1e-12, atol=1e-10)
+    edges = g.edge_index.T.tolist()
+    edges[1] = edges[2]
+    with torch.no_grad():
+        loss.edge_index[:, 1] = loss.edge_index[:, 2]
+    assert torch.allclose(loss(theta), naive_energy(theta, g, edges), rtol=1e-12, atol=1e-10)
+    # the free-angle mode reads the boundary angles and the boundary mask
+    free = FrameFieldEnergy(g, form, free_only=True)
+    x = random_theta(g, 2)[:, g.free_index]
+    angle = g.boundary_angle.clone()
+    angle[g.boundary] += 0.3
+    free.boundary_angle[free.boundary] += 0.3  # in place
+    assert torch.allclose(free(x), naive_energy(naive_full(x, g, angle), g), rtol=1e-12, atol=1e-10)
+    newly_fixed = int(g.free_index[0])
+    free.boundary[newly_fixed] = True
+    with pytest.raises(ValueError, match=rf"x must be \[n_free\] or \[B, n_free\] with n_free={g.n_free - 1}"):
+        free(x)
+    assert free.free_index().tolist() == g.free_index[1:].tolist()
+    full = free.full_field(x[:, 1:])
+    assert (full[:, newly_fixed] == free.boundary_angle[newly_fixed]).all()
+
+
+def test_module_reductions():
+    g = fftorch.build_graph(disk(4), "primal")
+    theta = random_theta(g, 4)
+    ref = naive_energy(theta, g)
+    assert FrameFieldEnergy(g)(theta).shape == (4,)
+    total = FrameFieldEnergy(g, reduction="sum")(theta)
+    mean = FrameFieldEnergy(g, "sparse", reduction="mean")(theta)
+    assert total.shape == () and mean.shape == ()
+    assert math.isclose(total.item(), ref.sum().item(), rel_tol=1e-12)
+    assert math.isclose(mean.item(), ref.mean().item(), rel_tol=1e-12)
+    with pytest.raises(ValueError, match='Invalid reduction "max"'):
+        FrameFieldEnergy(g, reduction="max")
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_free_only_gradients_are_the_full_gradient_on_free_nodes(kind):
+    g = fftorch.build_graph(annulus(3), kind)
+    x = random_theta(g, 3)[:, g.free_index].requires_grad_(True)
+    loss = FrameFieldEnergy(g, free_only=True, reduction="sum")
+    loss(x).backward()
+    full = naive_full(x.detach(), g)
+    assert torch.allclose(naive_energy(full, g).sum(), loss(x.detach()), rtol=1e-12)
+    ref = naive_grad(full, g)[:, g.free_index]
+    assert torch.allclose(x.grad, ref, rtol=1e-12, atol=1e-10)
+    _, grad = energy_and_grad(full, g)
+    assert torch.allclose(x.grad, grad[:, g.free_index], rtol=1e-12, atol=1e-12)
+    # the boundary is where the graph puts it, and only free angles are parameters
+    assert torch.equal(loss.full_field(x.detach()), full)
+    assert torch.equal(loss.free_angles(full), x.detach())
+
+
+def test_with_boundary_builds_the_full_field():
+    g = fftorch.build_graph(annulus(3), "dual")
+    x = random_theta(g, 2)[:, g.free_index].requires_grad_(True)
+    theta = with_boundary(x, g)
+    assert torch.equal(theta.detach(), naive_full(x.detach(), g))
+    assert with_boundary(x[0], g).shape == (g.n_nodes,)
+    fftorch.energy(theta, g).sum().backward()
+    _, grad = energy_and_grad(theta.detach(), g)
+    assert torch.allclose(x.grad, grad[:, g.free_index], rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=rf"x must be \[n_free\] or \[B, n_free\] with n_free={g.n_free}"):
+        with_boundary(torch.zeros(2, g.n_nodes, dtype=torch.float64), g)
+
+
+def test_module_follows_to(device):
+    g = fftorch.build_graph(disk(4), "dual")
+    theta64 = random_theta(g, 3)
+    for form in ("gather", "sparse"):
+        for free_only in (False, True):
+            loss = FrameFieldEnergy(g, form, free_only=free_only)
+            inputs = theta64[:, g.free_index] if free_only else theta64
+            ref = naive_energy(naive_full(inputs, g) if free_only else theta64, g)
+            loss(inputs)  # memoise what it derives on the old device/dtype first
+            loss = loss.to(device=device, dtype=torch.float32)
+            assert loss.boundary_angle.dtype == torch.float32 and loss.boundary.dtype == torch.bool
+            assert loss.edge_index.dtype == torch.int64
+            assert all(b.device.type == torch.device(device).type for b in loss.buffers())
+            x = inputs.to(device=device, dtype=torch.float32)
+            out = loss(x)
+            assert out.dtype == torch.float32 and out.device.type == torch.device(device).type
+            assert torch.allclose(out.double().cpu(), ref, rtol=1e-5)
+            if free_only:
+                assert loss.full_field(x).dtype == torch.float32
+            with pytest.raises(ValueError, match="use module.to"):
+                loss(inputs.to(dtype=torch.float32, device="meta"))
+
+
+def test_free_only_module_optimises_only_free_angles():
+    """The README's pattern: a standard torch optimiser on the free angles leaves the boundary as it is."""
+    g = fftorch.build_graph(disk(4), "primal")
+    loss = FrameFieldEnergy(g, free_only=True, reduction="sum")
+    x = loss.free_angles(fftorch.initial_field(g, "random", range(3))).requires_grad_(True)
+    opt = torch.optim.Adam([x], lr=0.05)
+    before = loss(x).item()
+    for _ in range(30):
+        opt.zero_grad()
+        loss(x).backward()
+        opt.step()
+    assert loss(x).item() < before
+    theta = loss.full_field(x.detach())
+    assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(3, -1))

@@ -92,3 +92,50 @@ def test_representative_seed_is_the_median():
     seeds = np.array([10, 11, 12, 13, 14])
     counts = np.array([9, 3, 5, 5, 1])
     assert seeds[figures.representative_seed(seeds, counts)] == 12  # counts sorted 1 3 5 5 9: the lower 5
+
+
+def test_figures_leave_the_matplotlib_backend_alone(swept):
+    """Nothing selects a backend or goes through pyplot (a notebook's backend stays as it was)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, matplotlib\n"
+        "matplotlib.use('svg')\n"
+        "from fftorch.experiments import figures, stats, sweep\n"
+        f"out = {str(swept)!r}\n"
+        "figures.draw_fields(out, 'ring_small', columns=['dedicated'])\n"
+        "figures.draw_histograms(stats.summarize(sweep.read_rows(out)), out)\n"
+        "print(matplotlib.get_backend(), 'matplotlib.pyplot' in sys.modules)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["svg", "False"]
+
+
+def test_panels_draw_into_the_callers_axes(swept):
+    from matplotlib.figure import Figure
+
+    import fftorch
+    from fftorch.experiments.folder import load_mesh_copy
+
+    fig = Figure()
+    ax_field, ax_hist = fig.subplots(1, 2)
+    assert figures.field_panel(ax_field, swept, "ring_small", "dual", "lbfgs:random", seed=2) is ax_field
+    # the markers sit exactly on the singular cycles of seed 2, as stored
+    f = S.load_fields(swept, "ring_small", "dual", "lbfgs:random")
+    k = int(np.nonzero(f["seeds"] == 2)[0][0])
+    g = fftorch.build_graph(load_mesh_copy(swept, "ring_small"), "dual")
+    cycles = f["sing_cycle"][f["sing_row"] == k]
+    drawn = np.concatenate([c.get_offsets() for c in ax_field.collections if len(c.get_offsets()) and c.get_label() in ("+1/4", "-1/4")])
+    want = g.cycle_pos.double().numpy()[cycles]
+    assert sorted(map(tuple, np.round(drawn, 9))) == sorted(map(tuple, np.round(want, 9)))
+    # histogram bars: the share of seeds at each count, counted here from the rows
+    rows = S.read_rows(swept)
+    summary = stats.summarize(rows)
+    assert figures.histogram_panel(ax_hist, summary, "ring_small", "primal") is ax_hist
+    counts = [r["n_singularities"] for r in rows if r["graph"] == "primal" and r["method"] == "lbfgs" and r["init"] == "random"]
+    heights = sorted(b.get_height() for b in ax_hist.patches)
+    assert heights == sorted(counts.count(c) / len(counts) for c in set(counts))
+    with pytest.raises(S.SweepError, match="no run lbfgs:zero on the tri graph"):
+        figures.field_panel(ax_field, swept, "ring_small", "tri", "lbfgs:zero")

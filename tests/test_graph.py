@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import fftorch
-from _meshes import annulus, disk, fan, grid, random_graph
+from _meshes import annulus, disk, fan, grid, mesh_files, random_graph
 
 
 def naive_primal(mesh):
@@ -179,13 +179,93 @@ def test_bad_kind_and_mesh():
         fftorch.build_graph(np.zeros((3, 2)), "primal")
 
 
-def test_shared_meshes_build(shared_meshes):
-    for path in sorted(shared_meshes.glob("*.obj")) + sorted(shared_meshes.glob("*.off")):
-        mesh = fftorch.load_mesh(path)
-        p, d = fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")
-        assert p.n_holes == d.n_holes == len(p.twist_paths)
-        assert mesh.n_vertices - p.n_edges + mesh.n_faces == 1 - p.n_holes, path.name
-        assert int(d.cycle_len.min()) >= 3
+# -- derived data: explicit members of the graph, against naive constructions -----------------------
+def naive_neighbours(g):
+    nb = {v: set() for v in range(g.n_nodes)}
+    for a, b in g.edge_index.T.tolist():
+        nb[a].add(b)
+        nb[b].add(a)
+    return nb
+
+
+def naive_greedy_colouring(g):
+    """Sequential greedy colouring of the free nodes, highest priority first (the order the
+    documentation names: a permutation drawn by NumPy's generator seeded 0)."""
+    prio = np.random.default_rng(0).permutation(g.n_nodes)
+    free = g.free.tolist()
+    nb = naive_neighbours(g)
+    colour = [-1] * g.n_nodes
+    for v in sorted(range(g.n_nodes), key=lambda v: -prio[v]):
+        if free[v]:
+            used = {colour[u] for u in nb[v] if free[u]}
+            colour[v] = next(c for c in range(g.n_nodes) if c not in used)
+    return colour
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+@pytest.mark.parametrize("make", [lambda: disk(5), lambda: annulus(4), grid], ids=["disk", "annulus", "grid"])
+def test_free_colouring_is_the_sequential_greedy_colouring(kind, make):
+    g = fftorch.build_graph(make(), kind)
+    col = g.free_colouring()
+    assert col.tolist() == naive_greedy_colouring(g)
+    i, j = g.edge_index
+    both = g.free[i] & g.free[j]
+    assert not (col[i][both] == col[j][both]).any()  # proper
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_smoothing_classes_match_naive_neighbour_lists(kind):
+    g = fftorch.build_graph(annulus(4), kind)
+    nb = naive_neighbours(g)
+    free = g.free_index.tolist()
+    col = naive_greedy_colouring(g)
+    for mode, groups in (("jacobi", [free]), ("gauss-seidel", [[v for v in free if col[v] == c] for c in range(max(col) + 1)])):
+        classes = g.smoothing_classes(mode)
+        assert [c[0].tolist() for c in classes] == groups
+        for nodes, src, dst in classes:
+            want = sorted((k, u) for k, v in enumerate(nodes.tolist()) for u in nb[v])  # sorted by (dst, src)
+            assert list(zip(dst.tolist(), src.tolist())) == want
+    with pytest.raises(ValueError, match='Invalid smoothing mode "sor"'):
+        g.smoothing_classes("sor")
+
+
+def test_adjacency_matches_dense_naive():
+    g = fftorch.build_graph(disk(4), "dual")
+    dense = torch.zeros(g.n_nodes, g.n_nodes, dtype=torch.float64)
+    for a, b in g.edge_index.T.tolist():
+        dense[a, b] = dense[b, a] = 1.0
+    a = g.adjacency()
+    assert a.layout == torch.sparse_csr and a.dtype == g.dtype
+    assert torch.equal(a.to_dense(), dense)
+
+
+def test_derived_data_is_memoised_and_follows_to(device):
+    g = fftorch.build_graph(annulus(3), "dual")
+    assert not hasattr(g, "_cache") and not hasattr(g, "_cached")
+    assert g.free_index is g.free_index and g.free_colouring() is g.free_colouring()
+    assert g.adjacency() is g.adjacency() and g.site_edges() is g.site_edges()
+    assert all(g.smoothing_classes(m) is g.smoothing_classes(m) for m in ("jacobi", "gauss-seidel"))
+    assert g.free_index.tolist() == [v for v in range(g.n_nodes) if not g.boundary[v]]
+    h = g.to(device=device, dtype=torch.float32)
+    on = torch.device(device).type
+    assert h.free_index.device.type == on and torch.equal(h.free_index.cpu(), g.free_index)
+    assert h.adjacency().dtype == torch.float32 and h.adjacency().device.type == on
+    assert torch.equal(h.adjacency().to_dense().cpu().double(), g.adjacency().to_dense())
+    assert h.free_colouring().device.type == on and torch.equal(h.free_colouring().cpu(), g.free_colouring())
+    assert h.site_edges().device.type == on and torch.equal(h.site_edges().cpu(), g.site_edges())
+    for mode in ("jacobi", "gauss-seidel"):
+        for ours, theirs in zip(h.smoothing_classes(mode), g.smoothing_classes(mode)):
+            assert all(a.device.type == on and torch.equal(a.cpu(), b) for a, b in zip(ours, theirs))
+
+
+@pytest.mark.parametrize("path", mesh_files())
+def test_real_meshes_build(path):
+    """Every real mesh (shipped models; ../shared's where present): both graphs, Euler's formula."""
+    mesh = fftorch.load_mesh(path)
+    p, d = fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")
+    assert p.n_holes == d.n_holes == len(p.twist_paths)
+    assert mesh.n_vertices - p.n_edges + mesh.n_faces == 1 - p.n_holes, path.name
+    assert int(d.cycle_len.min()) >= 3
 
 
 def scipy_twist_path(g, h):
@@ -209,25 +289,43 @@ def scipy_twist_path(g, h):
     return path[::-1], float(dist[dst].min())
 
 
-def test_twist_paths_are_scipy_dijkstra_paths(shared_meshes):
-    """On every real mesh with holes, both graphs: the same nodes as scipy's Dijkstra gives."""
-    checked = 0
-    for path in sorted(shared_meshes.glob("*.obj")) + sorted(shared_meshes.glob("*.off")):
-        mesh = fftorch.load_mesh(path)
-        for kind in ("primal", "dual"):
-            g = fftorch.build_graph(mesh, kind)
-            for h, ours in enumerate(g.twist_paths):
-                ref, length = scipy_twist_path(g, h)
-                assert ours.tolist() == ref, (path.name, kind, h)
-                checked += 1
-    assert checked >= 30
+@pytest.mark.parametrize("path", mesh_files())
+def test_twist_paths_are_scipy_dijkstra_paths(path):
+    """Every real mesh, both graphs: one path per hole, the same nodes as scipy's Dijkstra gives."""
+    mesh = fftorch.load_mesh(path)
+    for kind in ("primal", "dual"):
+        g = fftorch.build_graph(mesh, kind)
+        assert len(g.twist_paths) == g.n_holes
+        for h, ours in enumerate(g.twist_paths):
+            ref, length = scipy_twist_path(g, h)
+            assert ours.tolist() == ref, (path.name, kind, h)
+
+
+def naive_dijkstra(n, i, j, w, src):
+    """Distances from the set ``src`` by a textbook heap-based Dijkstra in plain Python."""
+    import heapq
+
+    adj = [[] for _ in range(n)]
+    for a, b, c in zip(i.tolist(), j.tolist(), w.tolist()):
+        adj[a].append((b, c))
+        adj[b].append((a, c))
+    dist = [math.inf] * n
+    heap = [(0.0, int(s)) for s in set(src.tolist())]
+    for _, s in heap:
+        dist[s] = 0.0
+    while heap:
+        d, u = heapq.heappop(heap)
+        if d > dist[u]:
+            continue
+        for v, c in adj[u]:
+            if d + c < dist[v]:
+                dist[v] = d + c
+                heapq.heappush(heap, (d + c, v))
+    return np.array(dist)
 
 
 def test_shortest_distances_match_dijkstra_exactly():
-    """Distances bit for bit as scipy's Dijkstra; pred is the lowest-index tight neighbour."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import dijkstra
-
+    """Distances bit for bit as a plain Dijkstra's; pred is the lowest-index tight neighbour."""
     from fftorch.graph import shortest_distances
 
     rng = np.random.default_rng(3)
@@ -241,14 +339,14 @@ def test_shortest_distances_match_dijkstra_exactly():
         if trial % 7 == 0:  # no edges at all
             i, j, w = i[:0], j[:0], w[:0]
         src = rng.integers(0, n, int(rng.integers(1, 4)))  # may repeat a node
-        dist, pred = shortest_distances(n, i, j, w, src, engine="numpy")
-        ref = dijkstra(coo_matrix((w, (i, j)), shape=(n, n)).tocsr(), directed=False, indices=np.unique(src), min_only=True)
-        assert np.array_equal(dist, ref)
-        dist_s, pred_s = shortest_distances(n, i, j, w, src, engine="scipy")  # large graphs' engine
-        assert np.array_equal(dist_s, dist) and np.array_equal(pred_s, pred)
+        dist, pred = shortest_distances(n, i, j, w, src)
+        assert dist.dtype == np.float64 and pred.dtype == np.int64
+        assert np.array_equal(dist, naive_dijkstra(n, i, j, w, src))
         length = {}
         for a, b, c in zip(i.tolist(), j.tolist(), w.tolist()):
             length[a, b] = length[b, a] = c
         for v in range(n):
             tight = sorted(u for u in range(n) if (u, v) in length and np.isfinite(dist[u]) and dist[u] + length[u, v] == dist[v])
             assert pred[v] == (tight[0] if tight and v not in src else -1)
+    dist, pred = shortest_distances(5, np.array([0]), np.array([1]), np.array([1.0]), np.array([], dtype=np.int64))
+    assert np.isinf(dist).all() and (pred == -1).all()  # no source: nothing reachable

@@ -1,8 +1,9 @@
-"""fftorch.load_mesh / fftorch.mesh_from_arrays: every validation error, and what a loaded mesh keeps.
+"""fftorch.mesh: every validation error, what a loaded mesh keeps, the OBJ reader, and the
+validator's primitives (components, boundary loops, boundary crossings) against naive references.
 
 Errors are checked with ``pytest.raises(MeshError, match=...)`` where the pattern requires the
 message to start with the file path (or the ``source`` label) and to name the problem.
-Real meshes come from ``../shared/meshes`` (skipped when that folder is absent).
+Real meshes: the shipped models always, ``../shared/meshes`` as an extra layer where present.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 import fftorch
-from _meshes import random_graph
-from fftorch import MeshError, load_mesh, mesh_from_arrays
+from _meshes import SHIPPED_FILES, grid, mesh_files, random_graph
+from fftorch.mesh import MeshError, boundary_loops, load_mesh, mesh_from_arrays, read_obj
+from fftorch.mesh.validate import boundary_crossings, count_components
 
 # name: (V, F, boundary loops, winding), transcribed from ../shared/meshes/SOURCES.md
 SHARED_TABLE = {
@@ -41,7 +43,8 @@ SHARED_TABLE = {
     "fanpart2D.off": (404, 710, 1, "CCW"),
 }
 
-SHIPPED = Path(fftorch.__file__).resolve().parents[1] / "meshes"
+# shipped model: boundary loops (the outlines: the ring's hole, the rocker's two holes, the duck's eye)
+SHIPPED_LOOPS = {"ring": 2, "rocker": 3, "duck": 2}
 
 
 # --------------------------------------------------------------------------------------------
@@ -234,7 +237,7 @@ def test_empty_file(tmp_mesh, suffix):
 @pytest.mark.parametrize(
     "name, text, problem",
     [
-        ("garbage.obj", "hello world\nthis is not a mesh\n", "no triangles"),
+        ("garbage.obj", "hello world\nthis is not a mesh\n", "line 1: unknown OBJ statement 'hello'"),
         ("points_only.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no triangles"),
         ("garbage.stl", "hello world\n", "no triangles"),
         ("garbage.off", "hello world\n", "cannot read mesh"),
@@ -278,12 +281,6 @@ SQUARE_OFF_HEAD = "OFF\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n"
 def test_face_index_out_of_range(tmp_mesh, name, text):
     path = tmp_mesh(name, text)
     with pytest.raises(MeshError, match=mesh_error(path, "out of range|outside the range")):
-        load_mesh(path)
-
-
-def test_obj_face_index_zero_is_out_of_range(tmp_mesh):
-    path = tmp_mesh("zero.obj", SQUARE_OBJ + "f 1 2 3\nf 0 3 4\n")
-    with pytest.raises(MeshError, match=mesh_error(path, "out of range")):
         load_mesh(path)
 
 
@@ -493,16 +490,36 @@ def test_round_trip_stl(tmp_mesh, round_trip_reference):
 
 
 # --------------------------------------------------------------------------------------------
-# the real meshes in ../shared/meshes
+# the real meshes: shipped models (core), ../shared/meshes (extra layer, where present)
 
 
-def test_shared_folder_has_the_documented_meshes(shared_meshes):
+@pytest.mark.parametrize("path", mesh_files())
+def test_real_mesh(path):
+    """File order and windings of every real mesh against a naive parser of the file; for the
+    ../shared meshes also the counts of SOURCES.md, for the shipped ones their outlines' loops."""
+    mesh = load_mesh(path)
+    raw_v, raw_f = naive_read(path)
+    assert mesh.source == str(path)
+    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
+    check_face_correspondence(mesh, raw_f, areas(raw_v, raw_f))
+    assert (areas(mesh.vertices, mesh.faces) > 0).all()
+    loops = count_boundary_loops(mesh.faces, mesh.n_vertices)
+    assert loops == count_boundary_loops(raw_f, len(raw_v))
+    if path in SHIPPED_FILES:
+        assert 800 <= mesh.n_vertices <= 6000
+        assert loops == SHIPPED_LOOPS[path.stem.split("_")[0]]
+        assert not mesh.flipped.any()  # written counter-clockwise
+    else:
+        nv, nf, n_loops, winding = SHARED_TABLE[path.name]
+        assert (mesh.n_vertices, mesh.n_faces, loops) == (nv, nf, n_loops)
+        assert mesh.flipped.all() if winding == "CW" else not mesh.flipped.any()
+
+
+def test_shared_folder_matches_sources_md(shared_meshes):
+    """The ../shared layer: the folder holds the meshes of the table above, and the table is a
+    right transcription of its SOURCES.md."""
     found = sorted(p.name for p in shared_meshes.iterdir() if p.suffix.lower() in (".obj", ".off"))
     assert found == sorted(SHARED_TABLE)
-
-
-def test_shared_table_matches_sources_md(shared_meshes):
-    """The table above is a transcription of SOURCES.md: check it was copied right."""
     text = (shared_meshes / "SOURCES.md").read_text()
     seen = {}
     for line in text.splitlines():
@@ -512,41 +529,8 @@ def test_shared_table_matches_sources_md(shared_meshes):
     assert seen == SHARED_TABLE
 
 
-@pytest.mark.parametrize("name", list(SHARED_TABLE))
-def test_shared_mesh(shared_meshes, name):
-    nv, nf, loops, winding = SHARED_TABLE[name]
-    path = shared_meshes / name
-    mesh = load_mesh(path)
-    assert (mesh.n_vertices, mesh.n_faces) == (nv, nf)
-    assert mesh.source == str(path)
-    assert count_boundary_loops(mesh.faces, mesh.n_vertices) == loops
-    assert (areas(mesh.vertices, mesh.faces) > 0).all()
-    # file order kept: compare with a naive parser of the file
-    raw_v, raw_f = naive_read(path)
-    assert raw_v.shape == (nv, 3) and raw_f.shape == (nf, 3)
-    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
-    raw_a = areas(raw_v, raw_f)
-    check_face_correspondence(mesh, raw_f, raw_a)
-    assert count_boundary_loops(raw_f, nv) == loops
-    assert mesh.flipped.all() if winding == "CW" else not mesh.flipped.any()
-
-
-def _shipped_meshes():
-    files = sorted(SHIPPED.glob("*.obj")) + sorted(SHIPPED.glob("*.off")) if SHIPPED.is_dir() else []
-    return files or [pytest.param(None, marks=pytest.mark.skip(reason=f"no shipped meshes in {SHIPPED}"))]
-
-
-@pytest.mark.parametrize("path", _shipped_meshes(), ids=lambda p: getattr(p, "name", "none"))
-def test_shipped_mesh_keeps_file_order(path):
-    mesh = load_mesh(path)
-    raw_v, raw_f = naive_read(path)
-    np.testing.assert_array_equal(mesh.vertices, raw_v[:, :2])
-    check_face_correspondence(mesh, raw_f, areas(raw_v, raw_f))
-    assert (areas(mesh.vertices, mesh.faces) > 0).all()
-
-
 # --------------------------------------------------------------------------------------------
-# the plain OBJ reader (no trimesh import) against trimesh itself
+# the OBJ reader: the one path for every OBJ file
 
 
 def trimesh_obj(path):
@@ -556,87 +540,115 @@ def trimesh_obj(path):
     return np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int64)
 
 
-def test_plain_obj_reader_equals_trimesh_on_real_meshes(shared_meshes):
-    paths = sorted(shared_meshes.glob("*.obj")) + sorted(SHIPPED.glob("*.obj"))
-    assert len(paths) >= 10
-    for path in paths:
-        plain = fftorch.mesh.validate._read_plain_obj(str(path))
-        assert plain is not None, path.name  # these files are all in the plain subset
-        v, f = trimesh_obj(path)
-        assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f), path.name
+@pytest.mark.parametrize("path", mesh_files((".obj",)))
+def test_read_obj_equals_trimesh_on_real_files(path):
+    """Every real OBJ file (trimesh reads these correctly): exactly trimesh's arrays."""
+    v, f = read_obj(path)
+    tv, tf = trimesh_obj(path)
+    assert v.dtype == np.float64 and f.dtype == np.int64
+    assert np.array_equal(v, tv) and np.array_equal(f, tf)
 
 
 SQUARE_OBJ_V = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
-PLAIN_VARIANTS = {  # read directly, exactly as trimesh reads them
+SQUARE_XYZ = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+SQUARE_FACES = [[0, 1, 2], [0, 2, 3]]
+OBJ_FEATURES = {  # each reads as the unit square, two triangles (0 1 2) (0 2 3), in file order
     "comments_and_blank": "# a square\n\n" + SQUARE_OBJ_V + "# faces\nf 1 2 3\n\nf 1 3 4\n",
     "crlf_spaces": (SQUARE_OBJ_V.replace(" ", "  ") + "f 1  2 3 \nf 1 3   4\n").replace("\n", "\r\n"),
-    "header_and_extras": "mtllib a.mtl\no square\ng part\nusemtl red\n" + SQUARE_OBJ_V + "vt 0 0\nvn 0 0 1\ns off\nf 1 2 3\ns 1\nf 1 3 4\n",
-    "exponents": "v 0e0 0 0\nv 1.0E+0 0 0\nv 10e-1 1 0\nv -0.0 1.0 0\nf 1 2 3\nf 1 3 4\n",
+    "exponents": "v 0e0 0 0\nv 1.0E+0 0 0\nv 10e-1 1 0\nv -0.0 1.0 +0\nf 1 2 3\nf 1 3 4\n",
     "interleaved": "v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1 2 3\nv 0 1 0\nf 1 3 4\n",
-}
-FORMAT_VARIANTS = {  # valid OBJ that trimesh misreads (drops lines, or fails): read as the format says
     "tabs": SQUARE_OBJ_V.replace(" ", "\t") + "f\t1\t2\t3\nf 1\t3\t4\n",
     "indented": SQUARE_OBJ_V.replace("v ", "  v ") + "f 1 2 3\n f 1 3 4\n",
     "cr_line_ends": (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 4\n").replace("\n", "\r"),
     "trailing_comments": SQUARE_OBJ_V.replace("\n", " # corner\n") + "f 1 2 3 # lower\nf 1 3 4#upper\n",
-}
-TRIMESH_VARIANTS = {  # outside the plain subset: left to trimesh
-    "quad": SQUARE_OBJ_V + "f 1 2 3 4\n",
-    "slashes": SQUARE_OBJ_V + "vt 0 0\nf 1/1 2/1 3/1\nf 1/1 3/1 4/1\n",
+    "texture_refs": SQUARE_OBJ_V + "vt 0 0\nvt 1 0\nf 1/1 2/2 3/1\nf 1/2 3/1 4/2\n",
+    "normal_refs": SQUARE_OBJ_V + "vn 0 0 1\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n",
+    "texture_and_normal_refs": SQUARE_OBJ_V + "vt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf 1/1/1 3/1/1 4/1/1\n",
     "relative": SQUARE_OBJ_V + "f -4 -3 -2\nf -4 -2 -1\n",
-    "colours": SQUARE_OBJ_V.replace(" 0\n", " 0 1 0 0\n") + "f 1 2 3\nf 1 3 4\n",
-    "group_between_faces": SQUARE_OBJ_V + "g a\nf 1 2 3\ng b\nf 1 3 4\n",
-    "continuation": SQUARE_OBJ_V + "f 1 2 \\\n3\nf 1 3 4\n",
+    "relative_interleaved": "v 0 0 0\nv 1 0 0\nv 1 1 0\nf -3 -2 -1\nv 0 1 0\nf 1 -2 -1\n",
+    "relative_with_slashes": SQUARE_OBJ_V + "vt 0 0\nf -4/-1 -3/-1 -2/-1\nf 1/1 -2/-1 4/1\n",
     "plus_sign": SQUARE_OBJ_V + "f +1 2 3\nf 1 3 4\n",
+    "colours_and_weights": "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 1.0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n",
+    "header": "mtllib a.mtl\no square\ng part\nusemtl red\n" + SQUARE_OBJ_V + "s off\nf 1 2 3\nf 1 3 4\n",
+    "groups_between_faces": SQUARE_OBJ_V + "g a\nf 1 2 3\ng b\nf 1 3 4\n",
+    "usemtl_between_faces": "mtllib a.mtl\n" + SQUARE_OBJ_V + "usemtl red\nf 1 2 3\nusemtl blue\nf 1 3 4\n",
+    "ignored_anywhere": (
+        "vp 0.5\n" + SQUARE_OBJ_V + "vt 0 0\nvn 0 0 1\ns 1\no a\nf 1 2 3\nl 1 2\np 3\nmtllib b.mtl\n"
+        "usemtl x\ng b c\ns off\nvt 1 1\nf 1 3 4\nlod 1\nmg 1\n"
+    ),
+    "continuation": SQUARE_OBJ_V + "f 1 2 \\\n3\nf 1 \\\n 3 \\\n 4\n",
+    "continuation_crlf": (SQUARE_OBJ_V + "f 1 2 \\\n3\nf 1 3 4\n").replace("\n", "\r\n"),
+    "no_final_newline": SQUARE_OBJ_V + "f 1 2 3\nf 1 3 4",
 }
 
 
-@pytest.mark.parametrize("name", sorted(PLAIN_VARIANTS))
-def test_plain_obj_variants_read_directly_like_trimesh(tmp_path, name):
+@pytest.mark.parametrize("name", sorted(OBJ_FEATURES))
+def test_obj_features(tmp_path, name):
     path = tmp_path / f"{name}.obj"
-    path.write_bytes(PLAIN_VARIANTS[name].encode())
-    plain = fftorch.mesh.validate._read_plain_obj(str(path))
-    assert plain is not None
-    v, f = trimesh_obj(path)
-    assert np.array_equal(plain[0], v) and np.array_equal(plain[1], f)
+    path.write_bytes(OBJ_FEATURES[name].encode())
+    v, f = read_obj(path)
+    np.testing.assert_array_equal(v, SQUARE_XYZ)
+    np.testing.assert_array_equal(f, SQUARE_FACES)
     mesh = load_mesh(path)
-    assert mesh.n_vertices == 4 and mesh.n_faces == 2
+    np.testing.assert_array_equal(mesh.vertices, np.array(SQUARE_XYZ)[:, :2])
+    np.testing.assert_array_equal(mesh.faces, SQUARE_FACES)
 
 
-@pytest.mark.parametrize("name", sorted(FORMAT_VARIANTS))
-def test_plain_obj_reader_follows_the_format_where_trimesh_misreads(tmp_path, name):
-    path = tmp_path / f"{name}.obj"
-    path.write_bytes(FORMAT_VARIANTS[name].encode())
+def test_usemtl_between_faces_keeps_every_face(tmp_path):
+    """A material change between faces (where trimesh splits the mesh, duplicating vertices): one
+    mesh, vertices and faces in file order, on a mesh large enough to notice."""
+    m = grid(6, 5)
+    lines = [f"v {x!r} {y!r} 0" for x, y in m.vertices.tolist()]
+    for k, (a, b, c) in enumerate(m.faces.tolist()):
+        lines += [f"usemtl m{k % 3}", f"f {a + 1} {b + 1} {c + 1}"]
+    path = tmp_path / "materials.obj"
+    path.write_text("\n".join(lines) + "\n")
     mesh = load_mesh(path)
-    np.testing.assert_array_equal(mesh.vertices, [[0, 0], [1, 0], [1, 1], [0, 1]])
-    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_array_equal(mesh.vertices, m.vertices)
+    np.testing.assert_array_equal(mesh.faces, m.faces)
 
 
-@pytest.mark.parametrize("name", sorted(TRIMESH_VARIANTS))
-def test_obj_outside_the_plain_subset_goes_to_trimesh(tmp_mesh, name):
-    """load_mesh gives exactly trimesh's verdict: its mesh when trimesh reads a valid one, else a
-    one-line MeshError naming the file."""
-    path = tmp_mesh(f"{name}.obj", TRIMESH_VARIANTS[name])
-    assert fftorch.mesh.validate._read_plain_obj(str(path)) is None
-    try:
-        v, f = trimesh_obj(path)
-        expected = mesh_from_arrays(v, f, source=str(path)) if len(v) and len(f) else None
-    except Exception:
-        expected = None
-    if expected is None:
-        with pytest.raises(MeshError, match=re.escape(str(path)) + ": "):
-            load_mesh(path)
-    else:
-        mesh = load_mesh(path)
-        assert np.array_equal(mesh.vertices, expected.vertices) and np.array_equal(mesh.faces, expected.faces)
+POLYGON_MESSAGE = "quads/polygons are not supported: dual nodes are the file's faces; triangulate first"
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        (SQUARE_OBJ_V + "f 1 2 3 4\n", r"line 5: a face with 4 vertices; " + re.escape(POLYGON_MESSAGE)),
+        (SQUARE_OBJ_V + "v 2 2 0\nf 1 2 3\nf 1 3 5 4 2\n", r"line 7: a face with 5 vertices; " + re.escape(POLYGON_MESSAGE)),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1/1/1 3/1/1 4/1/1 2/1/1\n", r"line 6: a face with 4 vertices"),
+        (SQUARE_OBJ_V + "f 1 2 \\\n3 4\n", r"line 5: a face with 4 vertices"),  # continued line
+        (SQUARE_OBJ_V + "f 1 2\n", r"line 5: a face needs 3 vertices, got 2"),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 9\n", r"face indices out of range \(line 6 uses index 9, 4 vertices in the file\)"),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 -9\n", r"face indices out of range \(line 6 uses index -9, 4 vertices before it\)"),
+        ("v 0 0 0\nv 1 0 0\nf -1 -2 -3\nv 1 1 0\n", r"face indices out of range \(line 3 uses index -3, 2 vertices before it\)"),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 9223372036854775808\n", r"face indices out of range \(line 6 uses index 9223372036854775808"),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 1.5\n", r"line 6: cannot read the vertex index '1\.5'"),
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1 3 /4\n", r"line 6: cannot read the vertex index ''"),
+        (SQUARE_OBJ_V.replace("v 1 0 0", "v 1_0 0 0") + "f 1 2 3\nf 1 3 4\n", r"line 2: cannot read the number '1_0'"),
+        (SQUARE_OBJ_V.replace("v 1 1 0", "v 1,5 1 0") + "f 1 2 3\nf 1 3 4\n", r"line 3: cannot read the number '1,5'"),
+        (SQUARE_OBJ_V + "v 2 2\nf 1 2 3\n", r"line 5: a vertex needs x y z, got 2 numbers"),
+        (SQUARE_OBJ_V + "f 1 2 3\ncurv 0 1 1 2\n", r"line 6: free-form geometry \('curv'\) is not supported"),
+        ("hello world\n", r"line 1: unknown OBJ statement 'hello'"),
+        (SQUARE_OBJ_V, r"no triangles found \(4 vertices, 0 faces\)"),
+        ("# nothing\n\n", r"no triangles found \(0 vertices, 0 faces\)"),
+    ],
+)
+def test_obj_errors_name_file_and_line(tmp_path, text, problem):
+    path = tmp_path / "bad.obj"
+    path.write_bytes(text.encode())
+    with pytest.raises(MeshError, match=mesh_error(path, problem)) as info:
+        load_mesh(path)
+    assert "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize(
     "text,line",
     [
+        (SQUARE_OBJ_V + "f 1 2 3\nf 0 3 4\n", 6),
         (SQUARE_OBJ_V + "f 1 2 3\n  f 1 3 00\n", 6),  # indented, 00
         ((SQUARE_OBJ_V + "f 1 2 3\nf 0 3 4\n").replace("\n", "\r"), 6),  # CR line ends
-        (SQUARE_OBJ_V + "f 1 2 3\nf 1/1 3/1 0/1\n", 6),  # the trimesh path
+        (SQUARE_OBJ_V + "f 1 2 3\nf 1/1 3/1 0/1\n", 6),  # with slashes
     ],
 )
 def test_obj_index_zero_names_its_line(tmp_path, text, line):
@@ -646,39 +658,130 @@ def test_obj_index_zero_names_its_line(tmp_path, text, line):
         load_mesh(path)
 
 
-@pytest.mark.parametrize("text", [SQUARE_OBJ_V + "f 1 2 3\nf 1 3 9223372036854775808\n", SQUARE_OBJ_V.replace("v 1 0 0", "v 1_0 0 0") + "f 1 2 3\nf 1 3 4\n"])
-def test_obj_numbers_python_reads_but_obj_does_not(tmp_path, text):
-    """An index beyond int64 and a 1_0 coordinate leave the plain reader (to trimesh's verdict)."""
-    path = tmp_path / "odd.obj"
-    path.write_text(text)
-    assert fftorch.mesh.validate._read_plain_obj(str(path)) is None
-    with pytest.raises(MeshError, match=re.escape(str(path)) + ": "):
-        load_mesh(path)
-
-
-def test_plain_obj_load_imports_neither_trimesh_nor_scipy(shared_meshes):
+def test_obj_load_does_not_import_trimesh():
     code = (
-        "import sys, fftorch\n"
-        f"m = fftorch.load_mesh({str(shared_meshes / 'rocker_arm_profile.obj')!r})\n"
-        "for kind in ('primal', 'dual'): fftorch.build_graph(m, kind)\n"
-        "print(sorted(k for k in sys.modules if k.split('.')[0] in ('trimesh', 'scipy')))\n"
+        "import sys\n"
+        "from fftorch.mesh import load_mesh\n"
+        "from fftorch.data import model_path\n"
+        "m = load_mesh(model_path('rocker_coarse'))\n"
+        "print(sorted(k for k in sys.modules if k.split('.')[0] == 'trimesh'))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
 
-def test_component_roots_match_scipy():
+# --------------------------------------------------------------------------------------------
+# the validator's primitives against naive references
+
+
+def naive_components(n, i, j):
+    """Number of connected components by a plain depth-first search."""
+    adj = [[] for _ in range(n)]
+    for a, b in zip(i.tolist(), j.tolist()):
+        adj[a].append(b)
+        adj[b].append(a)
+    seen, count = [False] * n, 0
+    for s in range(n):
+        if seen[s]:
+            continue
+        count += 1
+        stack, seen[s] = [s], True
+        while stack:
+            for w in adj[stack.pop()]:
+                if not seen[w]:
+                    seen[w] = True
+                    stack.append(w)
+    return count
+
+
+def test_count_components_against_depth_first_search():
     rng = np.random.default_rng(7)
     for _ in range(200):
         n, i, j = random_graph(rng, 1, 120, 2)
-        e = len(i)
-        root = fftorch.mesh.validate.component_roots(n, i, j)
-        k, label = connected_components(coo_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
-        assert (root == np.arange(n)).sum() == k
-        for c in range(k):  # same partition, each labelled by its smallest node
-            nodes = np.flatnonzero(label == c)
-            assert (root[nodes] == nodes.min()).all()
-    n = 5000  # a long path in shuffled order: many hooking rounds
+        assert count_components(n, i, j) == naive_components(n, i, j)
+    n = 5000  # a long path in shuffled order, and the same path cut in three places
     perm = rng.permutation(n)
-    root = fftorch.mesh.validate.component_roots(n, perm[:-1], perm[1:])
-    assert (root == 0).all()
+    assert count_components(n, perm[:-1], perm[1:]) == 1
+    keep = np.ones(n - 1, dtype=bool)
+    keep[[10, 2000, 4000]] = False
+    assert count_components(n, perm[:-1][keep], perm[1:][keep]) == 4
+
+
+@pytest.mark.parametrize("k", [2, 3, 5])
+def test_disjoint_copies_are_k_components(k):
+    """k translated copies of a grid, side by side: the validator counts k components."""
+    g = grid(3, 2)
+    v = np.concatenate([g.vertices + [2.0 * c, 0.0] for c in range(k)])
+    f = np.concatenate([g.faces + c * g.n_vertices for c in range(k)])
+    with pytest.raises(MeshError, match=mesh_error("copies", f"mesh has {k} connected components, expected one")):
+        mesh_from_arrays(v, f, source="copies")
+    assert count_components(len(v), *np.concatenate([f[:, [0, 1]], f[:, [1, 2]]]).T) == k
+
+
+def naive_boundary(faces):
+    """Boundary half-edges (a -> b with no b -> a), and the loops as sets of vertices, by walking."""
+    directed = {(a, b) for f in faces.tolist() for a, b in zip(f, f[1:] + f[:1])}
+    edges = [(a, b) for f in faces.tolist() for a, b in zip(f, f[1:] + f[:1]) if (b, a) not in directed]
+    succ = dict(edges)
+    loops, seen = [], set()
+    for a, _ in edges:
+        if a in seen:
+            continue
+        loop, v = set(), a
+        while v not in loop:
+            loop.add(v)
+            v = succ[v]
+        seen |= loop
+        loops.append(loop)
+    return edges, loops
+
+
+@pytest.mark.parametrize("path", [p for p in SHIPPED_FILES if "coarse" in p.name], ids=lambda p: p.name)
+def test_boundary_loops_against_a_walk(path):
+    mesh = load_mesh(path)
+    edges, label = boundary_loops(mesh.faces, mesh.n_vertices)
+    ref_edges, ref_loops = naive_boundary(mesh.faces)
+    assert [tuple(e) for e in edges.tolist()] == ref_edges  # face order
+    assert label.dtype == np.int64 and sorted(set(label.tolist())) == list(range(len(ref_loops)))
+    for lab in range(len(ref_loops)):  # each label is one walked loop; labelled by lowest vertex
+        assert set(edges[label == lab, 0].tolist()) in ref_loops
+    lowest = [int(edges[label == lab, 0].min()) for lab in range(len(ref_loops))]
+    assert lowest == sorted(lowest)
+
+
+def naive_crossings(xy, src, dst, touching):
+    """Pairs of segments sharing no vertex that cross (or touch), by testing every pair."""
+    def orient(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    def on_segment(a, b, c):  # c collinear with a-b: within its box
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+
+    count = 0
+    for s in range(len(src)):
+        for t in range(s + 1, len(src)):
+            if {src[s], dst[s]} & {src[t], dst[t]}:
+                continue
+            p, q, r, u = xy[src[s]], xy[dst[s]], xy[src[t]], xy[dst[t]]
+            o1, o2, o3, o4 = orient(p, q, r), orient(p, q, u), orient(r, u, p), orient(r, u, q)
+            if o1 * o2 < 0 and o3 * o4 < 0:
+                count += 1
+            elif touching and (
+                (o1 == 0 and on_segment(p, q, r)) or (o2 == 0 and on_segment(p, q, u))
+                or (o3 == 0 and on_segment(r, u, p)) or (o4 == 0 and on_segment(r, u, q))
+            ):
+                count += 1
+    return count
+
+
+@pytest.mark.parametrize("touching", [False, True])
+def test_boundary_crossings_against_every_pair(touching):
+    """Random segments on a small integer grid (many touching and collinear pairs)."""
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        n = int(rng.integers(4, 40))
+        xy = rng.integers(0, 6, size=(2 * n, 2)).astype(np.float64)
+        src, dst = np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)
+        ok = (xy[src] != xy[dst]).any(axis=1)  # no zero-length segment
+        src, dst = src[ok], dst[ok]
+        assert boundary_crossings(xy, src, dst, touching=touching) == naive_crossings(xy.tolist(), src.tolist(), dst.tolist(), touching)

@@ -1,4 +1,4 @@
-"""The alternative optimisers of fftorch.optimizers: descent, boundary, per-seed independence, each method's own claims."""
+"""The optimisers of fftorch.solvers' registry, called directly: descent, boundary, per-seed independence, each method's own claims."""
 
 import dataclasses
 import math
@@ -11,29 +11,29 @@ import scipy.optimize
 import torch
 
 import fftorch
-from fftorch.energy import hessian_operator, hessian_vector_product
-from fftorch.solvers.scipy_lbfgsb import numpy_objective, scipy_status
+from fftorch.energy import energy_and_grad, hessian_operator, hessian_vector_product
 from fftorch.solvers.base import STATUS, LBFGSOptions
-from fftorch.solvers.optimizers import DEFAULTS, OPTIMIZERS, _steihaug_cg, free_colouring, smoothing_classes
-from _meshes import annulus, disk, fan, grid
+from fftorch.solvers.newton import _steihaug_cg
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.registry import SOLVERS
+from fftorch.solvers.scipy_lbfgsb import numpy_objective, scipy_status
+from fftorch.solvers.torch_lbfgs import torch_lbfgs
+from _meshes import annulus, disk, duck_files, fan, grid
 
+#: every seeded solver of the registry, called directly: fn(graph, x0, options, **params)
+OPTIMIZERS = {name: s.fn for name, s in SOLVERS.items() if s.seeded}
+DEFAULTS = {name: SOLVERS[name].defaults for name in OPTIMIZERS}
 NAMES = ["gd", "adam", "smooth", "newton", "scipy-lbfgsb", "lbfgs"]
 PER_SEED = [("gd", {}), ("adam", {"iters": 300}), ("smooth", {}), ("smooth", {"mode": "jacobi", "iters": 300}), ("newton", {})]
 MESHES = {"disk": lambda: disk(5), "annulus": lambda: annulus(4), "grid": lambda: grid(4, 4)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny problems: one thread is faster, and immune to a second thread being starved on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def problem(mesh, kind, seeds=range(3), dtype=torch.float64, device="cpu"):
     g = fftorch.build_graph(mesh, kind).to(device=device, dtype=dtype)
-    objective, to_full = fftorch.field_objective(g)
+    objective, to_full = field_objective(g)
     x0 = fftorch.initial_field(g, "random", seeds)[:, g.free_index]
     return g, objective, to_full, x0
 
@@ -79,9 +79,11 @@ def test_float32_and_device(name, device):
     check_result(g, objective, to_full, x0, r)
 
 
-def test_shared_mesh_every_optimizer(shared_meshes):
-    """duck.obj, both graphs, reduced budgets: every optimiser descends and keeps the boundary."""
-    mesh = fftorch.load_mesh(shared_meshes / "duck.obj")
+@pytest.mark.parametrize("path", duck_files())
+def test_real_mesh_every_optimizer(path):
+    """A real duck (shipped duck_coarse; ../shared's duck.obj where present), both graphs, reduced
+    budgets: every optimiser descends and keeps the boundary."""
+    mesh = fftorch.load_mesh(path)
     budgets = {"gd": {}, "lbfgs": {}, "adam": {"iters": 200}, "smooth": {"iters": 200}, "newton": {"max_iter": 15}, "scipy-lbfgsb": {}}
     for kind in ("primal", "dual"):
         g, objective, to_full, x0 = problem(mesh, kind, seeds=[0, 1])
@@ -102,9 +104,10 @@ def test_seed_alone_equals_seed_in_batch(name, params, mesh, kind):
     assert_same_rows(OPTIMIZERS[name](g, x0[perm], None, **params), batch, slice(None), perm)
 
 
+@pytest.mark.parametrize("path", duck_files())
 @pytest.mark.parametrize("kind", ["primal", "dual"])
-def test_seed_alone_equals_seed_in_batch_shared_mesh(shared_meshes, kind):
-    g, _, _, x0 = problem(fftorch.load_mesh(shared_meshes / "duck.obj"), kind, seeds=range(6))
+def test_seed_alone_equals_seed_in_batch_real_mesh(path, kind):
+    g, _, _, x0 = problem(fftorch.load_mesh(path), kind, seeds=range(6))
     for name, params in [("newton", {"max_iter": 25}), ("smooth", {"iters": 150}), ("adam", {"iters": 150})]:
         batch = OPTIMIZERS[name](g, x0, None, **params)
         alone = OPTIMIZERS[name](g, x0[4:5], None, **params)
@@ -114,7 +117,7 @@ def test_seed_alone_equals_seed_in_batch_shared_mesh(shared_meshes, kind):
 def test_bad_params_and_inputs():
     g, _, _, x0 = problem(disk(4), "primal", seeds=[0])
     for name in OPTIMIZERS:
-        allowed = ", ".join(DEFAULTS[name])
+        allowed = ", ".join(DEFAULTS[name]) or "none"
         with pytest.raises(ValueError, match=rf"{name}: unknown parameter\(s\) 'bogus'; allowed: {allowed}"):
             OPTIMIZERS[name](g, x0, None, bogus=1)
         with pytest.raises(ValueError, match=r"x0 must be \[B, n_free\] with B >= 1 and n_free="):
@@ -145,7 +148,7 @@ def test_bad_params_and_inputs():
     with pytest.raises(ValueError, match=r"scipy-lbfgsb: L-BFGS-B needs history_size \(maxcor\) >= 1, got 0"):
         OPTIMIZERS["scipy-lbfgsb"](g, x0, LBFGSOptions(history_size=0))
     with pytest.raises(ValueError, match='Invalid smoothing mode "x"'):
-        smoothing_classes(g, "x")
+        g.smoothing_classes("x")
 
 
 # -- gd: L-BFGS with m = 0 --------------------------------------------------------------------------
@@ -155,7 +158,7 @@ def test_history_zero_options_and_torch_rejects_it():
         LBFGSOptions(history_size=-1)
     x0 = torch.zeros(2, 3, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"torch.optim.LBFGS needs history_size >= 1, got 0"):
-        fftorch.torch_lbfgs(lambda x: ((x * x).sum(1), 2 * x), x0, LBFGSOptions(history_size=0))
+        torch_lbfgs(lambda x: ((x * x).sum(1), 2 * x), x0, LBFGSOptions(history_size=0))
 
 
 def test_gd_hand_computation_on_a_quadratic():
@@ -202,7 +205,7 @@ def test_gd_first_iteration_is_a_wolfe_step_along_minus_g(kind):
     assert (one.nfev > 2).any()  # the line search took more than the first trial somewhere
     m1 = fftorch.lbfgs(objective, x0, dataclasses.replace(options, history_size=1))
     assert_same_rows(one, m1, slice(None), slice(None))
-    ref = fftorch.torch_lbfgs(objective, x0, dataclasses.replace(options, history_size=1))
+    ref = torch_lbfgs(objective, x0, dataclasses.replace(options, history_size=1))
     assert torch.allclose(one.x, ref.x, rtol=0, atol=1e-12) and torch.equal(one.nfev, ref.nfev)
 
 
@@ -241,7 +244,7 @@ def naive_sweep(g, theta, mode):
     for i, j in g.edge_index.T.tolist():
         nb[i].append(j)
         nb[j].append(i)
-    colour = free_colouring(g).tolist()
+    colour = g.free_colouring().tolist()
     old = theta.tolist()
     new = list(old)
     order = sorted((c, i) for i, c in enumerate(colour) if c >= 0) if mode == "gauss-seidel" else [(0, i) for i in range(g.n_nodes) if colour[i] >= 0]
@@ -267,14 +270,14 @@ def test_colouring_is_proper_and_cached():
     for mesh in (disk(6), annulus(5)):
         for kind in ("primal", "dual"):
             g = fftorch.build_graph(mesh, kind)
-            col = free_colouring(g)
-            assert free_colouring(g) is col and smoothing_classes(g) is smoothing_classes(g)
+            col = g.free_colouring()
+            assert g.free_colouring() is col and g.smoothing_classes() is g.smoothing_classes()
             assert (col[g.free] >= 0).all() and (col[g.boundary] == -1).all()
             i, j = g.edge_index
             both = g.free[i] & g.free[j]
             assert not (col[i][both] == col[j][both]).any()
             assert int(col.max()) + 1 <= int(torch.bincount(g.edge_index.reshape(-1)).max()) + 1  # greedy bound
-            classes = smoothing_classes(g)
+            classes = g.smoothing_classes()
             assert sorted(torch.cat([c[0] for c in classes]).tolist()) == g.free_index.tolist()
 
 
@@ -315,7 +318,7 @@ def test_hessian_vector_product_against_autograd_and_differences(kind):
     (ref,) = torch.autograd.grad((grad * v).sum(), t)
     assert torch.allclose(hv, ref, rtol=1e-12, atol=1e-10)
     h = 1e-5
-    fd = (fftorch.energy_and_grad(theta + h * v, g)[1] - fftorch.energy_and_grad(theta - h * v, g)[1]) / (2 * h)
+    fd = (energy_and_grad(theta + h * v, g)[1] - energy_and_grad(theta - h * v, g)[1]) / (2 * h)
     assert torch.allclose(hv, fd, rtol=0, atol=1e-6 * hv.abs().max().item())
     assert torch.allclose(hessian_vector_product(theta[0], v[0], g), hv[0], rtol=0, atol=1e-13)
     with pytest.raises(ValueError, match="v must be"):
@@ -324,7 +327,7 @@ def test_hessian_vector_product_against_autograd_and_differences(kind):
 
 def dense_free_hessian(g, x):
     """Dense Hessian of the energy over the free nodes by autograd (tiny meshes only)."""
-    _, to_full = fftorch.field_objective(g)
+    _, to_full = field_objective(g)
     return torch.autograd.functional.hessian(lambda y: fftorch.energy(to_full(y[None]), g).sum(), x)
 
 
@@ -354,7 +357,7 @@ def test_newton_converges_to_a_local_minimum(mesh, kind):
     r = OPTIMIZERS["newton"](g, x0, LBFGSOptions(tolerance_change=0.0, tolerance_grad=1e-9))
     assert r.status_names() == ["converged_grad"] * 3 and (r.grad_norm <= 1e-9).all()
     assert (r.nit < DEFAULTS["newton"]["max_iter"]).all()
-    _, to_full = fftorch.field_objective(g)
+    _, to_full = field_objective(g)
     eye = torch.zeros(g.n_free, g.n_nodes, dtype=torch.float64)
     eye[torch.arange(g.n_free), g.free_index] = 1
     for k in range(3):

@@ -1,6 +1,7 @@
-"""Tests of fftorch.shapes: outlines, mesh generation, OBJ output and the shipped meshes/ files.
+"""Tests of fftorch.mesh's outlines, generation, refinement, OBJ output and the shipped meshes/ files.
 
-The structural checks here are written independently of ``fftorch.shapes._check``.
+The structural checks here are written independently of ``fftorch.mesh.generate._check`` and of
+the validator it calls.
 """
 
 from __future__ import annotations
@@ -12,10 +13,11 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from fftorch.mesh import generate as shapes
+from fftorch import mesh as shapes
+from fftorch.mesh import generate
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MESH_DIR = os.path.join(REPO, "meshes")
+MESH_DIR = os.path.join(REPO, "meshes")  # the checkout's folder: the one source of the shipped models
 TEST_EDGE_LENGTH = 0.07  # coarse enough to keep the tests fast (~600 vertices)
 N_CORNERS = {"ring": 0, "rocker": 11, "duck": 1}
 
@@ -51,7 +53,7 @@ def assert_valid_mesh(v, f, loops):
         e2 = v[f[:, (k + 2) % 3]] - v[f[:, k]]
         cos = (e1 * e2).sum(1) / np.linalg.norm(e1, axis=1) / np.linalg.norm(e2, axis=1)
         ang[:, k] = np.arccos(np.clip(cos, -1, 1))
-    assert np.degrees(ang.min()) > shapes.MIN_ANGLE_DEG
+    assert np.degrees(ang.min()) > generate.MIN_ANGLE_DEG
     # each undirected edge in 1 or 2 faces; directed edges unique (consistent orientation)
     he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     und, cnt = np.unique(np.sort(he, axis=1), axis=0, return_counts=True)
@@ -157,12 +159,9 @@ def test_generate_mesh_valid_and_deterministic(name):
 
 
 def test_mesh_from_arrays_accepts_generated():
-    mesh_mod = pytest.importorskip("fftorch.mesh")
-    if not hasattr(mesh_mod, "mesh_from_arrays"):
-        pytest.skip("fftorch.mesh.mesh_from_arrays not available")
     v, f = shapes.generate_mesh("rocker", TEST_EDGE_LENGTH)
-    m = mesh_mod.mesh_from_arrays(v, f, "rocker")
-    assert np.array_equal(m.vertices, v) and np.array_equal(m.faces, f)
+    m = shapes.mesh_from_arrays(v, f, "rocker")
+    assert np.array_equal(m.vertices, v) and np.array_equal(m.faces, f) and not m.flipped.any()
 
 
 def _interior_mask(f, nv):
@@ -183,25 +182,25 @@ def test_check_detects_and_smooth_repairs_folds():
         bad = v.copy()
         bad[u] = v[u] + 1.6 * (v[w] - v[u])  # push the vertex past a neighbour: folds triangles
         with pytest.raises(shapes.MeshGenerationError, match="folded"):
-            shapes._check(bad, f)
-        fixed = shapes._smooth(bad, f, interior)
-        shapes._check(fixed, f, n_loops=2, min_angle_deg=shapes.MIN_ANGLE_DEG)
+            generate._check(bad, f)
+        fixed = generate._smooth(bad, f, interior)
+        generate._check(fixed, f, n_loops=2, min_angle_deg=generate.MIN_ANGLE_DEG)
         assert np.array_equal(fixed[~interior], v[~interior])  # boundary untouched
 
 
 def test_check_rejects_structural_errors():
     v, f = shapes.generate_mesh("ring", 0.1)
     with pytest.raises(shapes.MeshGenerationError, match="unreferenced"):
-        shapes._check(np.concatenate([v, [[5.0, 5.0]]]), f)
+        generate._check(np.concatenate([v, [[5.0, 5.0]]]), f)
     with pytest.raises(shapes.MeshGenerationError, match="boundary loops"):
-        shapes._check(v, f, n_loops=1)
+        generate._check(v, f, n_loops=1)
     with pytest.raises(shapes.MeshGenerationError, match="folded"):
-        shapes._check(v, f[:, [0, 2, 1]])
+        generate._check(v, f[:, [0, 2, 1]])
     with pytest.raises(shapes.MeshGenerationError, match="minimum angle"):
-        shapes._check(v, f, min_angle_deg=60.0)
+        generate._check(v, f, min_angle_deg=60.0)
     two = np.concatenate([f, f + len(v)])  # two copies side by side: two components
     with pytest.raises(shapes.MeshGenerationError, match="components"):
-        shapes._check(np.concatenate([v, v + [3.0, 0.0]]), two)
+        generate._check(np.concatenate([v, v + [3.0, 0.0]]), two)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -260,7 +259,7 @@ def test_check_rejects_non_manifold_vertex():
     v = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
     f = np.array([[0, 1, 2], [0, 3, 4]])  # two triangles sharing only vertex 0 (a bow tie)
     with pytest.raises(shapes.MeshGenerationError, match="non-manifold vertices"):
-        shapes._check(v, f)
+        generate._check(v, f)
 
 
 def test_seed_changes_mesh():
@@ -292,3 +291,30 @@ def test_independent_of_pymeshlab_state():
                                             featuredeg=5.0, targetlen=pymeshlab.PercentageValue(5.0))
     v1, f1 = shapes.generate_mesh("ring", 0.1)
     assert np.array_equal(v0, v1) and np.array_equal(f0, f1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Refinement
+# ---------------------------------------------------------------------------------------------
+
+
+def test_subdivide_against_naive_midpoints():
+    from _meshes import annulus
+
+    m = annulus(3)
+    edges = {tuple(sorted((a, b))) for f in m.faces.tolist() for a, b in zip(f, f[1:] + f[:1])}
+    s = shapes.subdivide(m)
+    assert (s.n_vertices, s.n_faces) == (m.n_vertices + len(edges), 4 * m.n_faces)
+    np.testing.assert_array_equal(s.vertices[: m.n_vertices], m.vertices)  # originals first
+    midpoints = sorted(tuple((0.5 * (m.vertices[a] + m.vertices[b])).tolist()) for a, b in edges)
+    assert sorted(map(tuple, s.vertices[m.n_vertices:].tolist())) == midpoints
+    area = lambda v, f: 0.5 * ((v[f[:, 1], 0] - v[f[:, 0], 0]) * (v[f[:, 2], 1] - v[f[:, 0], 1])
+                               - (v[f[:, 1], 1] - v[f[:, 0], 1]) * (v[f[:, 2], 0] - v[f[:, 0], 0]))
+    children = area(s.vertices, s.faces).reshape(-1, 4)  # the 4 children of each face, in face order
+    np.testing.assert_allclose(children, np.repeat(area(m.vertices, m.faces)[:, None] / 4, 4, axis=1), rtol=1e-9)
+    two = shapes.subdivide(m, levels=2)
+    assert two.n_faces == 16 * m.n_faces and np.array_equal(two.vertices, shapes.subdivide(s).vertices)
+    zero = shapes.subdivide(m, levels=0)
+    assert np.array_equal(zero.vertices, m.vertices) and np.array_equal(zero.faces, m.faces)
+    with pytest.raises(ValueError, match="levels must be >= 0"):
+        shapes.subdivide(m, levels=-1)

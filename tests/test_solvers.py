@@ -8,6 +8,10 @@ import pytest
 import torch
 
 import fftorch
+from fftorch.init import front_field
+from fftorch.solvers.dedicated import solve_dedicated
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.torch_lbfgs import torch_lbfgs
 from fftorch.solvers.base import LBFGSOptions
 from _meshes import annulus, disk, fan, grid
 
@@ -24,7 +28,7 @@ def neighbours(g):
 def test_dedicated_solves_the_relaxed_system(kind):
     """Every free node's relaxed vector is the mean of its neighbours' (checked by a loop)."""
     g = fftorch.build_graph(annulus(5), kind)
-    r = fftorch.solve_dedicated(g)
+    r = solve_dedicated(g)
     assert r.residual < 1e-8
     v = r.vector.numpy()
     nb = neighbours(g)
@@ -40,7 +44,7 @@ def test_dedicated_solves_the_relaxed_system(kind):
 def test_dedicated_lower_energy_than_random_relaxed():
     """The relaxed solution minimises v^T L v: any perturbation of the free vectors raises it."""
     g = fftorch.build_graph(disk(5), "primal")
-    r = fftorch.solve_dedicated(g)
+    r = solve_dedicated(g)
     i, j = g.edge_index
 
     def quad(v):
@@ -57,14 +61,14 @@ def test_dedicated_lower_energy_than_random_relaxed():
 def test_dedicated_zero_vector_keeps_an_angle():
     """Hexagonal fan: the six boundary vectors exp(4i phi) cancel, so the centre's relaxed vector is 0."""
     g = fftorch.build_graph(fan(6), "primal")
-    r = fftorch.solve_dedicated(g)
+    r = solve_dedicated(g)
     assert r.norm[0].item() < 1e-12
     assert torch.isfinite(r.theta).all()
 
 
 def test_dedicated_dtype_device(device, dtype):
     g = fftorch.build_graph(disk(4), "dual").to(device=device, dtype=dtype)
-    r = fftorch.solve_dedicated(g)
+    r = solve_dedicated(g)
     assert r.theta.dtype == dtype and r.theta.device.type == torch.device(device).type
 
 
@@ -102,7 +106,7 @@ def naive_front(g):
 @pytest.mark.parametrize("make", [grid, disk, annulus])
 def test_front_matches_naive(kind, make):
     g = fftorch.build_graph(make(), kind)
-    assert torch.allclose(fftorch.front_field(g), naive_front(g), atol=1e-12)
+    assert torch.allclose(front_field(g), naive_front(g), atol=1e-12)
     assert torch.allclose(fftorch.initial_field(g, "front", [0, 1])[1], naive_front(g), atol=1e-12)
 
 
@@ -111,7 +115,7 @@ def test_zero_and_dedicated_inits():
     z = fftorch.initial_field(g, "zero", [0, 1])
     assert (z[:, g.free] == 0).all() and torch.equal(z[:, g.boundary], g.boundary_angle[g.boundary].expand(2, -1))
     d = fftorch.initial_field(g, "dedicated", 3)
-    assert torch.equal(d[0], fftorch.solve_dedicated(g).theta)
+    assert torch.equal(d[0], solve_dedicated(g).theta)
 
 
 def test_init_errors():
@@ -127,9 +131,9 @@ def test_init_errors():
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_torch_lbfgs_seed_by_seed(kind):
     g = fftorch.build_graph(disk(6), kind)
-    objective, to_full = fftorch.field_objective(g)
+    objective, to_full = field_objective(g)
     x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
-    res = fftorch.torch_lbfgs(objective, x0, LBFGSOptions(max_iter=500))
+    res = torch_lbfgs(objective, x0, LBFGSOptions(max_iter=500))
     e0, _ = objective(x0)
     assert (res.fun < e0).all()
     assert res.converged.all() and (res.nit > 0).all() and (res.nfev >= res.nit).all()
@@ -137,19 +141,19 @@ def test_torch_lbfgs_seed_by_seed(kind):
     assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(3, -1))
     assert (res.grad_norm < 1e-3).all()
     # a seed's run does not depend on the other seeds
-    alone = fftorch.torch_lbfgs(objective, x0[1:2], LBFGSOptions(max_iter=500))
+    alone = torch_lbfgs(objective, x0[1:2], LBFGSOptions(max_iter=500))
     assert torch.equal(alone.x[0], res.x[1])
 
 
 def test_torch_lbfgs_limits_and_float32():
     g = fftorch.build_graph(disk(6), "primal").to(dtype=torch.float32)
-    objective, _ = fftorch.field_objective(g)
+    objective, _ = field_objective(g)
     x0 = fftorch.initial_field(g, "random", range(2))[:, g.free_index]
-    res = fftorch.torch_lbfgs(objective, x0, LBFGSOptions(max_iter=5, max_eval=100))
+    res = torch_lbfgs(objective, x0, LBFGSOptions(max_iter=5, max_eval=100))
     assert res.x.dtype == torch.float32
     assert res.nit.tolist() == [5, 5] and res.status_names() == ["max_iter", "max_iter"]
     assert not res.converged.any()
-    res = fftorch.torch_lbfgs(objective, x0, LBFGSOptions(max_iter=100, max_eval=4))
+    res = torch_lbfgs(objective, x0, LBFGSOptions(max_iter=100, max_eval=4))
     # torch checks the evaluation limit after each iteration, so the last line search may pass it
     assert (res.nfev >= 4).all() and res.status_names() == ["max_eval", "max_eval"]
 
@@ -171,5 +175,5 @@ def test_solve_records():
     assert r.twist.shape == (2, 1)
     d = fftorch.solve(g, "dedicated", seeds=[0, 1])
     assert d.init is None and d.status == ["solved", "solved"] and d.iterations.tolist() == [0, 0]
-    with pytest.raises(ValueError, match='Invalid method "newton"'):
-        fftorch.solve(g, "newton")
+    with pytest.raises(ValueError, match=r"unknown method 'sgd'; valid: dedicated, lbfgs, gd, torch-lbfgs, "):
+        fftorch.solve(g, "sgd")

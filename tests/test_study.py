@@ -85,15 +85,17 @@ def test_optimizer_runs_reject(text, fragment):
 
 
 def test_optimizer_rows_equal_a_direct_call(small):
-    from fftorch.solvers.optimizers import OPTIMIZERS
+    from fftorch.solvers.objective import field_objective
+    from fftorch.solvers.registry import SOLVERS
 
     cfg = S.SweepConfig(meshes=[small], graphs=("dual",), runs=["newton[max_iter=20]:random", "smooth:random"], seeds=3)
     rows = list(S.sweep(cfg, batch=2))
     g = fftorch.build_graph(fftorch.load_mesh(small), "dual")
     x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
     for name, params in (("newton", {"max_iter": 20}), ("smooth", {})):
-        ref = OPTIMIZERS[name](g, x0, fftorch.LBFGSOptions(), **params)
+        ref = SOLVERS[name].fn(g, x0, fftorch.LBFGSOptions(), **params)
         mine = [r for r in rows if r["method"].startswith(name)]
         assert [r["iterations"] for r in mine] == ref.nit.tolist()
-        full = fftorch.field_objective(g)[1](ref.x)
+        assert {r["backend"] for r in mine} == {""}  # no backend choice
+        full = field_objective(g)[1](ref.x)
         assert [r["n_singularities"] for r in mine] == fftorch.singularities(full, g).count.tolist()

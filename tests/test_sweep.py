@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import fftorch
+from fftorch.experiments import rows as R
 from fftorch.experiments import sweep as S
 
 from _meshes import annulus, disk
@@ -117,20 +118,22 @@ def test_csv_schema_and_values(meshes, tmp_path):
         raw = list(reader)
     rows = S.read_rows(tmp_path / "out")
     assert len(raw) == len(rows) == len(yielded) == 2 * 2 * (1 + 3 + 1)
-    assert _strip(rows) == _strip([S._parse_row(S._format_row(r), "x") for r in yielded])
+    assert _strip(rows) == _strip([R.parse_row(R.format_row(r), "x") for r in yielded])
     for r, text in zip(rows, raw):
         assert r["mesh"] in ("ann", "dsk") and r["graph"] in ("primal", "dual")
-        if r["method"] == "dedicated":
-            assert text["init"] == "" and text["seed"] == "" and r["status"] == "solved"
+        if r["method"] == "dedicated":  # no start, no seed: "none" and -1 in the file, "" and None read back
+            assert (text["init"], text["seed"], r["init"], r["seed"], r["status"]) == ("none", "-1", "", None, "solved")
         elif r["init"] == "zero":
-            assert text["seed"] == ""
+            assert text["seed"] == "-1" and r["seed"] is None
         else:
-            assert r["seed"] in (0, 1, 2)
+            assert r["seed"] in (0, 1, 2) and text["seed"] == str(r["seed"])
         assert text["converged"] in ("true", "false")
         assert r["n_singularities"] == r["n_positive"] + r["n_negative"]
-        # twist: one entry per hole, ';'-separated; empty without holes
+        # twist: one entry per hole, ';'-separated; "none" without holes
         assert len(r["twist"]) == (1 if r["mesh"] == "ann" else 0)
-        assert (text["twist"] == "") == (r["mesh"] == "dsk")
+        assert (text["twist"] == "none") == (r["mesh"] == "dsk")
+        # backend: the one that ran for lbfgs, "none" for the dedicated solver
+        assert (text["backend"] in ("native", "torch")) == (r["method"] == "lbfgs") and r["backend"] == text["backend"].replace("none", "")
         assert r["seconds"] >= 0 and r["n_nodes"] > r["n_free"] > 0
     # values equal an independent solve of the same seeds
     mesh = fftorch.load_mesh(meshes[0])
@@ -268,6 +271,8 @@ def test_config_json_records_command_and_versions(meshes, tmp_path):
     list(S.sweep(cfg, tmp_path / "o"))
     rec = S.load_config(tmp_path / "o")
     assert rec["identity"] == cfg.identity()
+    assert not any("backend" in k for k in rec["identity"])  # rows record it, the identity does not
+    assert [i["lbfgs_backend"] for i in rec["invocations"]] == ["auto", "auto"]
     assert len(rec["invocations"]) == 2
     assert rec["invocations"][0]["versions"]["torch"] == torch.__version__
     assert S.config_from_folder(tmp_path / "o").identity() == cfg.identity()
@@ -280,6 +285,7 @@ def test_cli_sweep_errors(meshes, tmp_path):
         (["sweep", str(tmp_path / "none.obj"), "--out", str(out)], "none.obj"),
         (["sweep", meshes[0], "--graphs", "primal,,dual", "--out", str(out)], "comma-separated"),
         (["sweep", meshes[0], "--out", str(tmp_path / "no" / "such")], "does not exist"),
+        (["sweep", meshes[0], "--backend", "fortran", "--out", str(out)], "--backend"),
     ]:
         p = _cli(*args)
         stdout, stderr = p.communicate(timeout=120)
@@ -414,3 +420,157 @@ def test_cli_stats_and_figure(meshes, tmp_path):
     p = _cli("stats", str(tmp_path / "inc"))
     stdout, stderr = p.communicate(timeout=300)
     assert p.returncode == 0 and stderr.startswith("warning: ") and "incomplete sweep (1 of 2 rows)" in stderr
+
+
+# --- runs.csv for pandas, the backend column, folders of older versions ------------------------
+
+#: pandas.read_csv's default missing-value words (pandas.io.parsers.STR_NA_VALUES, pandas 2.x).
+PANDAS_NA = {"", "#N/A", "#N/A N/A", "#NA", "-1.#IND", "-1.#QNAN", "-NaN", "-nan", "1.#IND", "1.#QNAN", "<NA>", "N/A", "NA", "NULL", "NaN", "None", "n/a", "nan", "null"}
+
+
+def _inferred(values):
+    """The dtype pandas.read_csv gives a column of these cells by default (missing words first)."""
+    import re
+
+    if any(v in PANDAS_NA for v in values):
+        return "missing"
+    if all(re.fullmatch(r"[+-]?\d+", v) for v in values):
+        return "int"
+    try:
+        [float(v) for v in values]
+        return "float"
+    except ValueError:
+        pass
+    if all(v in ("True", "TRUE", "true", "False", "FALSE", "false") for v in values):
+        return "bool"
+    return "str"
+
+
+def _column_types(path):
+    try:
+        import pandas as pd
+    except ImportError:
+        with open(path, newline="") as fh:
+            raw = list(csv.DictReader(fh))
+        return {c: _inferred([r[c] for r in raw]) for c in raw[0]}, [tuple(r[c] for c in ("mesh", "graph", "method", "init")) for r in raw]
+    df = pd.read_csv(path)
+    assert not df.isna().any().any()
+    kinds = {c: {"i": "int", "f": "float", "b": "bool", "O": "str"}[df[c].dtype.kind] for c in df.columns}
+    return kinds, list(df[["mesh", "graph", "method", "init"]].itertuples(index=False, name=None))
+
+
+def test_runs_csv_reads_cleanly_with_pandas_defaults(meshes, tmp_path):
+    """No empty cell and no missing-value word (so a groupby keeps the seedless rows), one type per
+    column: seed an integer, init and twist text, the counts integers, converged a boolean."""
+    runs = ["dedicated", "lbfgs:random", "lbfgs:zero", "torch-lbfgs[stack=2]:random"]
+    cfg = S.SweepConfig(meshes=meshes, runs=runs, seeds=2)  # ann has one hole, dsk none
+    list(S.sweep(cfg, tmp_path / "o", batch=2))
+    kinds, groups = _column_types(tmp_path / "o" / "runs.csv")
+    assert "missing" not in kinds.values()
+    want = {c: "int" for c in ("seed", "iterations", "evaluations", "n_singularities", "n_positive", "n_negative", "index_sum", "n_nodes", "n_free")}
+    want.update({c: "str" for c in ("mesh", "graph", "method", "init", "status", "twist", "backend")}, energy="float", seconds="float", converged="bool")
+    assert kinds == want
+    # every (mesh, graph, method, init) group is there, the dedicated one included
+    assert len(set(groups)) == 2 * 2 * len(runs) and len(groups) == 2 * 2 * (1 + 2 + 1 + 2)
+
+
+def test_rows_record_the_backend_that_ran(meshes, tmp_path):
+    runs = ["dedicated", "lbfgs:random", "lbfgs:front", "torch-lbfgs[stack=2]:random"]
+    cfg = S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=runs, seeds=2)
+    rows = list(S.sweep(cfg, tmp_path / "t", backend="torch"))
+    assert {(r["method"], r["backend"]) for r in rows} == {("dedicated", ""), ("lbfgs", "torch"), ("torch-lbfgs[stack=2]", "")}
+    g = fftorch.build_graph(fftorch.load_mesh(meshes[0]), "dual")
+    ref = fftorch.solve(g, "lbfgs", "random", [0, 1], backend="torch")
+    assert [r["energy"] for r in rows if r["method"] == "lbfgs" and r["init"] == "random"] == ref.energy.tolist()
+    assert [r["backend"] for r in S.read_rows(tmp_path / "t")] == [r["backend"] for r in rows]
+    with pytest.raises(S.SweepError, match='invalid backend "fortran"'):
+        list(S.sweep(cfg, backend="fortran"))
+
+
+def test_resume_with_another_backend(meshes, tmp_path, monkeypatch):
+    """The identity holds no backend: a folder started on one backend is resumed on another, and
+    each row keeps the backend it was solved with."""
+    from fftorch.solvers import native
+
+    other = "native" if native.available() else "auto"
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=3)
+    out = tmp_path / "o"
+    first = list(S.sweep(cfg, out, backend="torch", units=[0, 1]))  # the primal graph
+    monkeypatch.setenv("FFTORCH_NATIVE", "0")  # a machine without the native library...
+    assert cfg.identity() == S.config_from_folder(out).identity()  # ...describes the same sweep
+    monkeypatch.delenv("FFTORCH_NATIVE")
+    second = list(S.sweep(cfg, out, backend=other))
+    assert {r["graph"] for r in first} == {"primal"} and {r["graph"] for r in second} == {"dual"}
+    rows = S.read_rows(out)
+    assert [r["backend"] for r in rows] == [r["backend"] for r in first + second]
+    assert {r["backend"] for r in rows if r["graph"] == "primal" and r["method"] == "lbfgs"} == {"torch"}
+    if other == "native":
+        assert {r["backend"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs"} == {"native"}
+    assert [i["lbfgs_backend"] for i in S.load_config(out)["invocations"]] == ["torch", other]
+
+
+def test_describing_a_sweep_never_touches_the_native_library(meshes, tmp_path, monkeypatch):
+    """identity, plan, prepare_folder, config_from_folder, and a sweep whose runs have no backend
+    choice (or ask for torch) neither look for nor build the native library, nor run any program."""
+    import subprocess as sp
+
+    from fftorch.solvers import native
+    from fftorch.solvers.native import library
+
+    def forbidden(*a, **k):
+        raise AssertionError("the native backend was consulted")
+
+    for mod in (native, library):
+        for name in ("available", "build", "ensure_built", "status", "auto_backend", "unavailable_reason"):
+            if hasattr(mod, name):
+                monkeypatch.setattr(mod, name, forbidden)
+    monkeypatch.setattr(sp, "Popen", forbidden)
+    cfg = S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=["dedicated", "lbfgs:random", "torch-lbfgs[stack=2]:random"], seeds=2)
+    ident = cfg.identity()
+    S.plan(cfg)
+    S.prepare_folder(cfg, tmp_path / "o")
+    assert S.config_from_folder(tmp_path / "o").identity() == ident
+    list(S.sweep(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "torch-lbfgs[stack=2]:random"], seeds=2), tmp_path / "a"))
+    list(S.sweep(cfg, tmp_path / "o", backend="torch"))
+    assert S.finalize(tmp_path / "o", cfg)
+
+
+def _to_legacy(out: Path, backend: str) -> None:
+    """Rewrite a sweep folder as the version before rows recorded their backend wrote it: no
+    ``backend`` column, empty cells for no start, no seed and no hole, ``lbfgs_backend`` in the
+    identity."""
+    import json
+
+    with open(out / "runs.csv", newline="") as fh:
+        raw = list(csv.DictReader(fh))
+    cols = [c for c in raw[0] if c != "backend"]
+    with open(out / "runs.csv", "w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(cols)
+        for r in raw:
+            w.writerow(["" if (c in ("init", "twist") and r[c] == "none") or (c == "seed" and r[c] == "-1") else r[c] for c in cols])
+    rec = json.loads((out / "config.json").read_text())
+    rec["identity"]["lbfgs_backend"] = backend
+    (out / "config.json").write_text(json.dumps(rec))
+
+
+def test_folders_of_the_older_version_are_read_and_resumed(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random", "lbfgs:zero"], seeds=3)
+    ref = tmp_path / "ref"
+    list(S.sweep(cfg, ref, backend="torch"))
+    old = tmp_path / "old"
+    list(S.sweep(cfg, old, backend="torch"))
+    before = S.read_rows(old)
+    _to_legacy(old, "torch")
+    assert (old / "runs.csv").read_text().splitlines()[0] == ",".join(c for c in S.COLUMNS if c != "backend")
+    assert S.read_rows(old) == before  # the same typed rows, lbfgs rows on the recorded backend
+    assert {r["backend"] for r in before} == {"", "torch"}
+    # cut the last rows, as an interrupted old sweep leaves them, and resume with this version
+    lines = (old / "runs.csv").read_text().splitlines(keepends=True)
+    (old / "runs.csv").write_text("".join(lines[:-4]))
+    new = list(S.sweep(cfg, old, backend="torch"))
+    assert len(new) == 4
+    assert (old / "runs.csv").read_text().splitlines()[0] == ",".join(S.COLUMNS)
+    assert _strip(S.read_rows(old)) == _strip(S.read_rows(ref))
+    with pytest.raises(S.SweepError, match="different configuration"):  # the identity is still checked
+        list(S.sweep(S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random", "lbfgs:zero"], seeds=4), old))

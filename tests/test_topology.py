@@ -7,7 +7,12 @@ import pytest
 import torch
 
 import fftorch
-from _meshes import annulus, disk, fan, grid
+from fftorch.mesh import mesh_from_arrays
+from fftorch.solvers.dedicated import solve_dedicated
+from fftorch.solvers.objective import field_objective
+from fftorch.solvers.torch_lbfgs import torch_lbfgs
+from fftorch.topology import wrap
+from _meshes import annulus, disk, fan, grid, mesh_files
 
 Q = math.pi / 2
 
@@ -36,17 +41,17 @@ def cycle_lists(g):
 
 def test_wrap_range_and_oddness():
     x = torch.linspace(-10, 10, 10001, dtype=torch.float64)
-    w = fftorch.wrap(x)
+    w = wrap(x)
     assert (w >= -math.pi / 4).all() and (w < math.pi / 4).all()
     k = (x - w) / Q
     assert torch.allclose(k, k.round(), atol=1e-9)
-    inner = x[(fftorch.wrap(x) + math.pi / 4).abs() > 1e-9]
-    assert torch.allclose(fftorch.wrap(-inner), -fftorch.wrap(inner), atol=1e-12)
+    inner = x[(wrap(x) + math.pi / 4).abs() > 1e-9]
+    assert torch.allclose(wrap(-inner), -wrap(inner), atol=1e-12)
 
 
 def test_hand_checked_triangle():
     """One triangle, angles (0, pi/6, pi/3): steps pi/6, pi/6, wrap(-pi/3) = pi/6: index +1/4."""
-    mesh = fftorch.mesh_from_arrays(np.array([[0, 0], [1, 0], [0, 1.0]]), np.array([[0, 1, 2]]))
+    mesh = mesh_from_arrays(np.array([[0, 0], [1, 0], [0, 1.0]]), np.array([[0, 1, 2]]))
     g = fftorch.build_graph(mesh, "primal")
     s = fftorch.singularities(torch.tensor([0, math.pi / 6, math.pi / 3], dtype=torch.float64), g)
     assert s.index.tolist() == [[1]] and s.count.tolist() == [1] and s.n_positive.tolist() == [1]
@@ -93,9 +98,6 @@ def unpaired_flux(theta_row, cycles):
     return tot / Q
 
 
-MESHES = ["duck.obj", "rocker_arm_profile.obj", "ring_annulus.obj", "gmds_link3holes.obj", "fanpart2D.off"]
-
-
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_index_sum_identity_synthetic(kind):
     for make in (grid, disk, annulus):
@@ -109,25 +111,26 @@ def test_index_sum_identity_synthetic(kind):
             assert s.index_sum[b].item() == round(flux)
 
 
+@pytest.mark.parametrize("path", mesh_files())
 @pytest.mark.parametrize("kind", ["primal", "dual"])
-def test_index_sum_identity_shared(shared_meshes, kind):
-    for name in MESHES:
-        g = fftorch.build_graph(fftorch.load_mesh(shared_meshes / name), kind)
-        theta = fftorch.initial_field(g, "random", range(4))
-        s = fftorch.singularities(theta, g)
-        cycles = cycle_lists(g)
-        for b in range(4):
-            assert s.index_sum[b].item() == round(unpaired_flux(theta[b].tolist(), cycles)), name
+def test_index_sum_identity_real_meshes(path, kind):
+    """Every real mesh (shipped models; ../shared's where present): the identity holds per seed."""
+    g = fftorch.build_graph(fftorch.load_mesh(path), kind)
+    theta = fftorch.initial_field(g, "random", range(4))
+    s = fftorch.singularities(theta, g)
+    cycles = cycle_lists(g)
+    for b in range(4):
+        assert s.index_sum[b].item() == round(unpaired_flux(theta[b].tolist(), cycles)), path.name
 
 
-def test_primal_index_sum_fixed_by_boundary(shared_meshes):
+@pytest.mark.parametrize("path", mesh_files())
+def test_primal_index_sum_fixed_by_boundary(path):
     """Primal graph: the unpaired edges are boundary edges, so the total index never changes."""
-    for name in MESHES:
-        g = fftorch.build_graph(fftorch.load_mesh(shared_meshes / name), "primal")
-        fields = torch.cat([fftorch.initial_field(g, "random", range(16)), fftorch.initial_field(g, "zero"),
-                            fftorch.initial_field(g, "front"), fftorch.solve_dedicated(g).theta[None]])
-        s = fftorch.singularities(fields, g)
-        assert (s.index_sum == s.index_sum[0]).all(), name
+    g = fftorch.build_graph(fftorch.load_mesh(path), "primal")
+    fields = torch.cat([fftorch.initial_field(g, "random", range(16)), fftorch.initial_field(g, "zero"),
+                        fftorch.initial_field(g, "front"), solve_dedicated(g).theta[None]])
+    s = fftorch.singularities(fields, g)
+    assert (s.index_sum == s.index_sum[0]).all(), path.name
 
 
 def test_smooth_domains_euler_characteristic():
@@ -140,22 +143,27 @@ def test_smooth_domains_euler_characteristic():
 
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_dedicated_disk_and_annulus(kind):
-    s = fftorch.singularities(fftorch.solve_dedicated(fftorch.build_graph(disk(10), kind)).theta, fftorch.build_graph(disk(10), kind))
+    s = fftorch.singularities(solve_dedicated(fftorch.build_graph(disk(10), kind)).theta, fftorch.build_graph(disk(10), kind))
     assert s.count.item() == 4 and s.n_positive.item() == 4  # four +1/4
     g = fftorch.build_graph(annulus(8), kind)
-    assert fftorch.singularities(fftorch.solve_dedicated(g).theta, g).count.item() == 0
+    assert fftorch.singularities(solve_dedicated(g).theta, g).count.item() == 0
 
 
+#: singularity counts (primal, dual) of the dedicated solution on ../shared's meshes, from an
+#: independent implementation: docs/dedicated.md, section 4 (singularities as in docs/topology.md)
 REFERENCE = {"duck.obj": (13, 12), "rocker_arm_profile.obj": (15, 17), "ring_annulus.obj": (0, 0)}
 
 
-@pytest.mark.parametrize("name", sorted(REFERENCE))
-def test_dedicated_reference_counts(shared_meshes, name):
-    """Counts from an independent implementation (MATH.md section 9)."""
-    mesh = fftorch.load_mesh(shared_meshes / name)
-    got = tuple(fftorch.singularities(fftorch.solve_dedicated(g).theta, g).count.item()
-                for g in (fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")))
-    assert got == REFERENCE[name]
+def test_dedicated_reference_counts(shared_meshes):
+    """Dedicated-solver singularity counts on primal and dual graphs equal those of an independent
+    implementation (duck 13/12, rocker profile 15/17, ring 0/0; docs/dedicated.md, section 4).
+    The references exist only for ../shared's meshes, so this test needs that folder."""
+    got = {}
+    for name in sorted(REFERENCE):
+        mesh = fftorch.load_mesh(shared_meshes / name)
+        got[name] = tuple(fftorch.singularities(solve_dedicated(g).theta, g).count.item()
+                          for g in (fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")))
+    assert got == REFERENCE
 
 
 def twisted_annulus_field(g, turns):
@@ -170,7 +178,7 @@ def twisted_annulus_field(g, turns):
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_twist_detects_global_turn(kind):
     g = fftorch.build_graph(annulus(10), kind)
-    assert fftorch.twist(fftorch.solve_dedicated(g).theta, g).tolist() == [[0]]
+    assert fftorch.twist(solve_dedicated(g).theta, g).tolist() == [[0]]
     fields = torch.stack([twisted_annulus_field(g, k) for k in (-1, 0, 1, 2)])
     s = fftorch.singularities(fields, g)
     assert s.count.tolist() == [0, 0, 0, 0]  # no singularity, yet different topologies
@@ -189,9 +197,9 @@ def test_lbfgs_keeps_twist():
     is about meshes of realistic resolution, so the test uses 10 rings.)
     """
     g = fftorch.build_graph(annulus(10), "primal")
-    objective, to_full = fftorch.field_objective(g)
+    objective, to_full = field_objective(g)
     start = twisted_annulus_field(g, 1)[None]
-    res = fftorch.torch_lbfgs(objective, start[:, g.free_index])
+    res = torch_lbfgs(objective, start[:, g.free_index])
     end = to_full(res.x)
     assert fftorch.energy(end, g).item() < fftorch.energy(start, g).item()
     assert fftorch.twist(end, g).tolist() == [[1]]

@@ -1,17 +1,18 @@
 """The shipped models: small generated meshes (``meshes/`` of a checkout, package data of a wheel).
 
 ``fftorch/data/meshes`` is a link to the checkout's top-level ``meshes/`` folder, the one source
-of truth; a wheel carries the same files as package data. Models are looked up with
-:mod:`importlib.resources`, so they resolve the same way from a checkout, an editable install
-and a wheel.
+of truth; building a wheel copies the files it points to into ``fftorch/data/meshes/`` as package
+data (``setup.cfg``). Models are looked up with :mod:`importlib.resources`, so they resolve the same
+way from a checkout, an editable install and a wheel. ``scripts/make_meshes.py`` regenerates them.
 """
 
 from __future__ import annotations
 
+import difflib
 import os
 from importlib import resources
 
-__all__ = ["shipped_models", "model_path", "resolve_mesh_path"]
+__all__ = ["shipped_models", "model_path", "close_models", "resolve_mesh_path"]
 
 
 def _folder():
@@ -26,17 +27,45 @@ def shipped_models() -> list[str]:
     return sorted(p.name[:-4] for p in folder.iterdir() if p.name.endswith(".obj"))
 
 
+def close_models(name: str) -> list[str]:
+    """Shipped model names close to ``name``, sorted: those it starts (``duck`` gives ``duck_coarse``
+    and ``duck_fine``) or whose shape it names (``duck_medium`` gives the ducks); failing that,
+    :func:`difflib.get_close_matches`, best first; else none."""
+    models = shipped_models()
+    stem = name.split("_")[0]
+    related = [m for m in models if m.startswith(name + "_") or m.split("_")[0] == stem]
+    return related or difflib.get_close_matches(name, models, n=4, cutoff=0.6)
+
+
+def _hint(name: str) -> str:
+    close = close_models(name)
+    if close:
+        return f"did you mean {' or '.join(close)}?"
+    return f"shipped models: {', '.join(shipped_models()) or 'none'}"
+
+
 def model_path(name: str) -> str:
-    """The file of shipped model ``name``; a ValueError lists the names when it is not one."""
+    """The file of shipped model ``name``; a ValueError suggests close names when it is not one."""
     path = _folder() / f"{name}.obj"
     if not path.is_file():
-        raise ValueError(f"{name}: not a shipped model (shipped: {', '.join(shipped_models())})")
+        raise ValueError(f"{name}: not a shipped model ({_hint(name)})")
     return os.fspath(path)
 
 
 def resolve_mesh_path(text: str) -> str:
-    """A path as given, or a shipped model name (``duck_coarse``) resolved to its file."""
-    if os.path.exists(text) or os.sep in text or "." in os.path.basename(text):
+    """The file a mesh argument names: a path as given, or a shipped model name (``duck_coarse``).
+
+    A path (anything that exists, or has a folder or a suffix) is returned unchanged, so a missing
+    file gets :func:`fftorch.mesh.load_mesh`'s ``no such file`` error. A bare name that is neither
+    a file nor a shipped model raises :class:`fftorch.mesh.MeshError` (a ValueError), one line that
+    suggests the close shipped names: ``duck: no such file, nor a shipped model (did you mean
+    duck_coarse or duck_fine?)``.
+    """
+    if os.path.exists(text) or os.sep in text or (os.altsep and os.altsep in text) or "." in os.path.basename(text):
         return text
     path = _folder() / f"{text}.obj"
-    return os.fspath(path) if path.is_file() else text
+    if path.is_file():
+        return os.fspath(path)
+    from fftorch.mesh.validate import MeshError  # imported here: this module stays light for the CLI
+
+    raise MeshError(f"{text}: no such file, nor a shipped model ({_hint(text)})")

@@ -14,7 +14,7 @@ split over K ranks (and ``--nnodes``/``--rdzv-*`` across machines). The protocol
    appends its rows to its own ``runs.part-rankR.csv``, fsync'ed per batch (crash-safe as a local
    sweep);
 4. after a barrier rank 0 merges every ``runs*.csv`` into ``runs.csv`` in plan order, each row
-   once, and merges the fields (:func:`fftorch.sweep.finalize`).
+   once, and merges the fields (:func:`fftorch.experiments.folder.finalize`).
 
 A rank that dies (``kill -9``) makes torchrun stop the others; rerunning the command, with the same
 or another number of ranks (or without torchrun), solves only the rows still missing. Process
@@ -43,7 +43,7 @@ def in_torchrun() -> bool:
 def unit_costs(config, units, meshes: dict | None = None) -> list[float]:
     """Cost of each unit: nodes of its graph times its number of seeds (``meshes``: the loaded
     meshes by name; default: read from the files)."""
-    from fftorch.mesh.validate import load_mesh
+    from fftorch.mesh import load_mesh
 
     if meshes is None:
         paths = dict(zip(config.mesh_names, config.meshes))
@@ -72,15 +72,20 @@ def _timeout() -> datetime.timedelta:
     return datetime.timedelta(seconds=float(os.environ.get("FFTORCH_DIST_TIMEOUT", 7 * 24 * 3600)))
 
 
-def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bool = False, log=print) -> int:
+def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str = "auto", progress: bool = False, log=print) -> int:
     """Run this rank's share of the sweep (see the module docstring); returns the new rows of all ranks.
 
-    ``device_type`` is ``"cpu"`` or ``"cuda"`` (CUDA ranks use ``cuda:LOCAL_RANK``).
+    ``device_type`` is ``"cpu"`` or ``"cuda"`` (CUDA ranks use ``cuda:LOCAL_RANK``); ``backend``:
+    the L-BFGS backend of ``lbfgs`` runs (:func:`fftorch.experiments.sweep.sweep`; each rank
+    resolves ``auto`` itself, and each row records the backend it used).
     """
     import torch.distributed as dist
 
-    from fftorch.mesh.validate import load_mesh
-    from fftorch.experiments.sweep import SweepError, complete_keys, finalize, pending, plan, prepare_folder, sweep
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.folder import complete_keys, finalize, prepare_folder
+    from fftorch.experiments.plan import pending, plan
+    from fftorch.experiments.sweep import sweep
+    from fftorch.mesh import load_mesh
 
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     local = int(os.environ.get("LOCAL_RANK", rank))
@@ -89,13 +94,13 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
             raise SweepError("--device cuda requested but CUDA is not available on this machine")
         device = torch.device("cuda", local % torch.cuda.device_count())
         torch.cuda.set_device(device)
-        backend = "nccl"
+        group_backend = "nccl"
     else:
         device = torch.device("cpu")
-        backend = "gloo"
+        group_backend = "gloo"
     own = not dist.is_initialized()
     if own:
-        dist.init_process_group(backend=backend, timeout=_timeout())
+        dist.init_process_group(backend=group_backend, timeout=_timeout())
     try:
         # 1. the same configuration on every rank
         try:
@@ -115,7 +120,8 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
         if rank == 0:
             try:
                 meshes = {name: load_mesh(path) for name, path in zip(config.mesh_names, config.meshes)}  # once
-                prepare_folder(config, out, device=device, batch=batch, extra={"world_size": world, "backend": backend}, meshes=meshes)
+                extra = {"world_size": world, "backend": group_backend}
+                prepare_folder(config, out, device=device, batch=batch, backend=backend, extra=extra, meshes=meshes)
                 units = [u for u, _ in pending(plan(config), complete_keys(out, config))]  # as sweep() decides
                 parts = assign(unit_costs(config, units, meshes), world)
                 message = [{"units": [[units[k].index for k in p] for p in parts]}]
@@ -133,6 +139,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, progress: bo
                 out,
                 batch=batch,
                 device=device,
+                backend=backend,
                 progress=progress and rank == 0,
                 units=mine_units,
                 rows_file=f"runs.part-rank{rank}.csv",

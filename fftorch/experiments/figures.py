@@ -8,7 +8,11 @@
 * :func:`draw_histograms` draws, per mesh, the distribution of singularity counts of every seeded
   run side by side, primal and dual, with the seedless runs (dedicated, front, zero) as lines.
 
-matplotlib is used with the Agg backend (files only, no screen).
+Figures are :class:`matplotlib.figure.Figure` objects made without pyplot (:func:`new_figure`),
+so nothing here selects or switches a matplotlib backend: in a notebook the figures of
+:func:`fields_figure` and :func:`histogram_figure` display as usual, and :func:`field_panel` and
+:func:`histogram_panel` draw into an axes a caller passes (``ax=``). Files are written with the
+Agg canvas (:func:`save_figure`).
 """
 
 from __future__ import annotations
@@ -18,20 +22,34 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["draw_fields", "draw_histograms", "default_columns", "representative_seed", "FORMATS"]
+__all__ = [
+    "FORMATS",
+    "default_columns",
+    "draw_fields",
+    "draw_histograms",
+    "field_panel",
+    "fields_figure",
+    "histogram_figure",
+    "histogram_panel",
+    "new_figure",
+    "representative_seed",
+    "save_figure",
+]
 
 FORMATS = ("png", "pdf", "svg")
 MAX_CROSSES = 700
 POSITIVE, NEGATIVE = "#d62728", "#1f77b4"
 
 
-def _plt():
-    import matplotlib
+def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True):
+    """``(figure, axes)`` like ``pyplot.subplots``, but a :class:`~matplotlib.figure.Figure` that
+    pyplot does not manage (no backend is selected, nothing to close) on an Agg canvas."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
 
 
 def default_columns(mesh: str, runs: list[str]) -> list[str]:
@@ -79,8 +97,8 @@ def _cross_segments(pos: np.ndarray, theta: np.ndarray, half: float) -> np.ndarr
 def _layout(graph, mesh, max_crosses: int) -> dict:
     """What every panel of one graph shares: node and cycle positions, the thinned crosses, the
     boundary outline, the mesh wireframe (small meshes) and the axis limits."""
-    from fftorch.mesh.validate import signed_areas
-    from fftorch.mesh.generate import _boundary_loops
+    from fftorch.mesh import signed_areas
+    from fftorch.mesh import boundary_loops as _boundary_loops
 
     pos = graph.pos.detach().cpu().double().numpy()
     v = mesh.vertices[:, :2]
@@ -123,65 +141,84 @@ def _panel(ax, layout: dict, theta, sing_cycle, sing_index, caption):
     ax.set_xlabel(caption, fontsize=8)
 
 
-def draw_fields(
-    out_dir,
-    mesh: str,
-    path=None,
-    *,
-    columns: list[str] | None = None,
-    seed: int | None = None,
-    fmt: str = "png",
-    max_crosses: int = MAX_CROSSES,
-    dpi: int = 150,
-) -> Path:
-    """Draw the study's grid for ``mesh`` of the finished sweep in ``out_dir``; returns the file.
+def _check_mesh(out_dir: Path, config, mesh: str) -> None:
+    from fftorch.experiments.errors import SweepError
 
-    Args:
-        columns: run texts (default :func:`default_columns`).
-        seed: the seed shown for seeded runs (default: the median-count seed of each run).
-        fmt: ``png``, ``pdf`` or ``svg`` (used when ``path`` is None:
-            ``out_dir/figures/fields_MESH.FMT``).
-    """
-    from fftorch.graph import build_graph
-    from fftorch.experiments.sweep import SweepError, config_from_folder, load_fields, load_mesh_copy, parse_run
-
-    if fmt not in FORMATS:
-        raise SweepError(f'invalid figure format "{fmt}", expected one of {", ".join(FORMATS)}')
-    out_dir = Path(out_dir)
-    config = config_from_folder(out_dir)
     if mesh not in config.mesh_names:
         raise SweepError(f'{out_dir}: no mesh "{mesh}" in this sweep (meshes: {", ".join(config.mesh_names)})')
+
+
+def _panel_data(out_dir: Path, mesh: str, kind: str, run: str, seed: int | None):
+    """What one panel shows: the field, its singular cycles and indices, and the caption."""
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.fields import load_fields
+
+    f = load_fields(out_dir, mesh, kind, run)
+    counts = np.bincount(f["sing_row"], minlength=len(f["seeds"]))
+    if f["seeds"][0] < 0:
+        k, which = 0, ""
+    elif seed is not None:
+        hits = np.nonzero(f["seeds"] == seed)[0]
+        if not len(hits):
+            raise SweepError(f"{out_dir}: seed {seed} not in the sweep's seeds")
+        k, which = int(hits[0]), f", seed {seed}"
+    else:
+        k = representative_seed(f["seeds"], counts)
+        which = f", seed {int(f['seeds'][k])} (median of {len(f['seeds'])})"
+    sel = f["sing_row"] == k
+    idx = f["sing_index"][sel].astype(np.int64)
+    caption = f"E = {float(f['energy'][k]):.2f}, {int(sel.sum())} singularities (+{int((idx > 0).sum())}/-{int((idx < 0).sum())}){which}"
+    return f["theta"][k], f["sing_cycle"][sel], idx, caption
+
+
+def field_panel(ax, out_dir, mesh: str, graph: str, run: str, *, seed: int | None = None, max_crosses: int = MAX_CROSSES):
+    """Draw one field of the finished sweep in ``out_dir`` into the axes ``ax``: the run ``run``
+    (any spelling of its text) on graph ``graph`` of ``mesh``, seed ``seed`` (default: the
+    median-count seed; seedless runs have one field). Returns ``ax``."""
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.folder import config_from_folder, load_mesh_copy
+    from fftorch.experiments.runs import parse_run
+    from fftorch.graph import build_graph
+
+    out_dir = Path(out_dir)
+    config = config_from_folder(out_dir)
+    _check_mesh(out_dir, config, mesh)
+    run = parse_run(run).text
+    if run not in [r.text for r in config.runs] or graph not in config.graphs:
+        raise SweepError(f"{out_dir}: no run {run} on the {graph} graph in this sweep")
+    m = load_mesh_copy(out_dir, mesh)
+    layout = _layout(build_graph(m, graph), m, max_crosses)
+    _panel(ax, layout, *_panel_data(out_dir, mesh, graph, run, seed))
+    return ax
+
+
+def fields_figure(out_dir, mesh: str, *, columns: list[str] | None = None, seed: int | None = None, max_crosses: int = MAX_CROSSES):
+    """The study's grid for ``mesh`` of the finished sweep in ``out_dir``, as a
+    :class:`~matplotlib.figure.Figure`: one row per graph, one column per run (``columns``: run
+    texts, default :func:`default_columns`); ``seed`` as in :func:`field_panel`."""
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.folder import config_from_folder, load_mesh_copy
+    from fftorch.experiments.runs import parse_run
+    from fftorch.graph import build_graph
+
+    out_dir = Path(out_dir)
+    config = config_from_folder(out_dir)
+    _check_mesh(out_dir, config, mesh)
     runs = [r.text for r in config.runs]
     columns = [parse_run(c).text for c in columns] if columns else default_columns(mesh, runs)
     missing = [c for c in columns if c not in runs]
     if missing or not columns:
         raise SweepError(f"{out_dir}: runs {', '.join(missing) or '(none)'} not in this sweep (runs: {', '.join(runs)})")
     m = load_mesh_copy(out_dir, mesh)
-    plt = _plt()
     rows = list(config.graphs)
     extent = m.vertices[:, :2].max(0) - m.vertices[:, :2].min(0)
     aspect = float(np.clip(extent[1] / max(extent[0], 1e-12), 0.3, 2.0))
     width = 4.2 if aspect < 0.7 else 3.6
-    fig, axes = plt.subplots(len(rows), len(columns), figsize=(width * len(columns), (width * aspect + 0.7) * len(rows) + 0.5), squeeze=False)
+    fig, axes = new_figure(len(rows), len(columns), figsize=(width * len(columns), (width * aspect + 0.7) * len(rows) + 0.5), squeeze=False)
     for i, kind in enumerate(rows):
         layout = _layout(build_graph(m, kind), m, max_crosses)
         for j, col in enumerate(columns):
-            f = load_fields(out_dir, mesh, kind, col)
-            counts = np.bincount(f["sing_row"], minlength=len(f["seeds"]))
-            if f["seeds"][0] < 0:
-                k, which = 0, ""
-            elif seed is not None:
-                hits = np.nonzero(f["seeds"] == seed)[0]
-                if not len(hits):
-                    raise SweepError(f"{out_dir}: seed {seed} not in the sweep's seeds")
-                k, which = int(hits[0]), f", seed {seed}"
-            else:
-                k = representative_seed(f["seeds"], counts)
-                which = f", seed {int(f['seeds'][k])} (median of {len(f['seeds'])})"
-            sel = f["sing_row"] == k
-            idx = f["sing_index"][sel].astype(np.int64)
-            caption = f"E = {float(f['energy'][k]):.2f}, {int(sel.sum())} singularities (+{int((idx > 0).sum())}/-{int((idx < 0).sum())}){which}"
-            _panel(axes[i, j], layout, f["theta"][k], f["sing_cycle"][sel], idx, caption)
+            _panel(axes[i, j], layout, *_panel_data(out_dir, mesh, kind, col, seed))
             if i == 0:
                 axes[i, j].set_title(_column_title(col), fontsize=10)
             if j == 0:
@@ -197,9 +234,38 @@ def draw_fields(
         fig.legend([handles[k] for k in order], [labels[k] for k in order], loc="upper right", fontsize=8, frameon=False)
     fig.suptitle(f"{mesh}: cross fields and singularities", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return fig
+
+
+def draw_fields(
+    out_dir,
+    mesh: str,
+    path=None,
+    *,
+    columns: list[str] | None = None,
+    seed: int | None = None,
+    fmt: str = "png",
+    max_crosses: int = MAX_CROSSES,
+    dpi: int = 150,
+) -> Path:
+    """Draw the study's grid for ``mesh`` of the finished sweep in ``out_dir`` (:func:`fields_figure`)
+    to a file; returns the file.
+
+    Args:
+        columns: run texts (default :func:`default_columns`).
+        seed: the seed shown for seeded runs (default: the median-count seed of each run).
+        fmt: ``png``, ``pdf`` or ``svg`` (used when ``path`` is None:
+            ``out_dir/figures/fields_MESH.FMT``).
+    """
+    from fftorch.experiments.errors import SweepError
+
+    if fmt not in FORMATS:
+        raise SweepError(f'invalid figure format "{fmt}", expected one of {", ".join(FORMATS)}')
+    out_dir = Path(out_dir)
+    fig = fields_figure(out_dir, mesh, columns=columns, seed=seed, max_crosses=max_crosses)
     if path is None:
         path = out_dir / "figures" / f"fields_{mesh}.{fmt}"
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def _column_title(run: str) -> str:
@@ -212,43 +278,53 @@ def _column_title(run: str) -> str:
     return f"{name}, {start}" + (f" ({params})" if params else "")
 
 
-def _save(fig, path: Path, dpi: int) -> Path:
-    """Write ``fig`` to ``path`` atomically (its folder created), close it, return the path."""
+def save_figure(fig, path, dpi: int) -> Path:
+    """Write ``fig`` to ``path`` atomically (its folder created; the format from the suffix, png
+    when there is none); returns the path."""
     from fftorch._io import atomic_write
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda fh: fig.savefig(fh, dpi=dpi, format=path.suffix.lstrip(".") or "png"))
-    _plt().close(fig)
     return path
 
 
+def histogram_panel(ax, summary: dict, mesh: str, graph: str):
+    """Draw the singularity-count histogram of ``mesh`` on ``graph`` of a
+    :func:`fftorch.experiments.stats.summarize` summary into the axes ``ax``: every seeded run's
+    distribution side by side, the seedless runs as vertical lines. Returns ``ax``."""
+    groups = [g for g in summary["groups"] if g["mesh"] == mesh and g["graph"] == graph]
+    seeded = [g for g in groups if g["n"] > 1]
+    single = [g for g in groups if g["n"] == 1]
+    width = 0.8 / max(len(seeded), 1)
+    for k, g in enumerate(seeded):
+        xs = np.array(list(g["histogram"].keys()), dtype=float)
+        ys = np.array(list(g["histogram"].values()), dtype=float) / g["n"]
+        ax.bar(xs - 0.4 + width * (k + 0.5), ys, width=width, label=f"{g['run']} (n={g['n']}, mean {g['mean']:.1f})")
+    styles = ["--", ":", "-.", (0, (5, 1))]
+    for k, g in enumerate(single):
+        ax.axvline(g["mean"], color="black", linestyle=styles[k % len(styles)], linewidth=1.2, label=f"{g['run']}: {g['mean']:g}")
+    ax.set_title(f"{mesh}, {graph} graph", fontsize=10)
+    ax.set_xlabel("number of singularities")
+    ax.set_ylabel("share of seeds")
+    ax.legend(fontsize=7, frameon=False)
+    return ax
+
+
+def histogram_figure(summary: dict, mesh: str):
+    """The histograms of ``mesh`` (:func:`histogram_panel`), its graphs side by side, as a
+    :class:`~matplotlib.figure.Figure`."""
+    kinds = list(dict.fromkeys(g["graph"] for g in summary["groups"] if g["mesh"] == mesh))
+    fig, axes = new_figure(1, len(kinds), figsize=(5.2 * len(kinds), 3.4), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        histogram_panel(ax, summary, mesh, kind)
+    fig.tight_layout()
+    return fig
+
+
 def draw_histograms(summary: dict, out_dir, *, fmt: str = "png", dpi: int = 130) -> list[Path]:
-    """One histogram figure per mesh of a :func:`fftorch.stats.summarize` summary; returns the files
-    (``out_dir/figures/hist_MESH.FMT``)."""
-    plt = _plt()
+    """One histogram figure per mesh of a :func:`fftorch.experiments.stats.summarize` summary
+    (:func:`histogram_figure`); returns the files (``out_dir/figures/hist_MESH.FMT``)."""
     out_dir = Path(out_dir)
-    paths = []
     meshes = list(dict.fromkeys(g["mesh"] for g in summary["groups"]))
-    for mesh in meshes:
-        groups = [g for g in summary["groups"] if g["mesh"] == mesh]
-        kinds = list(dict.fromkeys(g["graph"] for g in groups))
-        fig, axes = plt.subplots(1, len(kinds), figsize=(5.2 * len(kinds), 3.4), squeeze=False)
-        for ax, kind in zip(axes[0], kinds):
-            seeded = [g for g in groups if g["graph"] == kind and g["n"] > 1]
-            single = [g for g in groups if g["graph"] == kind and g["n"] == 1]
-            width = 0.8 / max(len(seeded), 1)
-            for k, g in enumerate(seeded):
-                xs = np.array(list(g["histogram"].keys()), dtype=float)
-                ys = np.array(list(g["histogram"].values()), dtype=float) / g["n"]
-                ax.bar(xs - 0.4 + width * (k + 0.5), ys, width=width, label=f"{g['run']} (n={g['n']}, mean {g['mean']:.1f})")
-            styles = ["--", ":", "-.", (0, (5, 1))]
-            for k, g in enumerate(single):
-                ax.axvline(g["mean"], color="black", linestyle=styles[k % len(styles)], linewidth=1.2, label=f"{g['run']}: {g['mean']:g}")
-            ax.set_title(f"{mesh}, {kind} graph", fontsize=10)
-            ax.set_xlabel("number of singularities")
-            ax.set_ylabel("share of seeds")
-            ax.legend(fontsize=7, frameon=False)
-        fig.tight_layout()
-        paths.append(_save(fig, out_dir / "figures" / f"hist_{mesh}.{fmt}", dpi))
-    return paths
+    return [save_figure(histogram_figure(summary, mesh), out_dir / "figures" / f"hist_{mesh}.{fmt}", dpi) for mesh in meshes]

@@ -171,7 +171,7 @@ def observations(rows, summary: dict | None = None) -> list[dict]:
     out.append(
         observation(
             "Ring: L-BFGS from the zero field cannot undo its global topology: the constant field's missing rotation "
-            "around the hole stays as singularities near both boundaries (MATH.md section 5)",
+            "around the hole stays as singularities near both boundaries (docs/topology.md section 5)",
             "the zero start ends with more singularities than the dedicated solution (the twist along the "
             "hole-to-outside path is reported too; it is the same for both starts)",
             cases,
@@ -220,24 +220,31 @@ def reproduce(
     meshes=MESHES,
     runs=RUNS,
     fmt: str = "png",
+    backend: str = "auto",
     progress: bool = False,
     command: str = "fftorch reproduce",
     log=print,
 ) -> Path:
-    """Run the study into ``out`` and return the path of ``report.md`` (see the module docstring)."""
+    """Run the study into ``out`` and return the path of ``report.md`` (see the module docstring).
+
+    ``backend``: the L-BFGS backend of the ``lbfgs`` runs (:func:`fftorch.experiments.sweep.sweep`;
+    each row records the one it used).
+    """
     import torch
 
     from fftorch.data import resolve_mesh_path
     from fftorch.experiments.figures import draw_fields, draw_histograms
     from fftorch._io import atomic_text
-    from fftorch.experiments.sweep import SweepConfig, read_rows, sweep
+    from fftorch.experiments.config import SweepConfig
+    from fftorch.experiments.rows import read_rows
+    from fftorch.experiments.sweep import sweep
 
     t0 = time.perf_counter()
     out = Path(out)
     device = torch.device(device)
     paths = [resolve_mesh_path(m) for m in meshes]
     config = SweepConfig(meshes=paths, runs=runs, seeds=seeds, seed_offset=seed_offset, dtype=dtype, device_type=device.type)
-    for _ in sweep(config, out, batch=batch, device=device, progress=progress):
+    for _ in sweep(config, out, batch=batch, device=device, backend=backend, progress=progress):
         pass
     sweep_seconds = time.perf_counter() - t0
     log(f"sweep done in {sweep_seconds:.1f} s")

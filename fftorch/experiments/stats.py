@@ -1,6 +1,7 @@
 """Statistics of sweep rows: distributions of singularity counts, with bootstrap confidence intervals.
 
-Rows are the dicts of :func:`fftorch.sweep.read_rows` (or yielded by :func:`fftorch.sweep.sweep`).
+Rows are the dicts of :func:`fftorch.experiments.rows.read_rows` (or yielded by
+:func:`fftorch.experiments.sweep.sweep`).
 A *group* is one (mesh, graph, method, init): its rows are the seeds of one run.
 
 * :func:`describe` summarises one group: histogram of counts, mean, median, standard deviation

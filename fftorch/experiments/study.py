@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from fftorch._io import atomic_json, atomic_text
+from fftorch.experiments.figures import new_figure
 
 __all__ = ["STUDIES", "run_study"]
 
@@ -57,23 +58,18 @@ def _history_runs() -> list[str]:
 OPTIMIZER_RUNS = ("dedicated", "lbfgs:random", "gd:random", "adam:random", "smooth:random", "newton:random", "scipy-lbfgsb:random")
 
 
-def _plt():
-    from fftorch.experiments.figures import _plt as plt
-
-    return plt()
-
-
 def _save(fig, out: Path, name: str) -> Path:
-    from fftorch.experiments.figures import _save as save
+    from fftorch.experiments.figures import save_figure
 
-    return save(fig, out / "figures" / name, 130)
+    return save_figure(fig, out / "figures" / name, 130)
 
 
-def _sweep(config, out: Path, *, batch, device, progress, log):
-    from fftorch.experiments.sweep import read_rows, sweep
+def _sweep(config, out: Path, *, batch, device, progress, log, backend="auto"):
+    from fftorch.experiments.rows import read_rows
+    from fftorch.experiments.sweep import sweep
 
     t0 = time.perf_counter()
-    n = sum(1 for _ in sweep(config, out / "sweep", batch=batch, device=device, progress=progress))
+    n = sum(1 for _ in sweep(config, out / "sweep", batch=batch, device=device, backend=backend, progress=progress))
     log(f"sweep: {n} new rows in {time.perf_counter() - t0:.1f} s")
     return read_rows(out / "sweep")
 
@@ -129,22 +125,21 @@ def _spearman(x, y) -> float:
 # history
 
 
-def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
+def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
     from fftorch.data import resolve_mesh_path
     from fftorch.experiments.stats import compare, group_rows, summarize
-    from fftorch.experiments.sweep import SweepConfig
+    from fftorch.experiments.config import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse")
     runs = _history_runs()
     config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=runs, seeds=seeds, dtype=dtype, device_type=device.type)
-    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log, backend=backend)
     summary = summarize(rows)
     by, groups = _by(summary), group_rows(rows)
     ms = [0] + list(HISTORY_SIZES)
     labels = ["gd:random"] + [f"lbfgs[m={m}]:random" for m in HISTORY_SIZES]
 
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = new_figure(1, 2, figsize=(10, 3.8))
     table = ["| mesh | graph | dedicated | " + " | ".join(f"m={m}" if m else "GD (m=0)" for m in ms) + " |", "|---|---|---|" + "---|" * len(ms)]
     findings = []
     for ax, kind in zip(axes, config.graphs):
@@ -197,19 +192,18 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None):
 # optimizers
 
 
-def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
+def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
     from fftorch.data import resolve_mesh_path
     from fftorch.experiments.stats import compare, group_rows, summarize
-    from fftorch.experiments.sweep import SweepConfig
+    from fftorch.experiments.config import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse", "ring_coarse")
     config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=OPTIMIZER_RUNS, seeds=seeds, dtype=dtype, device_type=device.type)
-    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log, backend=backend)
     summary = summarize(rows)
     by, groups = _by(summary), group_rows(rows)
     runs = [r for r in OPTIMIZER_RUNS if r != "dedicated"]
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = new_figure(1, 2, figsize=(11, 3.8))
     width = 0.8 / len(config.mesh_names)
     table = ["| mesh | graph | dedicated | " + " | ".join(runs) + " |", "|---|---|---|" + "---|" * len(runs)]
     energy = ["| mesh | graph | " + " | ".join(runs) + " |", "|---|---|" + "---|" * len(runs)]
@@ -295,8 +289,8 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None):
 
 def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VERTEX_FACTORS, log=print) -> list[str]:
     """Generate (or reuse) the study's meshes in ``folder``: ``SHAPE_L{k}.obj`` for each factor."""
-    from fftorch.mesh.validate import mesh_from_arrays
-    from fftorch.mesh.generate import generate_mesh, write_obj
+    from fftorch.mesh import mesh_from_arrays
+    from fftorch.mesh import generate_mesh, write_obj
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -313,19 +307,21 @@ def resolution_meshes(folder: Path, shapes=tuple(RESOLUTION_SHAPES), factors=VER
     return paths
 
 
-def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, factors=None):
+def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, factors=None, backend="auto"):
     import torch
 
     from fftorch.graph import build_graph
     from fftorch.experiments.stats import summarize
-    from fftorch.experiments.sweep import SweepConfig, load_fields, load_mesh_copy
+    from fftorch.experiments.config import SweepConfig
+    from fftorch.experiments.fields import load_fields
+    from fftorch.experiments.folder import load_mesh_copy
     from fftorch.topology import opposite_distances
 
     shapes = shapes or tuple(RESOLUTION_SHAPES)
     factors = factors or VERTEX_FACTORS
     paths = resolution_meshes(out / "meshes", shapes, factors, log=log)
     config = SweepConfig(meshes=paths, runs=("dedicated", "lbfgs:random"), seeds=seeds, dtype=dtype, device_type=device.type)
-    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log, backend=backend)
     summary = summarize(rows)
     by = _by(summary)
     # distances between nearest opposite-sign singularities, from the stored fields
@@ -343,8 +339,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             d = d[np.isfinite(d)]
             quartiles = np.quantile(d, [0.25, 0.5, 0.75]) if d.size else np.full(3, np.nan)
             dist[(mesh, kind)] = (g.n_nodes, quartiles, g.n_cycles)
-    plt = _plt()
-    fig, axes = plt.subplots(2, 2, figsize=(10.5, 7.2))
+    fig, axes = new_figure(2, 2, figsize=(10.5, 7.2))
     table = [
         "| shape | level | graph | nodes | dedicated | L-BFGS random [CI] | excess over dedicated | nearest opposite distance: median (quartiles) |",
         "|---|---|---|---|---|---|---|---|",
@@ -427,11 +422,28 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
     return summary, body
 
 
-def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, device="cpu", dtype: str = "float64", progress: bool = False, log=print, **kw) -> Path:
-    """Run the named study into ``out`` and return the path of its ``report.md``."""
+def run_study(
+    name: str,
+    out,
+    *,
+    seeds: int | None = None,
+    batch: int = 64,
+    device="cpu",
+    dtype: str = "float64",
+    backend: str = "auto",
+    progress: bool = False,
+    log=print,
+    **kw,
+) -> Path:
+    """Run the named study into ``out`` and return the path of its ``report.md``.
+
+    ``backend``: the L-BFGS backend of its ``lbfgs`` runs (:func:`fftorch.experiments.sweep.sweep`);
+    ``kw``: the study's own inputs (``meshes`` for ``history`` and ``optimizers``; ``shapes`` and
+    ``factors`` for ``resolution``).
+    """
     import torch
 
-    from fftorch.experiments.sweep import SweepError
+    from fftorch.experiments.errors import SweepError
 
     if name not in STUDIES:
         raise SweepError(f'unknown study "{name}", expected one of {", ".join(STUDIES)}')
@@ -441,7 +453,7 @@ def run_study(name: str, out, *, seeds: int | None = None, batch: int = 64, devi
     device = torch.device(device)
     t0 = time.perf_counter()
     fn = {"history": _history, "optimizers": _optimizers, "resolution": _resolution}[name]
-    summary, body = fn(out, seeds, batch, device, dtype, progress, log, **kw)
+    summary, body = fn(out, seeds, batch, device, dtype, progress, log, backend=backend, **kw)
     seconds = time.perf_counter() - t0
     atomic_json(out / "summary.json", summary)
     head = [

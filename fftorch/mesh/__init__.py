@@ -1,5 +1,54 @@
-"""Triangle meshes: reading, validation, generation of the shipped models."""
+"""Planar triangle meshes, one job per module (``docs/conventions.md`` has the conventions).
 
-from fftorch.mesh.validate import Mesh, MeshError, load_mesh, mesh_from_arrays, subdivide
+* :mod:`fftorch.mesh.validate`: the :class:`Mesh` record and its one validator,
+  :func:`mesh_from_arrays`, with the primitives it uses (areas, angles, boundary loops, components,
+  boundary crossings).
+* :mod:`fftorch.mesh.io`: reading files (:func:`load_mesh`, :func:`read_obj`) and writing OBJ.
+* :mod:`fftorch.mesh.outlines`: the outlines of the shipped models (ring, rocker, duck, disk).
+* :mod:`fftorch.mesh.generate`: meshing an outline (:func:`generate_mesh`), and :func:`subdivide`.
+"""
 
-__all__ = ["Mesh", "MeshError", "load_mesh", "mesh_from_arrays", "subdivide"]
+from fftorch.mesh.generate import (
+    DEFAULT_EDGE_LENGTHS,
+    RESOLUTIONS,
+    MeshGenerationError,
+    default_mesh,
+    generate_mesh,
+    mesh_outline,
+    mesh_stats,
+    subdivide,
+)
+from fftorch.mesh.io import load_mesh, read_obj, write_obj
+from fftorch.mesh.outlines import EXTRA_SHAPES, SHAPES, outline, sharp_corners
+from fftorch.mesh.validate import (
+    Mesh,
+    MeshError,
+    boundary_loops,
+    corner_angles,
+    mesh_from_arrays,
+    signed_areas,
+)
+
+__all__ = [
+    "Mesh",
+    "MeshError",
+    "load_mesh",
+    "read_obj",
+    "write_obj",
+    "mesh_from_arrays",
+    "signed_areas",
+    "corner_angles",
+    "boundary_loops",
+    "subdivide",
+    "SHAPES",
+    "EXTRA_SHAPES",
+    "RESOLUTIONS",
+    "DEFAULT_EDGE_LENGTHS",
+    "outline",
+    "sharp_corners",
+    "generate_mesh",
+    "default_mesh",
+    "mesh_outline",
+    "mesh_stats",
+    "MeshGenerationError",
+]

@@ -1,64 +1,50 @@
-"""Shipped model outlines and their quality planar triangle meshes.
+"""Meshing: quality planar triangle meshes of outlines (the shipped models), and refinement.
 
-Three planar models are defined here as code (line segments and circular arcs, plus one
-cubic spline), with no external data:
+:func:`generate_mesh` meshes a model of :mod:`fftorch.mesh.outlines` with a target edge length
+(:func:`mesh_outline` any polygon with holes): every loop is resampled at about that spacing along
+its arc length (sharp corners kept exactly), the polygon with holes is triangulated (boundary
+samples plus a hexagonal lattice of interior points, Delaunay, outside triangles dropped, any
+missing boundary edge recovered by splitting it), the triangulation is remeshed isotropically by
+pymeshlab with the boundary kept fixed (a strip of guard triangles outside it makes it a selection
+border), and interior vertices are then smoothed with moves that never lower the minimum angle or
+fold a triangle. The result must pass the one validator, :func:`fftorch.mesh.mesh_from_arrays`,
+with every input triangle counter-clockwise, plus the generator's own requirements (the expected
+boundary loops, boundary edges that do not even touch, the minimum angle); a failed attempt is
+retried with another lattice, and :class:`MeshGenerationError` is raised if no attempt passes, so a
+folded mesh is never returned.
 
-* ``ring``: an annulus, outer radius 1, inner radius 0.5, centred at the origin.
-* ``rocker``: a rocker-arm-like part about 3.5 units long: a hub lobe and an end lobe joined by a
-  tapered arm, a big hub hole and a smaller end hole, a rectangular tab, a rectangular notch and
-  a pointed tooth (all with sharp corners).
-* ``duck``: a duck silhouette (body, tail, head, pointed beak) with a small round eye hole.
-
-:func:`outline` returns the outline of a model as a list of closed loops (float64 ``[n, 2]``
-arrays, the last point not repeated): the first loop is the outer boundary, counter-clockwise;
-the others are holes, clockwise. Arcs are sampled finely (1 degree steps), so the polylines are
-the outlines: a vertex whose turning angle exceeds :data:`CORNER_ANGLE_DEG` is a sharp corner
-(:func:`sharp_corners`), the rest is a smooth curve.
-
-:func:`generate_mesh` meshes a model with a target edge length: every loop is resampled at about
-that spacing along its arc length (sharp corners kept exactly), the polygon with holes is
-triangulated (boundary samples plus a hexagonal lattice of interior points, Delaunay, outside
-triangles dropped, any missing boundary edge recovered by splitting it), the triangulation is
-remeshed isotropically by pymeshlab with the boundary kept fixed (a strip of guard triangles
-outside it makes it a selection border), and interior vertices are then smoothed with moves that
-never lower the minimum angle or fold a triangle. The result is checked (positive
-triangle areas, manifold, one component, an embedding, the expected boundary loops, minimum
-angle); a failed attempt is retried with another lattice, and :class:`MeshGenerationError` is
-raised if no attempt passes, so a folded mesh is never returned.
-
-:func:`write_obj` writes a mesh as a minimal OBJ file; ``scripts/make_meshes.py`` regenerates the
-shipped files ``meshes/{name}_{coarse,fine}.obj`` with :data:`DEFAULT_EDGE_LENGTHS`.
-Everything is deterministic: the same arguments give bit-identical arrays.
+``scripts/make_meshes.py`` regenerates the shipped files ``meshes/{name}_{coarse,fine}.obj`` with
+:func:`default_mesh` (:data:`DEFAULT_EDGE_LENGTHS`). Everything is deterministic: the same
+arguments give bit-identical arrays. :func:`subdivide` refines a mesh by midpoint subdivision.
 """
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-from fftorch._io import atomic_text
+from fftorch.mesh.outlines import check_shape, join_loop, outline, sharp_corners
+from fftorch.mesh.validate import (
+    Mesh,
+    MeshError,
+    boundary_crossings,
+    boundary_loops,
+    corner_angles,
+    mesh_from_arrays,
+    signed_areas,
+)
 
 __all__ = [
-    "SHAPES",
-    "EXTRA_SHAPES",
     "RESOLUTIONS",
     "DEFAULT_EDGE_LENGTHS",
-    "CORNER_ANGLE_DEG",
     "MIN_ANGLE_DEG",
     "MeshGenerationError",
-    "outline",
-    "sharp_corners",
     "generate_mesh",
     "default_mesh",
     "mesh_outline",
     "mesh_stats",
-    "write_obj",
+    "subdivide",
 ]
 
-SHAPES = ("ring", "rocker", "duck")
-#: Shapes that are not shipped in ``meshes/`` but can be generated (the resolution study's disk).
-EXTRA_SHAPES = ("disk",)
 RESOLUTIONS = ("coarse", "fine")
 
 #: Target edge lengths of the shipped meshes ``meshes/{name}_{resolution}.obj``: "coarse" gives
@@ -69,12 +55,8 @@ DEFAULT_EDGE_LENGTHS = {
     "duck": {"coarse": 0.058, "fine": 0.0265},
 }
 
-#: An outline vertex whose polyline turns by more than this (degrees) is a sharp corner.
-CORNER_ANGLE_DEG = 20.0
 #: Default lower bound on every triangle angle of a generated mesh (degrees).
 MIN_ANGLE_DEG = 20.0
-
-_ARC_STEP = np.deg2rad(1.0)  # angular sampling of circular arcs in the outlines
 
 
 class MeshGenerationError(ValueError):
@@ -83,169 +65,14 @@ class MeshGenerationError(ValueError):
 
 
 # ----------------------------------------------------------------------------------------------
-# Outlines
-# ----------------------------------------------------------------------------------------------
-
-
-def _arc(center, radius: float, a0: float, a1: float) -> np.ndarray:
-    """Points of a circular arc from angle ``a0`` to ``a1`` (radians, both ends), float64 [n, 2]."""
-    n = max(2, int(np.ceil(abs(a1 - a0) / _ARC_STEP)) + 1)
-    t = np.linspace(a0, a1, n)
-    return np.stack([center[0] + radius * np.cos(t), center[1] + radius * np.sin(t)], axis=1)
-
-
-def _circle(center, radius: float, ccw: bool) -> np.ndarray:
-    """A full circle as a closed loop (no repeated point), starting at angle 0, float64 [n, 2]."""
-    n = int(np.ceil(2 * np.pi / _ARC_STEP))
-    t = np.arange(n) * (2 * np.pi / n) * (1.0 if ccw else -1.0)
-    return np.stack([center[0] + radius * np.cos(t), center[1] + radius * np.sin(t)], axis=1)
-
-
-def _join(pieces) -> np.ndarray:
-    """Concatenate polyline pieces into one closed loop, dropping repeated points."""
-    pts = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in pieces])
-    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-12]
-    pts = pts[keep]
-    if np.linalg.norm(pts[0] - pts[-1]) <= 1e-12:
-        pts = pts[:-1]
-    return np.ascontiguousarray(pts)
-
-
-def _ring() -> list[np.ndarray]:
-    return [_circle((0.0, 0.0), 1.0, ccw=True), _circle((0.0, 0.0), 0.5, ccw=False)]
-
-
-def _disk() -> list[np.ndarray]:
-    return [_circle((0.0, 0.0), 1.0, ccw=True)]
-
-
-def _rocker() -> list[np.ndarray]:
-    hub, r_hub = np.array([0.0, 0.0]), 0.6  # hub lobe
-    end, r_end = np.array([2.2, 0.0]), 0.32  # end lobe
-    # External tangents of the two lobes: unit normals (cos phi, +-sin phi).
-    phi = np.arccos((r_hub - r_end) / (end[0] - hub[0]))
-    n_up, n_lo = np.array([np.cos(phi), np.sin(phi)]), np.array([np.cos(phi), -np.sin(phi)])
-    hub_up, end_up = hub + r_hub * n_up, end + r_end * n_up
-    hub_lo, end_lo = hub + r_hub * n_lo, end + r_end * n_lo
-
-    # Upper edge, traversed from the end lobe to the hub, with a rectangular notch in its middle.
-    u = (hub_up - end_up) / np.linalg.norm(hub_up - end_up)
-    inward = np.array([-u[1], u[0]])  # left of the travel direction: into the part
-    mid = 0.5 * (hub_up + end_up)
-    width, depth = 0.26, 0.13
-    notch = [mid - 0.5 * width * u, mid - 0.5 * width * u + depth * inward,
-             mid + 0.5 * width * u + depth * inward, mid + 0.5 * width * u]
-
-    # Rectangular tab on the far side of the hub.
-    tab_y, tab_x = 0.2, -0.95
-    a_tab = np.arctan2(tab_y, -np.sqrt(r_hub**2 - tab_y**2))  # where the tab meets the hub lobe
-
-    # Lower edge, traversed from the hub to the end lobe, with a pointed tooth.
-    v = (end_lo - hub_lo) / np.linalg.norm(end_lo - hub_lo)
-    outward = np.array([v[1], -v[0]])
-    length = np.linalg.norm(end_lo - hub_lo)
-    tooth = [hub_lo + 0.42 * length * v, hub_lo + 0.45 * length * v + 0.24 * outward,
-             hub_lo + 0.56 * length * v]
-
-    outer = _join([
-        _arc(end, r_end, -phi, phi),
-        [end_up], notch, [hub_up],
-        _arc(hub, r_hub, phi, a_tab),
-        [[tab_x, tab_y], [tab_x, -tab_y]],
-        _arc(hub, r_hub, 2 * np.pi - a_tab, 2 * np.pi - phi),
-        [hub_lo], tooth, [end_lo],
-    ])
-    return [outer, _circle(hub, 0.3, ccw=False), _circle(end, 0.14, ccw=False)]
-
-
-# Duck control points, counter-clockwise from the beak tip (the only sharp corner).
-_DUCK_POINTS = np.array([
-    [1.62, 0.93],  # beak tip
-    [1.38, 1.03], [1.22, 1.22], [0.98, 1.36], [0.74, 1.26],  # upper beak, forehead, crown
-    [0.64, 1.02], [0.58, 0.74], [0.25, 0.62], [-0.35, 0.58],  # nape, back
-    [-0.85, 0.68], [-1.22, 0.92], [-1.18, 0.55],  # tail
-    [-1.02, 0.12], [-0.65, -0.32], [0.0, -0.5], [0.62, -0.4], [1.05, -0.08],  # belly
-    [1.12, 0.32], [0.98, 0.62], [1.14, 0.8], [1.38, 0.86],  # breast, throat, chin, lower beak
-    [1.62, 0.93],  # back to the beak tip
-])
-
-
-def _duck() -> list[np.ndarray]:
-    from scipy.interpolate import CubicSpline
-
-    p = _DUCK_POINTS
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
-    spline = CubicSpline(s, p, bc_type="not-a-knot")  # not periodic: a corner at the beak tip
-    outer = spline(np.linspace(0.0, s[-1], 721)[:-1])
-    outer[0] = p[0]
-    return [np.ascontiguousarray(outer), _circle((1.0, 1.1), 0.065, ccw=False)]
-
-
-_BUILDERS = {"ring": _ring, "rocker": _rocker, "duck": _duck, "disk": _disk}
-
-
-def _validate_name(name: str) -> str:
-    if name not in _BUILDERS:
-        raise ValueError(f"unknown shape {name!r}; valid names: {', '.join(SHAPES + EXTRA_SHAPES)}")
-    return name
-
-
-def outline(name: str) -> list[np.ndarray]:
-    """Outline of a shipped model.
-
-    Args:
-        name: one of :data:`SHAPES`.
-
-    Returns:
-        Closed loops, each a float64 ``[n, 2]`` array (last point not repeated): the outer
-        boundary first (counter-clockwise), then the holes (clockwise). Fresh arrays each call.
-
-    Raises:
-        ValueError: unknown name (the message lists the valid names).
-    """
-    return [lp.copy() for lp in _BUILDERS[_validate_name(name)]()]
-
-
-def _turning_angles(loop: np.ndarray) -> np.ndarray:
-    """Absolute turning angle (radians) at each vertex of a closed polyline, float64 [n]."""
-    a = loop - np.roll(loop, 1, axis=0)
-    b = np.roll(loop, -1, axis=0) - loop
-    return np.abs(np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], (a * b).sum(axis=1)))
-
-
-def sharp_corners(loop: np.ndarray, angle_deg: float = CORNER_ANGLE_DEG) -> np.ndarray:
-    """Indices (int64 ``[k]``, increasing) of the vertices of a closed loop ``[n, 2]`` where the
-    polyline turns by more than ``angle_deg`` degrees. Meshes keep these vertices exactly."""
-    return np.flatnonzero(_turning_angles(np.asarray(loop, dtype=np.float64)) > np.deg2rad(angle_deg))
-
-
-# ----------------------------------------------------------------------------------------------
 # Geometry helpers (vectorised)
-# ----------------------------------------------------------------------------------------------
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _signed_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Signed triangle areas, float64 [F] (positive when counter-clockwise)."""
-    return 0.5 * _cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-
-
-def _corner_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Unsigned angle at each triangle corner (radians), float64 [F, 3]."""
-    p = v[f]  # [F, 3, 2]
-    e1 = np.roll(p, -1, axis=1) - p
-    e2 = np.roll(p, 1, axis=1) - p
-    return np.arctan2(np.abs(_cross(e1, e2)), (e1 * e2).sum(axis=-1))
 
 
 def _quality(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Triangle quality, float64 [F]: the minimum angle in degrees, negated when the triangle is
     clockwise or degenerate (so that folded triangles rank below every valid one)."""
-    q = np.degrees(_corner_angles(v, f).min(axis=1))
-    return np.where(_signed_areas(v, f) > 0, q, -q - 1e-9)
+    q = np.degrees(corner_angles(v, f).min(axis=1))
+    return np.where(signed_areas(v, f) > 0, q, -q - 1e-9)
 
 
 def _inside(points: np.ndarray, loops: list[np.ndarray], chunk: int = 2048) -> np.ndarray:
@@ -277,58 +104,13 @@ def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray, chun
     return out
 
 
-def _segments_cross(a: np.ndarray, b: np.ndarray, ids: np.ndarray, chunk: int = 512) -> np.ndarray:
-    """Pairs (int64 [k, 2]) of segments a[S]-b[S] that touch or cross, among pairs that share no
-    endpoint id (``ids`` int64 [S, 2] names the endpoints)."""
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    found = []
-    n = len(a)
-    for i in range(0, n, chunk):
-        j = np.arange(i, min(n, i + chunk))[:, None]  # [c, 1] against all [S]
-        k = np.arange(n)[None, :]
-        box = ((lo[j] <= hi[k]) & (lo[k] <= hi[j])).all(axis=-1) & (k > j)
-        share = ((ids[j, 0] == ids[k, 0]) | (ids[j, 0] == ids[k, 1])
-                 | (ids[j, 1] == ids[k, 0]) | (ids[j, 1] == ids[k, 1]))
-        cj, ck = np.nonzero(box & ~share)
-        if cj.size == 0:
-            continue
-        cj = cj + i
-        p, q, r, s = a[cj], b[cj], a[ck], b[ck]
-        o1, o2 = _cross(q - p, r - p), _cross(q - p, s - p)
-        o3, o4 = _cross(s - r, p - r), _cross(s - r, q - r)
-        hit = (o1 * o2 <= 0) & (o3 * o4 <= 0)
-        found.append(np.stack([cj[hit], ck[hit]], axis=1))
-    return np.concatenate(found) if found else np.zeros((0, 2), dtype=np.int64)
-
-
 # ----------------------------------------------------------------------------------------------
 # Mesh checks
-# ----------------------------------------------------------------------------------------------
-
-
-def _boundary_loops(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """Boundary half-edges of an oriented edge-manifold mesh and their loop labels.
-
-    Returns ``(edges int64 [B, 2], loop int64 [B])``: each boundary half-edge ``a -> b`` (as in its
-    triangle) and the index of the boundary loop it belongs to.
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    a, b = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
-    directed = a * n_vertices + b
-    boundary = ~np.isin(b * n_vertices + a, directed)
-    edges = np.stack([a[boundary], b[boundary]], axis=1)
-    if len(edges) == 0:
-        return edges, np.zeros(0, dtype=np.int64)
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
-    _, label = connected_components(graph, directed=False)
-    return edges, label[edges[:, 0]].astype(np.int64)
 
 
 def _check(vertices: np.ndarray, faces: np.ndarray, *, n_loops: int | None = None,
            min_angle_deg: float | None = None) -> dict:
-    """Validate a planar mesh and return its statistics (:func:`mesh_stats`).
+    """Validate a generated mesh and return its statistics (:func:`mesh_stats`).
 
     Args:
         vertices: float64 ``[V, 2]``.
@@ -336,92 +118,31 @@ def _check(vertices: np.ndarray, faces: np.ndarray, *, n_loops: int | None = Non
         n_loops: expected number of boundary loops (None: not checked).
         min_angle_deg: lower bound on every triangle angle (None: not checked).
 
-    Checks: shapes and finite values, indices in range, no unreferenced vertex, every triangle
-    counter-clockwise and non-degenerate, edge-manifold (an undirected edge in 1 or 2 triangles,
-    consistently oriented), vertex-manifold (the triangles around each vertex form one fan), one
-    connected component, an embedding (angles around interior vertices sum to 2 pi, angles around
-    boundary vertices sum to the boundary's interior angle, boundary edges do not cross), the
-    boundary loop count and the minimum angle.
+    Checks: :func:`fftorch.mesh.mesh_from_arrays` (shapes, indices, unreferenced vertices,
+    degenerate triangles, manifold edges and vertices, an embedding, one component), then what a
+    generated mesh must also satisfy: every triangle counter-clockwise as given, the boundary loop
+    count, no two boundary edges that touch (not only cross), and the minimum angle.
 
     Raises:
         MeshGenerationError: a check failed (the message names it).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     v, f = vertices, faces
-    if v.ndim != 2 or v.shape[1] != 2 or f.ndim != 2 or f.shape[1] != 3 or len(v) == 0 or len(f) == 0:
+    if v.ndim != 2 or v.shape[1] != 2 or f.ndim != 2 or f.shape[1] != 3:
         raise MeshGenerationError(f"bad array shapes: vertices {v.shape}, faces {f.shape}")
-    if v.dtype != np.float64 or f.dtype != np.int64:
-        raise MeshGenerationError(f"bad dtypes: vertices {v.dtype}, faces {f.dtype}")
-    if not np.isfinite(v).all():
-        raise MeshGenerationError("non-finite vertex coordinates")
-    nv = len(v)
-    if f.min() < 0 or f.max() >= nv:
-        raise MeshGenerationError("face index out of range")
-    used = np.bincount(f.reshape(-1), minlength=nv)
-    if (used == 0).any():
-        raise MeshGenerationError(f"{int((used == 0).sum())} unreferenced vertices")
-
-    size = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    area = _signed_areas(v, f)
-    angles = _corner_angles(v, f)
-    bad = area <= 1e-12 * size * size
-    if bad.any():
-        raise MeshGenerationError(f"{int(bad.sum())} folded or degenerate triangles (signed area <= 0)")
-
-    a, b = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)  # half-edges a -> b, [3F]
-    _, count = np.unique(np.minimum(a, b) * nv + np.maximum(a, b), return_counts=True)
-    if (count > 2).any():
-        raise MeshGenerationError(f"{int((count > 2).sum())} non-manifold edges (in more than 2 triangles)")
-    directed = a * nv + b
-    order = np.argsort(directed, kind="stable")
-    if (np.diff(directed[order]) == 0).any():
-        raise MeshGenerationError("inconsistently oriented (or folded) edge pairs")
-
-    # Vertex manifoldness: corners (face, vertex) joined across interior edges form one fan per vertex.
-    twin_key = b * nv + a
-    pos = np.searchsorted(directed[order], twin_key)
-    pos = np.minimum(pos, len(order) - 1)
-    has_twin = directed[order][pos] == twin_key
-    h = np.flatnonzero(has_twin)  # half-edge h = 3 * face + k goes a -> b, from corner h
-    g = order[pos[has_twin]]  # its twin goes b -> a, from corner g
-    h_end, g_end = 3 * (h // 3) + (h % 3 + 1) % 3, 3 * (g // 3) + (g % 3 + 1) % 3  # corners at b, at a
-    link = np.concatenate([np.stack([h, g_end]), np.stack([h_end, g])], axis=1)  # same-vertex corners
-    fan = coo_matrix((np.ones(link.shape[1]), (link[0], link[1])), shape=(3 * len(f),) * 2)
-    n_fans = connected_components(fan, directed=False)[0]
-    if n_fans != nv:
-        raise MeshGenerationError(f"non-manifold vertices ({n_fans} triangle fans around {nv} vertices)")
-
-    adjacency = coo_matrix((np.ones(len(a)), (a, b)), shape=(nv, nv))
-    n_comp = connected_components(adjacency, directed=False)[0]
-    if n_comp != 1:
-        raise MeshGenerationError(f"{n_comp} connected components, expected 1")
-
-    bedges, bloop = _boundary_loops(f, nv)
-    if len(bedges) == 0:
-        raise MeshGenerationError("no boundary")
+    try:
+        mesh = mesh_from_arrays(v, f, source="generated mesh")
+    except MeshError as exc:
+        raise MeshGenerationError(str(exc)) from None
+    if mesh.flipped.any():
+        raise MeshGenerationError(f"{int(mesh.flipped.sum())} folded triangles (clockwise)")
+    bedges, bloop = boundary_loops(f, len(v))
     n_found = int(bloop.max()) + 1 if len(bloop) else 0
     if n_loops is not None and n_found != n_loops:
         raise MeshGenerationError(f"{n_found} boundary loops, expected {n_loops}")
-
-    # Embedding: local injectivity at every vertex, then a simple boundary.
-    angle_sum = np.bincount(f.reshape(-1), weights=angles.reshape(-1), minlength=nv)
-    expected = np.full(nv, 2 * np.pi)
-    prev = np.empty(nv, dtype=np.int64)
-    prev[bedges[:, 1]] = bedges[:, 0]
-    vb, wb = bedges[:, 0], bedges[:, 1]  # boundary vertex vb, next wb, previous prev[vb]
-    d_next, d_prev = v[wb] - v[vb], v[prev[vb]] - v[vb]
-    expected[vb] = np.mod(np.arctan2(_cross(d_next, d_prev), (d_next * d_prev).sum(axis=1)), 2 * np.pi)
-    off = np.abs(angle_sum - expected) > 1e-6
-    if off.any():
-        raise MeshGenerationError(
-            f"not an embedding: angles around {int(off.sum())} vertices do not add up (overlapping triangles)")
-    crossing = _segments_cross(v[bedges[:, 0]], v[bedges[:, 1]], bedges)
-    if len(crossing):
-        raise MeshGenerationError(f"{len(crossing)} pairs of boundary edges touch or cross")
-
-    stats = _stats(v, f, angles, n_found)
+    touching = boundary_crossings(v, bedges[:, 0], bedges[:, 1], touching=True)
+    if touching:
+        raise MeshGenerationError(f"{touching} pairs of boundary edges touch or cross")
+    stats = _stats(v, f, corner_angles(v, f), n_found)
     if min_angle_deg is not None and stats["min_angle_deg"] < min_angle_deg:
         raise MeshGenerationError(f"minimum angle {stats['min_angle_deg']:.2f} deg < {min_angle_deg} deg")
     return stats
@@ -454,7 +175,6 @@ def mesh_stats(vertices: np.ndarray, faces: np.ndarray) -> dict:
 
 # ----------------------------------------------------------------------------------------------
 # Meshing
-# ----------------------------------------------------------------------------------------------
 
 
 class _Loop:
@@ -537,7 +257,7 @@ def _initial_triangulation(loops: list[_Loop], h: float, rng: np.random.Generato
         verts = np.concatenate([pts, interior])
         tri = Delaunay(verts).simplices.astype(np.int64)
         tri = tri[_inside(verts[tri].mean(axis=1), polygon)]
-        flip = _signed_areas(verts, tri) < 0
+        flip = signed_areas(verts, tri) < 0
         tri[flip] = tri[flip][:, [0, 2, 1]]
         nv = len(verts)
         present = np.isin(np.minimum(edges[:, 0], edges[:, 1]) * nv + np.maximum(edges[:, 0], edges[:, 1]),
@@ -566,7 +286,7 @@ def _guard_strip(vertices: np.ndarray, faces: np.ndarray, width: float) -> tuple
     vertex, offset by ``width`` along the outward vertex normal, and two triangles per boundary
     edge. Remeshing only the original faces then keeps the boundary (now a selection border)
     exactly. Returns (vertices [V + B, 2], faces int64 [F + 2B, 3]); the originals come first."""
-    bedges, _ = _boundary_loops(faces, len(vertices))
+    bedges, _ = boundary_loops(faces, len(vertices))
     a, b = bedges[:, 0], bedges[:, 1]  # boundary half-edges a -> b, interior on the left
     d = vertices[b] - vertices[a]
     out = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.linalg.norm(d, axis=1)[:, None]  # right normal
@@ -621,7 +341,7 @@ def _snap_boundary(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray,
     boundary edges are exactly the sample edges. Returns (vertices, is_boundary bool [V])."""
     from scipy.spatial import cKDTree
 
-    bedges, _ = _boundary_loops(faces, len(vertices))
+    bedges, _ = boundary_loops(faces, len(vertices))
     bverts = np.unique(bedges)
     dist, nearest = cKDTree(samples).query(vertices[bverts])
     scale = float(np.linalg.norm(samples.max(axis=0) - samples.min(axis=0)))
@@ -713,7 +433,7 @@ def mesh_outline(loops: list[np.ndarray], edge_length: float, *, iterations: int
     loops = [np.asarray(lp, dtype=np.float64) for lp in loops]
     if not loops or any(lp.ndim != 2 or lp.shape[1] != 2 for lp in loops):
         raise ValueError("loops must be a non-empty list of [n, 2] arrays")
-    loops = [_join([lp]) for lp in loops]  # drop repeated points (a repeated closing point too)
+    loops = [join_loop([lp]) for lp in loops]  # drop repeated points (a repeated closing point too)
     if any(len(lp) < 3 for lp in loops) or not all(np.isfinite(lp).all() for lp in loops):
         raise ValueError("each loop needs at least 3 distinct finite points")
     scale = float(np.linalg.norm(loops[0].max(axis=0) - loops[0].min(axis=0)))
@@ -740,7 +460,7 @@ def mesh_outline(loops: list[np.ndarray], edge_length: float, *, iterations: int
 
 def generate_mesh(name: str, edge_length: float, *, iterations: int = 10, seed: int = 0,
                   max_attempts: int = 4, min_angle_deg: float = MIN_ANGLE_DEG) -> tuple[np.ndarray, np.ndarray]:
-    """Quality triangle mesh of a shipped model with about the given edge length.
+    """Quality triangle mesh of a model (:func:`fftorch.mesh.outline`) with about the given edge length.
 
     Every outline loop is resampled at about ``edge_length`` along its arc length, keeping its
     sharp corners (:func:`sharp_corners`) exactly; the polygon with holes is triangulated and then
@@ -749,7 +469,7 @@ def generate_mesh(name: str, edge_length: float, *, iterations: int = 10, seed: 
     quality. The result is checked; a failed attempt is retried with another interior lattice.
 
     Args:
-        name: one of :data:`SHAPES`.
+        name: one of :data:`fftorch.mesh.SHAPES` or :data:`fftorch.mesh.EXTRA_SHAPES`.
         edge_length: target edge length (model units; the ring has outer radius 1).
         iterations: pymeshlab remeshing iterations (attempt ``k`` uses ``iterations + 5 k``).
         seed: seed of the interior lattice placement; same arguments give identical output.
@@ -770,7 +490,6 @@ def generate_mesh(name: str, edge_length: float, *, iterations: int = 10, seed: 
                         max_attempts=max_attempts, min_angle_deg=min_angle_deg)
 
 
-
 def default_mesh(name: str, resolution: str) -> tuple[np.ndarray, np.ndarray]:
     """The mesh shipped as ``meshes/{name}_{resolution}.obj``: :func:`generate_mesh` with
     :data:`DEFAULT_EDGE_LENGTHS` ``[name][resolution]`` and default options.
@@ -780,31 +499,33 @@ def default_mesh(name: str, resolution: str) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         ValueError: unknown name or resolution (the message lists the valid ones).
     """
-    _validate_name(name)
+    check_shape(name)
     if resolution not in RESOLUTIONS:
         raise ValueError(f"unknown resolution {resolution!r}; valid resolutions: {', '.join(RESOLUTIONS)}")
     return generate_mesh(name, DEFAULT_EDGE_LENGTHS[name][resolution])
 
+
 # ----------------------------------------------------------------------------------------------
-# Output
-# ----------------------------------------------------------------------------------------------
+# Refinement
 
 
-def write_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, *, digits: int = 17) -> None:
-    """Write a planar mesh as a minimal OBJ file, atomically.
+def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:
+    """Midpoint subdivision (each triangle into four), ``levels`` times; vertex 0..V-1 kept first.
 
-    Lines are ``v x y 0`` (``%.{digits}g``; 17 digits round-trip float64 exactly) and ``f a b c``
-    (1-based). The text goes to a temporary file in the same directory, then ``os.replace``.
-
-    Args:
-        path: output file.
-        vertices: float64 ``[V, 2]`` (or ``[V, 3]``; z is written as 0).
-        faces: integer ``[F, 3]``, 0-based.
+    New vertices (edge midpoints) follow the original ones in the order of their sorted edge keys,
+    and each face ``(a, b, c)`` becomes ``(a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)``
+    in face order, so the result is deterministic and counter-clockwise.
     """
-    path = os.fspath(path)
-    v = np.asarray(vertices, dtype=np.float64)[:, :2] + 0.0  # + 0.0 turns -0.0 into 0.0
-    f = np.asarray(faces, dtype=np.int64) + 1
-    fmt = f"%.{int(digits)}g"
-    text = (f"v {fmt} {fmt} 0\n" * len(v)) % tuple(v.ravel().tolist())
-    text += ("f %d %d %d\n" * len(f)) % tuple(f.ravel().tolist())
-    atomic_text(path, text)
+    if levels < 0:
+        raise ValueError(f"levels must be >= 0, got {levels}")
+    v, f = mesh.vertices, mesh.faces
+    for _ in range(levels):
+        nv = v.shape[0]
+        a, b, c = f[:, 0], f[:, 1], f[:, 2]
+        keys = np.stack([np.minimum(x, y) * nv + np.maximum(x, y) for x, y in ((a, b), (b, c), (c, a))], axis=1)
+        uniq, inv = np.unique(keys.reshape(-1), return_inverse=True)
+        mid = nv + inv.reshape(-1, 3)  # [F, 3] vertex ids of ab, bc, ca
+        ab, bc, ca = mid[:, 0], mid[:, 1], mid[:, 2]
+        v = np.concatenate([v, 0.5 * (v[uniq // nv] + v[uniq % nv])])
+        f = np.stack([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1).reshape(-1, 3)
+    return mesh_from_arrays(v, f, source=f"{mesh.source} (subdivided x{levels})" if levels else mesh.source)

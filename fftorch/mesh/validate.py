@@ -1,25 +1,33 @@
-"""Planar triangle meshes: loading and validation.
+"""Planar triangle meshes: the :class:`Mesh` record and its one validator, :func:`mesh_from_arrays`.
 
 A :class:`Mesh` holds ``vertices`` as float64 ``[V, 2]`` and ``faces`` as int64 ``[F, 3]``
-(numpy arrays, one row per triangle, counter-clockwise). Vertex and face order are the file's:
-primal graph nodes are the vertices in file order, dual graph nodes the faces in file order.
+(numpy arrays, one row per triangle, counter-clockwise). Vertex and face order are the input's:
+primal graph nodes are the vertices in file order, dual graph nodes the faces in file order
+(``docs/conventions.md``).
 
 Every validation failure raises :class:`MeshError` (a ``ValueError``) whose message names the
 source and the problem, e.g. ``"part.obj: mesh is not planar (z spans 0.3, tolerance 1e-06)"``.
+The geometric and topological primitives the checks use (signed areas, corner angles, boundary
+half-edges and loops, connected components, boundary crossings) are public here, and every other
+module (mesh generation, figures) uses these, so each exists once.
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from fftorch import _gc
-
-__all__ = ["Mesh", "MeshError", "load_mesh", "mesh_from_arrays", "subdivide"]
-
-SUPPORTED_SUFFIXES = (".obj", ".off", ".ply", ".stl")
+__all__ = [
+    "Mesh",
+    "MeshError",
+    "mesh_from_arrays",
+    "signed_areas",
+    "corner_angles",
+    "boundary_loops",
+    "count_components",
+    "boundary_crossings",
+]
 
 # Tolerances relative to the mesh size (bounding-box diagonal L).
 PLANAR_RTOL = 1e-6  # |z - z_mean| <= PLANAR_RTOL * L
@@ -32,7 +40,8 @@ class MeshError(ValueError):
 
 @dataclass(frozen=True)
 class Mesh:
-    """A validated planar triangle mesh.
+    """A validated planar triangle mesh (build it with :func:`mesh_from_arrays` or
+    :func:`fftorch.mesh.load_mesh`).
 
     Attributes:
         vertices: float64 ``[V, 2]`` xy coordinates, in file order.
@@ -48,11 +57,11 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
-        return int(self.vertices.shape[0])
+        return len(self.vertices)
 
     @property
     def n_faces(self) -> int:
-        return int(self.faces.shape[0])
+        return len(self.faces)
 
     @property
     def size(self) -> float:
@@ -67,149 +76,78 @@ def _bbox_diagonal(xy: np.ndarray) -> float:
     return float(np.linalg.norm(xy.max(axis=0) - xy.min(axis=0)))
 
 
+# ----------------------------------------------------------------------------------------------
+# Primitives
+
+
 def signed_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Signed area of each triangle, float64 ``[F]`` (positive when counter-clockwise)."""
+    """Signed area of each triangle, float64 ``[F]`` (positive when counter-clockwise).
+
+    Args:
+        vertices: float64 ``[V, 2]``.
+        faces: integer ``[F, 3]``.
+    """
     a, b, c = (vertices[faces[:, k]] for k in range(3))  # [F, 2] each
     return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
 
 
-def load_mesh(path: str | os.PathLike) -> Mesh:
-    """Read a planar triangle mesh (OBJ, OFF, PLY or STL) and validate it.
+def corner_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unsigned interior angle (radians) at each corner of each triangle, float64 ``[F, 3]``.
 
-    The file is read with trimesh and ``process=False`` (OBJ with ``maintain_order=True``), so the
-    vertex and face order of the file is kept; plain OBJ files (``v`` lines and triangles of
-    positive indices, see :func:`_read_plain_obj`) are read directly, with the same result, which
-    spares the import of trimesh. STL stores no shared vertices: its coincident
-    vertices are merged. Triangles are oriented counter-clockwise.
-
-    Raises:
-        MeshError: the file is missing, unreadable, empty, or fails a check of
-            :func:`mesh_from_arrays`; the message starts with the path.
+    Args:
+        vertices: float64 ``[V, 2]``.
+        faces: integer ``[F, 3]``; corner ``k`` of face ``f`` sits at ``faces[f, k]``.
     """
-    path = os.fspath(path)
-    name = path
-    if not os.path.exists(path):
-        raise MeshError(f"{name}: no such file")
-    if os.path.isdir(path):
-        raise MeshError(f"{name}: is a directory, expected a mesh file")
-    suffix = os.path.splitext(path)[1].lower()
-    if suffix not in SUPPORTED_SUFFIXES:
-        raise MeshError(f"{name}: unsupported format {suffix or '(none)'!r}, expected one of {', '.join(SUPPORTED_SUFFIXES)}")
-    if os.path.getsize(path) == 0:
-        raise MeshError(f"{name}: file is empty")
-
-    if suffix == ".obj":
-        plain = _read_plain_obj(path)
-        if plain is not None:
-            return mesh_from_arrays(*plain, source=name)
-
-    import trimesh  # imported here: it is slow to import (about 0.5 s) and only needed for files
-
-    kwargs = {"process": False, "force": "mesh"}
-    if suffix == ".obj":
-        kwargs["maintain_order"] = True
-        _check_obj_face_indices(path)
-    try:
-        tm = trimesh.load(path, **kwargs)
-    except IndexError as exc:
-        raise MeshError(f"{name}: face indices out of range ({exc})") from None
-    except Exception as exc:  # trimesh raises many types on malformed files
-        raise MeshError(f"{name}: cannot read mesh ({type(exc).__name__}: {exc})") from None
-    vertices = np.asarray(getattr(tm, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    faces = np.asarray(getattr(tm, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if vertices.size == 0 or faces.size == 0:
-        raise MeshError(f"{name}: no triangles found (empty or unreadable mesh)")
-    if suffix == ".stl":
-        vertices, faces = _merge_coincident(vertices, faces)
-    return mesh_from_arrays(vertices, faces, source=name)
+    p = vertices[faces]  # [F, 3, 2]
+    e1 = np.roll(p, -1, axis=1) - p  # to next corner
+    e2 = np.roll(p, 1, axis=1) - p  # to previous corner
+    cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    dot = (e1 * e2).sum(-1)
+    return np.arctan2(np.abs(cross), dot)
 
 
-# OBJ statements the plain reader skips anywhere, and those it accepts only before the first face
-# (a later group or material may make trimesh split the mesh, so such files go to trimesh).
-_OBJ_SKIPPED = frozenset((b"vt", b"vn", b"vp", b"s"))
-_OBJ_HEADER = frozenset((b"o", b"g", b"usemtl", b"mtllib"))
+def _open_half_edges(a: np.ndarray, b: np.ndarray, n_vertices: int) -> np.ndarray:
+    """bool ``[H]``: the half-edges ``a -> b`` whose twin ``b -> a`` is absent (the boundary)."""
+    return ~np.isin(b * n_vertices + a, a * n_vertices + b)
 
 
-def _read_plain_obj(path: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """Vertices and faces of an OBJ file in the plain subset most mesh files use, else None.
+def boundary_loops(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary half-edges of an oriented edge-manifold mesh and their loop labels.
 
-    The subset: ``v x y z`` lines, triangles ``f a b c`` of positive vertex indices (no ``/``
-    texture or normal references), comments, blank lines, ``vt``/``vn``/``vp``/``s`` lines, and
-    ``o``/``g``/``usemtl``/``mtllib`` before the first face. Such a file gives what trimesh reads
-    with ``process=False, maintain_order=True`` (tested on every shipped and shared mesh), without
-    importing trimesh; where trimesh misreads the OBJ format (tabs between tokens, indented lines,
-    CR line ends, comments after data) it follows the format. Anything else (quads, relative
-    indices, line continuations, vertex colours, groups between faces, unparsable numbers) returns
-    None and is left to trimesh. Index 0, which trimesh would silently read as vertex 1, is
-    refused as in the trimesh path.
+    Args:
+        faces: int64 ``[F, 3]``, consistently oriented.
+        n_vertices: V.
+
+    Returns:
+        ``(edges int64 [B, 2], loop int64 [B])``: each boundary half-edge ``a -> b`` (as in its
+        triangle, in face order) and the loop it belongs to, ``0 .. n_loops - 1`` numbered in the
+        order of the loops' lowest vertices.
     """
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
-    if b"\\\n" in data or b"\\\r" in data:  # line continuation
-        return None
-    with _gc.paused():  # one list per line: without the pause, full collections cost 10x the parse
-        vertex_rows, face_rows, face_lines = [], [], []
-        for number, line in enumerate(data.splitlines(), 1):  # one mesh file, read once: not a hot path
-            tokens = line.split(b"#", 1)[0].split()
-            if not tokens:
-                continue
-            key = tokens[0]
-            if key == b"v" and len(tokens) == 4:
-                vertex_rows.append(tokens[1:])
-            elif key == b"f" and len(tokens) == 4:
-                face_rows.append(tokens[1:])
-                face_lines.append(number)
-            elif key in _OBJ_SKIPPED or (key in _OBJ_HEADER and not face_rows):
-                continue
-            else:
-                return None
-    if not vertex_rows or not face_rows:
-        return None  # trimesh gives the usual "no triangles" verdict
-    digits = b"".join(b"".join(row) for row in face_rows)
-    if not digits.isdigit() or max(len(t) for row in face_rows for t in row) > 18:
-        return None  # signs (relative indices), slashes, indices beyond int64: not plain
-    if b"_" in b"".join(b"".join(row) for row in vertex_rows):
-        return None  # 1_0 is a number to Python, not in OBJ
-    try:
-        vertices = np.array(vertex_rows, dtype=np.float64)
-    except ValueError:
-        return None
-    faces = np.array(face_rows, dtype=np.int64)
-    zero = (faces == 0).any(axis=1)
-    if zero.any():  # trimesh would read vertex 1
-        raise _index_zero(path, face_lines[int(np.argmax(zero))])
-    return vertices, faces - 1
+    a, b = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    boundary = _open_half_edges(a, b, n_vertices)
+    edges = np.stack([a[boundary], b[boundary]], axis=1)
+    if len(edges) == 0:
+        return edges, np.zeros(0, dtype=np.int64)
+    _, label = _components(n_vertices, edges[:, 0], edges[:, 1])  # [V], interior vertices alone
+    return edges, np.unique(label[edges[:, 0]], return_inverse=True)[1].astype(np.int64)
 
 
-def _index_zero(path: str, line: int) -> MeshError:
-    return MeshError(f"{path}: face indices out of range (line {line} uses index 0; OBJ indices start at 1)")
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> tuple[int, np.ndarray]:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n))
+    return connected_components(graph, directed=False)
 
 
-def _check_obj_face_indices(path: str) -> None:
-    """OBJ indices are 1-based (negative: relative); trimesh silently reads a 0 as vertex 1."""
-    try:
-        with open(path, "rb") as fh:
-            for number, line in enumerate(fh, 1):
-                tokens = line.split(b"#", 1)[0].split()
-                if tokens[:1] == [b"f"]:
-                    for token in tokens[1:]:
-                        head = token.split(b"/")[0]
-                        if head.isdigit() and int(head) == 0:
-                            raise _index_zero(path, number)
-    except OSError as exc:
-        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+def count_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
+    """Number of connected components of the graph on ``n`` nodes with edges ``i[k] - j[k]``
+    (int arrays ``[E]``; isolated nodes count as components), by scipy's ``connected_components``."""
+    return int(_components(n, np.asarray(i), np.asarray(j))[0])
 
 
-def _merge_coincident(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge exactly coincident vertices (first occurrence order), for STL triangle soups."""
-    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")  # unique rows in order of first appearance
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return vertices[first[order]], rank[inverse.reshape(-1)][faces]
+# ----------------------------------------------------------------------------------------------
+# The validator
 
 
 def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
@@ -274,15 +212,13 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     if (ucount > 2).any():
         k = int(ukeys[np.argmax(ucount > 2)])
         raise MeshError(f"{source}: {int((ucount > 2).sum())} non-manifold edges (first: {k // nv}-{k % nv}, in {int(ucount.max())} triangles)")
-    dkeys, dcount = np.unique(a * nv + b, return_counts=True)
+    _, dcount = np.unique(a * nv + b, return_counts=True)
     if (dcount > 1).any():
         raise MeshError(
             f"{source}: folded mesh, {int((dcount > 1).sum())} edges have both triangles on the same side "
             "(not an embedding of the plane)"
         )
-    # Boundary half-edges: those whose twin b -> a is absent.
-    twin = np.isin(b * nv + a, dkeys, assume_unique=False)
-    boundary = ~twin  # [3F]
+    boundary = _open_half_edges(a, b, nv)  # [3F]
     if not boundary.any():
         raise MeshError(f"{source}: mesh has no boundary (closed surface)")
     # Vertex manifoldness: a boundary vertex starts exactly one boundary half-edge and ends one,
@@ -290,7 +226,7 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     starts = np.bincount(a[boundary], minlength=nv)
     if (starts > 1).any():
         raise MeshError(f"{source}: {int((starts > 1).sum())} non-manifold vertices (first: {int(np.argmax(starts > 1))}, where several boundary loops touch)")
-    angle_sum = np.bincount(f.reshape(-1), weights=_corner_angles(v, f).reshape(-1), minlength=nv)
+    angle_sum = np.bincount(f.reshape(-1), weights=corner_angles(v, f).reshape(-1), minlength=nv)
     interior = starts == 0
     off = interior & (np.abs(angle_sum - 2 * np.pi) > 1e-6)
     if off.any():
@@ -298,17 +234,19 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     over = ~interior & (angle_sum >= 2 * np.pi - 1e-9)
     if over.any():
         raise MeshError(f"{source}: folded mesh, triangles around {int(over.sum())} boundary vertices overlap (angles sum to 2*pi or more; first: {int(np.argmax(over))})")
-    crossings = _boundary_crossings(v, a[boundary], b[boundary])
+    crossings = boundary_crossings(v, a[boundary], b[boundary])
     if crossings:
         raise MeshError(f"{source}: folded mesh, boundary edges cross each other ({crossings} crossings; the mesh overlaps itself)")
-    n_comp = _count_components(nv, np.stack([a, b]))
+    n_comp = count_components(nv, a, b)
     if n_comp > 1:
         raise MeshError(f"{source}: mesh has {n_comp} connected components, expected one")
     return Mesh(vertices=v, faces=f, source=source, flipped=flipped)
 
 
-def _boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray) -> int:
-    """Number of pairs of boundary edges that cross (share no vertex, cut each other).
+def boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray, touching: bool = False) -> int:
+    """Number of pairs of boundary edges ``src[k] -> dst[k]`` (vertex ids ``[nb]``, coordinates
+    ``v [V, 2]``) that share no vertex and cut each other: cross at an interior point, or with
+    ``touching=True`` also touch (an end on the other segment, collinear overlap).
 
     A locally valid mesh can still overlap itself (a strip winding more than once); its boundary
     then crosses itself. Candidate pairs come from a uniform grid over the edges' bounding boxes,
@@ -356,66 +294,9 @@ def _boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray) -> int:
     def orient(a, b, c):
         return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
 
-    cut = (orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]) < 0) & (orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i]) < 0)
-    return int(cut.sum())
-
-
-def _corner_angles(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Interior angle at each corner of each triangle, float64 ``[F, 3]``."""
-    p = v[f]  # [F, 3, 2]
-    e1 = np.roll(p, -1, axis=1) - p  # to next corner
-    e2 = np.roll(p, 1, axis=1) - p  # to previous corner
-    cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-    dot = (e1 * e2).sum(-1)
-    return np.arctan2(np.abs(cross), dot)
-
-
-def _count_components(n: int, edges: np.ndarray) -> int:
-    """Number of connected components of the graph on ``n`` nodes with ``edges`` ``[2, E]``."""
-    root = component_roots(n, edges[0], edges[1])
-    return int((root == np.arange(n)).sum())
-
-
-def component_roots(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """Smallest node id of each node's connected component, int64 ``[n]`` (edges ``i - j``).
-
-    Vectorised union-find (no scipy import, which costs about 0.25 s): every round hooks the larger
-    root of each edge whose ends lie in different trees onto the smaller one, then compresses the
-    paths by pointer jumping; each round at least halves the number of trees that still touch
-    another, so there are O(log n) rounds.
-    """
-    parent = np.arange(n, dtype=np.int64)
-    i, j = np.asarray(i, dtype=np.int64), np.asarray(j, dtype=np.int64)
-    while True:
-        while True:  # pointer jumping until every node points at its root
-            grand = parent[parent]
-            if np.array_equal(grand, parent):
-                break
-            parent = grand
-        ri, rj = parent[i], parent[j]
-        cross = ri != rj
-        if not cross.any():
-            return parent
-        np.minimum.at(parent, np.maximum(ri[cross], rj[cross]), np.minimum(ri[cross], rj[cross]))
-
-
-def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:
-    """Midpoint subdivision (each triangle into four), ``levels`` times; vertex 0..V-1 kept first.
-
-    New vertices (edge midpoints) follow the original ones in the order of their sorted edge keys,
-    and each face ``(a, b, c)`` becomes ``(a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)``
-    in face order, so the result is deterministic and counter-clockwise.
-    """
-    if levels < 0:
-        raise ValueError(f"levels must be >= 0, got {levels}")
-    v, f = mesh.vertices, mesh.faces
-    for _ in range(levels):
-        nv = v.shape[0]
-        a, b, c = f[:, 0], f[:, 1], f[:, 2]
-        keys = np.stack([np.minimum(x, y) * nv + np.maximum(x, y) for x, y in ((a, b), (b, c), (c, a))], axis=1)
-        uniq, inv = np.unique(keys.reshape(-1), return_inverse=True)
-        mid = nv + inv.reshape(-1, 3)  # [F, 3] vertex ids of ab, bc, ca
-        ab, bc, ca = mid[:, 0], mid[:, 1], mid[:, 2]
-        v = np.concatenate([v, 0.5 * (v[uniq // nv] + v[uniq % nv])])
-        f = np.stack([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1).reshape(-1, 3)
-    return mesh_from_arrays(v, f, source=f"{mesh.source} (subdivided x{levels})" if levels else mesh.source)
+    s1, s2 = orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]), orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i])
+    if not touching:
+        return int(((s1 < 0) & (s2 < 0)).sum())
+    # touching: signs may be 0, so the closed bounding boxes must meet too (collinear segments)
+    boxes = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
+    return int((boxes & (s1 <= 0) & (s2 <= 0)).sum())

@@ -1,13 +1,31 @@
-"""The types every solver shares: :class:`LBFGSOptions`, :class:`OptimizeResult` and the status codes."""
+"""The types every solver shares: the status codes, :class:`LBFGSOptions` and :class:`OptimizeResult`.
+
+The status codes are defined here once, for the torch path (:mod:`fftorch.solvers.lbfgs` and the
+other optimisers), the native C backend (:mod:`fftorch.solvers.native`) and the mapping of SciPy's
+outcomes (:mod:`fftorch.solvers.scipy_lbfgsb`); their meaning is tabulated in ``docs/lbfgs.md``
+section 6.
+"""
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import torch
 
-
-__all__ = ["LBFGSOptions", "OptimizeResult", "STATUS"]
+__all__ = [
+    "STATUS",
+    "STATUS_MESSAGES",
+    "RUNNING",
+    "GRAD",
+    "CHANGE",
+    "MAX_ITER",
+    "MAX_EVAL",
+    "LS_FAILED",
+    "NON_FINITE",
+    "LBFGSOptions",
+    "OptimizeResult",
+]
 
 #: Status codes of :class:`OptimizeResult` (``status[b]`` indexes this tuple).
 STATUS = (
@@ -18,6 +36,25 @@ STATUS = (
     "line_search_failed",  # the line search found no acceptable step
     "non_finite",  # energy or gradient became NaN/inf
 )
+
+#: The integer codes, by name (``STATUS[GRAD] == "converged_grad"``, ...). ``RUNNING`` (-1) marks a
+#: seed that has not stopped yet; it never appears in a returned result.
+RUNNING = -1
+GRAD, CHANGE, MAX_ITER, MAX_EVAL, LS_FAILED, NON_FINITE = range(len(STATUS))
+
+#: One human-readable line per status code (:attr:`OptimizeResult.message`), SciPy-style.
+STATUS_MESSAGES = (
+    "converged: the largest gradient entry is within tolerance_grad",
+    "converged: the step or the energy change fell below the tolerance",
+    "stopped: the iteration limit was reached",
+    "stopped: the evaluation limit was reached",
+    "stopped: the line search found no acceptable step",
+    "stopped: the energy or the gradient became NaN or infinite",
+)
+
+
+def _status_name(code: int) -> str:
+    return STATUS[code] if 0 <= code < len(STATUS) else "running" if code == RUNNING else f"unknown({code})"
 
 
 @dataclass(frozen=True)
@@ -63,9 +100,9 @@ class LBFGSOptions:
         return self.max_eval if self.max_eval is not None else self.max_iter * 5 // 4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class OptimizeResult:
-    """Per-seed result of an optimiser.
+    """Per-seed result of an optimiser (one row per seed, like ``B`` SciPy results side by side).
 
     Attributes:
         x: ``[B, n]`` final free variables.
@@ -74,6 +111,9 @@ class OptimizeResult:
         nit: long ``[B]`` iterations.
         nfev: long ``[B]`` objective evaluations.
         status: long ``[B]``, index into :data:`STATUS`.
+
+    ``success`` (bool ``[B]``) and ``message`` (one line per seed) are derived from ``status``,
+    as SciPy's ``OptimizeResult`` has them.
     """
 
     x: torch.Tensor
@@ -88,5 +128,24 @@ class OptimizeResult:
         """bool ``[B]``: stopped by a tolerance test (gradient or change)."""
         return self.status <= 1
 
+    @property
+    def success(self) -> torch.Tensor:
+        """bool ``[B]``, SciPy's name for :attr:`converged`."""
+        return self.converged
+
+    @property
+    def message(self) -> list[str]:
+        """Why each seed stopped, one line per seed (:data:`STATUS_MESSAGES`)."""
+        return [STATUS_MESSAGES[s] if 0 <= s < len(STATUS) else _status_name(s) for s in self.status.tolist()]
+
     def status_names(self) -> list[str]:
         return [STATUS[int(s)] for s in self.status.tolist()]
+
+    def __repr__(self) -> str:
+        shape = "x".join(str(d) for d in self.x.shape)
+        counts = Counter(_status_name(s) for s in self.status.tolist())
+        status = ", ".join(f"{name}: {k}" for name, k in sorted(counts.items(), key=lambda kv: STATUS.index(kv[0]) if kv[0] in STATUS else len(STATUS)))
+        b = self.status.numel()
+        nit = f"{self.nit.double().mean().item():.1f}" if b else "-"
+        dtype = str(self.x.dtype).removeprefix("torch.")
+        return f"OptimizeResult(x: {shape} {dtype} on {self.x.device}, success {int(self.success.sum())}/{b}, status {{{status}}}, mean nit {nit})"

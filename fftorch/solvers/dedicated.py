@@ -1,4 +1,4 @@
-"""The dedicated solver (MATH.md section 6): relax to unit vectors, one linear solve, normalise.
+"""The dedicated solver (``docs/dedicated.md``): relax to unit vectors, one linear solve, normalise.
 
 With ``v_i = (cos 4 theta_i, sin 4 theta_i)`` the energy is ``v^T L v`` (``L`` the graph Laplacian).
 Dropping ``|v_i| = 1`` leaves the linear system ``L_II v_I = -L_IB v_B`` (free nodes ``I``, fixed
@@ -6,6 +6,9 @@ nodes ``B``), solved here by a sparse LU factorisation (SciPy's SuperLU) in floa
 components as two right-hand sides. Then ``theta_i = atan2(v_i) / 4``; no division by ``|v_i|`` is
 made, so nodes where the relaxed vector nearly vanishes (at singularities) keep a well-defined
 angle (``atan2(0, 0) = 0``), and ``norm`` reports ``|v_i|`` so callers can see them.
+
+It takes no start and no seed: ``SOLVERS["dedicated"]`` is registered with ``seeded=False``, and
+:func:`fftorch.solve` repeats its one field for every seed asked.
 """
 
 from __future__ import annotations

@@ -3,15 +3,15 @@
 The algorithm is torch.optim.LBFGS's (two-loop recursion, pair acceptance ``y.s > 1e-10``,
 ``gamma = s.y / y.y``, first step ``min(1, 1/|g|_1) * lr``, the strong Wolfe line search with cubic
 interpolation, bracketing and zoom, the same stopping tests in the same order), but every quantity
-is per seed (LBFGS.md):
+is per seed (``docs/lbfgs.md`` sections 3 and 4):
 
 * history ``S, Y [m, W, n]`` as per-seed circular buffers (``count [W]``, ``head [W]``: a seed that
   skips a pair keeps its older pairs), ``rho [m, W]``, ``gamma [W]``; ``m = 0`` keeps no pair and
-  is gradient descent ``-gamma g`` with the same first step, line search and tests (``gd`` in
-  :mod:`fftorch.optimizers`);
-* the line search evaluates every seed's first trial at once; the seeds that need more trials go
-  through a masked state machine where each round evaluates only the seeds needing a trial point
-  and each seed takes its own branch;
+  is gradient descent ``-gamma g`` with the same first step, line search and tests (:func:`gd`,
+  ``SOLVERS["gd"]``);
+* the line search (:mod:`fftorch.solvers.line_search`) evaluates every seed's first trial at
+  once; the seeds that need more trials go through a masked state machine where each round
+  evaluates only the seeds needing a trial point and each seed takes its own branch;
 * step, evaluation and iteration counters, stopping tests and status are per seed;
 * a finished seed leaves the working set at once (it stops changing and costs nothing more) and
   the next queued seed takes its row, so ``chunk_size`` seeds are in flight until the queue is
@@ -21,29 +21,25 @@ No arithmetic on a row reads another row (reductions go through :func:`fftorch._
 on the CPU a seed gives bitwise the same run alone as inside any batch, and the result does not
 depend on ``chunk_size``. Line-search scalars (energies, ``g.d``, steps) are float64 whatever the
 field dtype.
+
+:func:`lbfgs` takes any row-wise objective; :func:`lbfgs_field` and :func:`gd` run it on the
+frame-field energy with the registry's interface (:mod:`fftorch.solvers.registry`).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import torch
 
 from fftorch._rows import rowamax, rowdot, rowsum
-from fftorch.solvers.base import STATUS, LBFGSOptions, OptimizeResult
+from fftorch.solvers._common import check_inputs, check_params
+from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
+from fftorch.solvers.line_search import strong_wolfe, where_rows
+from fftorch.solvers.objective import field_objective
 
-__all__ = ["lbfgs", "auto_chunk_size"]
-
-C1, C2 = 1e-4, 0.9  # strong Wolfe constants (torch.optim.LBFGS's)
-LS_TOLERANCE_CHANGE = 1e-9  # torch's line search uses its own default, not the optimizer's
-
-RUNNING = -1
-GRAD, CHANGE, MAX_ITER, MAX_EVAL, LS_FAILED, NON_FINITE = (
-    STATUS.index(name) for name in ("converged_grad", "converged_change", "max_iter", "max_eval", "line_search_failed", "non_finite")
-)
-
-# line-search phases
-BRACKET, ZOOM, FINISHED = 0, 1, 2
+__all__ = ["lbfgs", "auto_chunk_size", "lbfgs_field", "gd", "LBFGS_PARAMS", "GD_PARAMS"]
 
 CACHE_BYTES = 16 * 2**20  # history budget of the CPU working set (scripts/bench_lbfgs.py --section chunks)
 
@@ -68,20 +64,25 @@ def lbfgs(
     progress: bool = False,
     desc: str = "lbfgs",
 ) -> OptimizeResult:
-    """Minimise ``B`` independent problems with per-seed L-BFGS.
+    """Minimise ``B`` independent problems with per-seed L-BFGS (``docs/lbfgs.md`` section 4).
 
     Args:
-        objective: ``f(x [k, n]) -> (fun [k], grad [k, n])`` for any subset of rows; rows must not
-            interact (row ``r`` of the output depends on row ``r`` of the input only).
+        objective: ``f(x [k, n]) -> (fun [k], grad [k, n])`` for any subset of rows, or
+            ``f(x [k, n]) -> fun [k]`` (a tensor, not a tuple): the losses only, differentiable
+            with respect to ``x``, whose gradients are then taken by autograd
+            (``torch.autograd.grad(fun.sum(), x)``). Either way rows must not interact (row ``r``
+            of the output depends on row ``r`` of the input only). The form is recognised on the
+            first evaluation (for the losses-only form that one is evaluated again, with
+            ``x.requires_grad``).
         x0: ``[B, n]`` starting points (float32 or float64, any device).
-        options: :class:`~fftorch.optim.LBFGSOptions`.
+        options: :class:`~fftorch.solvers.base.LBFGSOptions`.
         chunk_size: how many seeds are in flight at once (the working set; a finished seed's
             place goes to the next queued seed); ``"auto"`` picks a cache-sized working set on the
             CPU and the whole batch on a GPU, ``None`` the whole batch. Results do not depend on it.
         progress: show a tqdm bar (iterations, active seeds, best/median energy).
 
     Returns:
-        :class:`~fftorch.optim.OptimizeResult` with per-seed ``x, fun, grad_norm, nit, nfev, status``.
+        :class:`~fftorch.solvers.base.OptimizeResult` with per-seed ``x, fun, grad_norm, nit, nfev, status``.
     """
     if not isinstance(x0, torch.Tensor) or x0.dim() != 2 or not x0.is_floating_point():
         raise ValueError(f"x0 must be a floating point tensor [B, n], got {getattr(x0, 'shape', type(x0))}")
@@ -122,22 +123,18 @@ class _Progress:
         self.bar.close()
 
 
-def _cubic_interpolate(x1, f1, g1, x2, f2, g2, lo, hi):
-    """torch.optim.lbfgs._cubic_interpolate, elementwise over seeds (float64 tensors)."""
-    d1 = g1 + g2 - 3 * (f1 - f2) / (x1 - x2)
-    d2_square = d1**2 - g1 * g2
-    d2 = d2_square.clamp(min=0).sqrt()
-    fwd = x2 - (x2 - x1) * ((g2 + d2 - d1) / (g2 - g1 + 2 * d2))
-    bwd = x1 - (x1 - x2) * ((g1 + d2 - d1) / (g1 - g2 + 2 * d2))
-    min_pos = torch.where(x1 <= x2, fwd, bwd)
-    # Python's min(max(min_pos, lo), hi): max keeps its first argument unless the second is larger
-    clamped = torch.where(lo > min_pos, lo, min_pos)
-    clamped = torch.where(hi < clamped, hi, clamped)
-    return torch.where(d2_square >= 0, clamped, (lo + hi) / 2.0)
-
-
-def _where_rows(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.where(mask.view(-1, *([1] * (a.dim() - 1))), a, b)
+def _autograd_evaluate(objective, x: torch.Tensor):
+    """``(fun, grad)`` of an objective that returns the losses ``fun [k]`` only: ``grad`` is
+    ``d(fun.sum())/dx``, which is each row's own gradient because rows do not interact."""
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        fun = objective(xg)
+        if not isinstance(fun, torch.Tensor) or fun.shape != (x.shape[0],):
+            raise ValueError(f"objective must return fun [{x.shape[0]}] (one loss per row), got {list(getattr(fun, 'shape', [type(fun).__name__]))}")
+        if not fun.requires_grad:
+            raise ValueError("objective returned losses that do not depend on x through autograd: return (fun, grad), or compute fun from x with torch operations")
+        (grad,) = torch.autograd.grad(fun.sum(), xg)
+    return fun.detach(), grad
 
 
 class _Run:
@@ -156,6 +153,7 @@ class _Run:
 
     def __init__(self, objective, x0: torch.Tensor, opt: LBFGSOptions, capacity: int, bar: _Progress | None):
         self.objective = objective
+        self.autograd = False  # set on the first evaluation if the objective returns losses only
         self.opt = opt
         self.bar = bar
         self.x0 = x0.detach()
@@ -195,7 +193,15 @@ class _Run:
 
     # -- evaluation ---------------------------------------------------------------------------
     def _evaluate(self, x: torch.Tensor):
-        f, g = self.objective(x)
+        if self.autograd:
+            f, g = _autograd_evaluate(self.objective, x)
+        else:
+            out = self.objective(x)
+            if isinstance(out, torch.Tensor):  # the losses only: gradients by autograd from now on
+                self.autograd = True
+                f, g = _autograd_evaluate(self.objective, x)
+            else:
+                f, g = out
         if f.shape != (x.shape[0],) or g.shape != x.shape:
             raise ValueError(f"objective must return fun [{x.shape[0]}] and grad {list(x.shape)}, got {list(f.shape)} and {list(g.shape)}")
         return f.detach().to(torch.float64), g.detach().to(self.dtype)
@@ -314,8 +320,8 @@ class _Run:
         else:
             ar = torch.arange(self.rows.numel(), device=self.device)
             slot = self.head  # [W] where each row's new pair goes (its oldest slot when full)
-            self.S[slot, ar] = _where_rows(accept, s, self.S[slot, ar])
-            self.Y[slot, ar] = _where_rows(accept, y, self.Y[slot, ar])
+            self.S[slot, ar] = where_rows(accept, s, self.S[slot, ar])
+            self.Y[slot, ar] = where_rows(accept, y, self.Y[slot, ar])
             self.rho[slot, ar] = torch.where(accept, 1.0 / ys, self.rho[slot, ar])
             self.head = (self.head + step) % m
             self.uniform = False
@@ -344,13 +350,13 @@ class _Run:
         for s_k, y_k, rho_k, valid in pairs:
             a_k = rowdot(s_k, q) * rho_k
             q_new = torch.addcmul(q, a_k[:, None], y_k, value=-1)  # fused; both paths use it
-            q = q_new if valid is None else _where_rows(valid, q_new, q)
+            q = q_new if valid is None else where_rows(valid, q_new, q)
             al.append(a_k)
         r = q * self.gamma[:, None]
         for (s_k, y_k, rho_k, valid), a_k in zip(reversed(pairs), reversed(al)):
             be = rowdot(y_k, r) * rho_k
             r_new = torch.addcmul(r, (a_k - be)[:, None], s_k)
-            r = r_new if valid is None else _where_rows(valid, r_new, r)
+            r = r_new if valid is None else where_rows(valid, r_new, r)
         return r
 
     def _iterate(self) -> torch.Tensor:
@@ -371,7 +377,8 @@ class _Run:
         live = ~no_descent
         ls_failed = torch.zeros_like(live)
         if opt.line_search == "strong_wolfe":
-            t, f_new, g_new, evals, ls_failed = self._line_search(live, gtd)
+            max_ls = opt.eval_limit - self.nfev
+            t, f_new, g_new, evals, ls_failed = strong_wolfe(self._evaluate_rows, self.x, self.d, self.f, self.g, self.t, gtd, live, max_ls)
             self.t = torch.where(live, t, self.t)
             self.nfev = self.nfev + evals
         else:
@@ -381,7 +388,7 @@ class _Run:
             self._evaluate_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, f_new, g_new)
             self.nfev = self.nfev + (live & (self.nit != opt.max_iter)).to(torch.int64)
         # rows that did not step keep x exactly (even where d is not finite)
-        self.x = _where_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
+        self.x = where_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
         self.f = torch.where(live, f_new, self.f)
         self.g = g_new  # equals the old g on rows that were not evaluated
         # stopping tests, in torch's order, for rows that took a step
@@ -404,138 +411,50 @@ class _Run:
         finite = torch.isfinite(self.f) & torch.isfinite(gmax)  # amax propagates NaN and inf
         return torch.where(finite, status, NON_FINITE)
 
-    # -- strong Wolfe line search ------------------------------------------------------------------
-    def _line_search(self, live: torch.Tensor, gtd: torch.Tensor):
-        """Strong Wolfe line search for every live row; returns (t, f, g, evaluations, failed).
 
-        The first trial is evaluated for all live rows at once. Rows whose first trial satisfies
-        the strong Wolfe conditions (most of them, on this energy) are done; the others continue in
-        :func:`_wolfe_machine` on a compacted sub-batch.
-        """
-        x, d, f, g, t = self.x, self.d, self.f, self.g, self.t
-        f_new, g_new = f.clone(), g.clone()
-        self._evaluate_rows(live, x + t.to(self.dtype)[:, None] * d, f_new, g_new)
-        gtd_new = rowdot(g_new, d).double()
-        max_ls = self.opt.eval_limit - self.nfev
-        done = (max_ls > 0) & ~(f_new > (f + C1 * t * gtd)) & (gtd_new.abs() <= -C2 * gtd)
-        evals = live.to(torch.int64)
-        failed = torch.zeros_like(live)
-        rest = torch.nonzero(live & ~done).reshape(-1)  # host sync
-        if rest.numel():
-            sel = lambda v: v.index_select(0, rest)  # noqa: E731
-            t_r, f_r, g_r, ev_r, fail_r = _wolfe_machine(
-                self._evaluate_rows, sel(x), sel(d), sel(f), sel(g), sel(gtd), sel(t), sel(max_ls), sel(f_new), sel(g_new), sel(gtd_new)
-            )
-            t = t.index_copy(0, rest, t_r)
-            f_new = f_new.index_copy(0, rest, f_r)
-            g_new = g_new.index_copy(0, rest, g_r)
-            evals = evals.index_add(0, rest, ev_r)
-            failed = failed.index_copy(0, rest, fail_r)
-        return t, f_new, g_new, evals, failed
+# -- the registry's entries: the frame-field energy of the free angles --------------------------------
+#: Parameters of :func:`lbfgs_field` and :func:`gd` (neither changes a result).
+LBFGS_PARAMS = dict(chunk_size="auto", progress=False)
+GD_PARAMS = dict(chunk_size="auto", progress=False)
 
 
-def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_new):
-    """torch.optim.lbfgs._strong_wolfe as a masked state machine over rows.
+def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """The batched per-seed L-BFGS (:func:`lbfgs`) on the frame-field energy, torch path.
 
-    Every row has evaluated its first trial ``t`` (``f_new, g_new, gtd_new``). Each round, rows take
-    their own branch (bracketing, then zoom); the rows that need a new trial point are evaluated
-    together. Returns ``(t, f, g, extra evaluations, failed)`` per row; ``failed`` marks rows whose
-    search ended on the start point (step 0: no trial was better).
+    Params:
+        chunk_size: seeds in flight (default ``"auto"``; results do not depend on it).
+        progress: a tqdm bar (default False).
+
+    Uses every field of ``options`` (history 10, strong Wolfe, ``max_iter`` 2000 by default). The
+    native C implementation of the same algorithm is :func:`fftorch.solvers.native.lbfgs_field`.
     """
-    w, dt, dev = x.shape[0], x.dtype, x.device
-    n = x.shape[1]
-    f64 = dict(dtype=torch.float64, device=dev)
-    d_norm = rowamax(d)
-    f_new, g_new = f_new.clone(), g_new.clone()
-    evals = torch.zeros(w, dtype=torch.int64, device=dev)
-    ls_iter = torch.zeros(w, dtype=torch.int64, device=dev)
-    t_prev, f_prev, gtd_prev = torch.zeros(w, **f64), f.clone(), gtd.clone()
-    g_prev = g.clone()
-    br_t = torch.zeros(w, 2, **f64)  # bracket steps
-    br_f = torch.zeros(w, 2, **f64)
-    br_gtd = torch.zeros(w, 2, **f64)
-    br_g = torch.zeros(w, 2, n, dtype=dt, device=dev)
-    low = torch.zeros(w, dtype=torch.int64, device=dev)
-    phase = torch.full((w,), BRACKET, dtype=torch.int64, device=dev)
-    insuf = torch.zeros(w, dtype=torch.bool, device=dev)
-    fresh = torch.ones(w, dtype=torch.bool, device=dev)  # rows holding an unprocessed evaluation
-    ar = torch.arange(w, device=dev)
-    while True:
-        # ---- bracketing phase, rows with a fresh evaluation ------------------------------------
-        br = fresh & (phase == BRACKET)
-        exhausted = br & (ls_iter >= max_ls)
-        armijo_fail = (f_new > (f + C1 * t * gtd)) | ((ls_iter > 1) & (f_new >= f_prev))
-        to_zoom_a = br & ~exhausted & armijo_fail
-        wolfe = br & ~exhausted & ~armijo_fail & (gtd_new.abs() <= -C2 * gtd)
-        to_zoom_c = br & ~exhausted & ~armijo_fail & ~wolfe & (gtd_new >= 0)
-        extrapolate = br & ~exhausted & ~armijo_fail & ~wolfe & ~to_zoom_c
-        to_zoom = to_zoom_a | to_zoom_c
-        # bracket [t_prev, t] for zoom; [t] for Wolfe; [0, t] when exhausted
-        set_pair = to_zoom | exhausted
-        b0_t = torch.where(exhausted, torch.zeros_like(t), t_prev)
-        b0_f = torch.where(exhausted, f, f_prev)
-        b0_g = _where_rows(exhausted, g, g_prev)
-        br_t = torch.where(set_pair[:, None], torch.stack([b0_t, t], 1), torch.where(wolfe[:, None], t[:, None].expand(-1, 2), br_t))
-        br_f = torch.where(set_pair[:, None], torch.stack([b0_f, f_new], 1), torch.where(wolfe[:, None], f_new[:, None].expand(-1, 2), br_f))
-        br_gtd = torch.where(to_zoom[:, None], torch.stack([gtd_prev, gtd_new], 1), br_gtd)
-        br_g = torch.where(
-            set_pair[:, None, None],
-            torch.stack([b0_g, g_new], 1),
-            torch.where(wolfe[:, None, None], g_new[:, None, :].expand(-1, 2, -1), br_g),
-        )
-        low = torch.where(set_pair, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), torch.where(wolfe, 0, low))
-        phase = torch.where(to_zoom, ZOOM, torch.where(wolfe | exhausted, FINISHED, phase))
-        # extrapolation: a new trial step
-        min_step = t + 0.01 * (t - t_prev)
-        max_step = t * 10
-        t_ext = _cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
-        t_prev = torch.where(extrapolate, t, t_prev)
-        f_prev = torch.where(extrapolate, f_new, f_prev)
-        g_prev = _where_rows(extrapolate, g_new, g_prev)
-        gtd_prev = torch.where(extrapolate, gtd_new, gtd_prev)
-        t = torch.where(extrapolate, t_ext, t)
+    options = check_inputs(graph, x0, options)
+    p = check_params("lbfgs", LBFGS_PARAMS, params)
+    objective, _ = field_objective(graph)
+    return lbfgs(objective, x0, options, chunk_size=p["chunk_size"], progress=p["progress"])
 
-        # ---- zoom phase, rows with a fresh evaluation of a zoom trial --------------------------
-        zr = fresh & (phase == ZOOM) & ~to_zoom  # rows that were already zooming
-        high = 1 - low
-        worse = zr & ((f_new > (f + C1 * t * gtd)) | (f_new >= br_f[ar, low]))
-        better = zr & ~worse
-        wolfe_z = better & (gtd_new.abs() <= -C2 * gtd)
-        swap = better & ~wolfe_z & (gtd_new * (br_t[ar, high] - br_t[ar, low]) >= 0)
-        # worse: the trial replaces the high end; better: the trial becomes the low end, and with
-        # swap the old low end first moves to the high end
-        hsel = torch.stack([high == 0, high == 1], 1)  # [W, 2] the high slot
-        from_low = swap[:, None] & hsel
-        from_trial = (worse[:, None] & hsel) | (better[:, None] & ~hsel)
-        br_t = torch.where(from_low, br_t[ar, low][:, None], torch.where(from_trial, t[:, None], br_t))
-        br_f = torch.where(from_low, br_f[ar, low][:, None], torch.where(from_trial, f_new[:, None], br_f))
-        br_gtd = torch.where(from_low, br_gtd[ar, low][:, None], torch.where(from_trial, gtd_new[:, None], br_gtd))
-        br_g = torch.where(from_low[..., None], br_g[ar, low][:, None, :], torch.where(from_trial[..., None], g_new[:, None, :], br_g))
-        low = torch.where(worse, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), low)
-        phase = torch.where(wolfe_z, FINISHED, phase)
 
-        # ---- zoom loop head: next trial point or stop ------------------------------------------
-        zoom = phase == ZOOM
-        stop = zoom & ((ls_iter >= max_ls) | ((br_t[:, 1] - br_t[:, 0]).abs() * d_norm < LS_TOLERANCE_CHANGE))
-        phase = torch.where(stop, FINISHED, phase)
-        zoom = zoom & ~stop
-        lo_t, hi_t = br_t.amin(dim=1), br_t.amax(dim=1)
-        t_z = _cubic_interpolate(br_t[:, 0], br_f[:, 0], br_gtd[:, 0], br_t[:, 1], br_f[:, 1], br_gtd[:, 1], lo_t, hi_t)
-        eps = 0.1 * (hi_t - lo_t)
-        near = torch.minimum(hi_t - t_z, t_z - lo_t) < eps
-        jump = near & (insuf | (t_z >= hi_t) | (t_z <= lo_t))
-        t_j = torch.where((t_z - hi_t).abs() < (t_z - lo_t).abs(), hi_t - eps, lo_t + eps)
-        t_z = torch.where(jump, t_j, t_z)
-        insuf = torch.where(zoom, near & ~jump, insuf)
-        t = torch.where(zoom, t_z, t)
+def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """Gradient descent with the batched L-BFGS's strong Wolfe line search: L-BFGS with ``m = 0``.
 
-        # ---- evaluate the rows that need a new trial point -------------------------------------
-        need = extrapolate | zoom
-        fresh = need
-        if evaluate_rows(need, x + t.to(dt)[:, None] * d, f_new, g_new) == 0:
-            break
-        gtd_new = torch.where(need, rowdot(g_new, d).double(), gtd_new)
-        evals = evals + need.to(torch.int64)
-        ls_iter = ls_iter + need.to(torch.int64)
-    t_out = br_t[ar, low]
-    return t_out, br_f[ar, low], br_g[ar, low], evals, t_out == 0  # failed: no better point than the start
+    The direction is ``-gamma g`` with ``gamma = s.y / y.y`` of the last step whose pair passes
+    L-BFGS's acceptance test ``y.s > 1e-10`` (1 before the first), the first step
+    ``min(1, 1 / |g|_1) * lr`` and later trial steps ``lr``, the strong Wolfe line search, the
+    stopping tests and statuses are exactly :func:`lbfgs`'s (this *is*
+    ``lbfgs(objective, x0, replace(options, history_size=0))``). ``gamma`` is the
+    Barzilai-Borwein scaling, so this is a BB-scaled gradient descent with a Wolfe safeguard.
+
+    Params:
+        chunk_size: seeds in flight (default ``"auto"``; results do not depend on it).
+        progress: a tqdm bar (default False).
+
+    Measured on ``duck.obj`` (8 random starts, default options): it converges (every seed by the
+    energy-change test) in 285-569 iterations on the primal graph and 334-631 on the dual one,
+    about twice L-BFGS's (173-316, 174-195), at 1.4 evaluations per iteration (L-BFGS: 1.1).
+
+    Uses every field of ``options`` except ``history_size`` (forced to 0).
+    """
+    options = check_inputs(graph, x0, options)
+    p = check_params("gd", GD_PARAMS, params)
+    objective, _ = field_objective(graph)
+    return lbfgs(objective, x0, replace(options, history_size=0), chunk_size=p["chunk_size"], progress=p["progress"], desc="gd")

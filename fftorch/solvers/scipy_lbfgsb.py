@@ -2,10 +2,10 @@
 
 This is the baseline a user would reach for: one ``scipy.optimize.minimize(method="L-BFGS-B")``
 per seed, in float64, on the energy and gradient computed with ``np.sin`` per edge and two
-``np.bincount`` scatters. ``scripts/scipy_baseline.py`` and ``OPTIMIZERS["scipy-lbfgsb"]``
-(:mod:`fftorch.optimizers`) both run it from here.
+``np.bincount`` scatters. ``scripts/scipy_baseline.py`` (:func:`scipy_lbfgsb_runs`) and
+``SOLVERS["scipy-lbfgsb"]`` (:func:`scipy_lbfgsb`) both run it from here.
 
-SciPy's stopping rule (:data:`SCIPY_STOPPING`) is its own, not :class:`~fftorch.optim.LBFGSOptions`':
+SciPy's stopping rule (:data:`SCIPY_STOPPING`) is its own, not :class:`~fftorch.solvers.base.LBFGSOptions`':
 ``ftol`` on the relative energy reduction, ``gtol`` on the largest gradient entry, ``maxls`` line
 search steps (Moré-Thuente, ``c1 = 1e-3``).
 """
@@ -13,14 +13,19 @@ search steps (Moré-Thuente, ``c1 = 1e-3``).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from fftorch.graph import Graph
-from fftorch.solvers.base import STATUS
+from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
+from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
 
-__all__ = ["SCIPY_STOPPING", "numpy_objective", "scipy_lbfgsb_runs", "scipy_status"]
+__all__ = ["SCIPY_STOPPING", "SCIPY_PARAMS", "numpy_objective", "scipy_lbfgsb", "scipy_lbfgsb_runs", "scipy_status"]
 
 #: SciPy's default stopping rule for L-BFGS-B (what ``scripts/scipy_baseline.py`` has always used).
 SCIPY_STOPPING = dict(ftol=2.2e-9, gtol=1e-5, maxls=20)
+
+#: Parameters of :func:`scipy_lbfgsb` and their defaults (SciPy's stopping rule).
+SCIPY_PARAMS = dict(SCIPY_STOPPING)
 
 
 def numpy_objective(graph: Graph):
@@ -69,7 +74,7 @@ def scipy_lbfgsb_runs(graph: Graph, x0: np.ndarray, *, history: int = 10, max_it
 
 
 def scipy_status(result, fun: float, grad: np.ndarray) -> int:
-    """Index into :data:`fftorch.optim.STATUS` for a SciPy L-BFGS-B result.
+    """Index into :data:`fftorch.solvers.base.STATUS` for a SciPy L-BFGS-B result.
 
     Non-finite final energy or gradient: ``non_finite``; "projected gradient <= pgtol" (or
     "sufficiently small"): ``converged_grad``; "relative reduction of f <= factr*epsmch":
@@ -78,14 +83,57 @@ def scipy_status(result, fun: float, grad: np.ndarray) -> int:
     ``line_search_failed``. Messages are matched with or without underscores (older SciPy).
     """
     if not (np.isfinite(fun) and np.all(np.isfinite(grad))):
-        return STATUS.index("non_finite")
+        return NON_FINITE
     msg = str(result.message).upper().replace("_", " ")
     if "PROJECTED GRADIENT" in msg:
-        return STATUS.index("converged_grad")
+        return GRAD
     if "REDUCTION OF F" in msg:
-        return STATUS.index("converged_change")
+        return CHANGE
     if "ITERATIONS" in msg:
-        return STATUS.index("max_iter")
+        return MAX_ITER
     if "EVALUATIONS" in msg:
-        return STATUS.index("max_eval")
-    return STATUS.index("line_search_failed")
+        return MAX_EVAL
+    return LS_FAILED
+
+
+def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """SciPy's L-BFGS-B, one seed at a time, on the vectorised NumPy energy (:func:`numpy_objective`).
+
+    The external reference: ``maxcor = options.history_size``, ``maxiter = options.max_iter`` and
+    SciPy's own stopping rule, the one ``scripts/scipy_baseline.py`` uses (``ftol`` on the relative
+    energy reduction, ``gtol`` on ``max |grad|``, ``maxls`` line-search steps; ``maxfun`` SciPy's
+    15000). Runs in float64 on the CPU whatever ``x0``'s dtype and device; ``x`` comes back in
+    ``x0``'s, ``fun``/``grad_norm`` are of SciPy's float64 solution. SciPy's outcome maps to a
+    status by :func:`scipy_status` (``converged_grad``, ``converged_change``,
+    ``max_iter``, ``max_eval``, else ``line_search_failed``; ``non_finite``). Seeds are
+    independent by construction.
+
+    Params:
+        ftol: default 2.2e-9 (SciPy's).
+        gtol: default 1e-5 (SciPy's; compare ``options.tolerance_grad`` = 1e-7 of the others).
+        maxls: default 20 (SciPy's).
+
+    Uses ``options.history_size`` (>= 1) and ``options.max_iter``.
+    """
+    options = check_inputs(graph, x0, options)
+    p = check_params("scipy-lbfgsb", SCIPY_PARAMS, params)
+    if options.history_size < 1:
+        raise ValueError(f"scipy-lbfgsb: L-BFGS-B needs history_size (maxcor) >= 1, got {options.history_size}")
+    stopping = dict(
+        ftol=non_negative("scipy-lbfgsb", "ftol", p["ftol"]),
+        gtol=non_negative("scipy-lbfgsb", "gtol", p["gtol"]),
+        maxls=positive_int("scipy-lbfgsb", "maxls", p["maxls"]),
+    )
+    x_np = x0.detach().cpu().double().numpy()
+    runs = scipy_lbfgsb_runs(graph, x_np, history=options.history_size, max_iter=options.max_iter, **stopping)
+    final = [(float(r.fun), r.jac) for r in runs]  # SciPy's fun and jac are those of r.x
+    f64 = dict(dtype=torch.float64, device=x0.device)
+    i64 = dict(dtype=torch.int64, device=x0.device)
+    return OptimizeResult(
+        x=torch.from_numpy(np.stack([r.x for r in runs])).to(dtype=x0.dtype, device=x0.device),
+        fun=torch.tensor([f for f, _ in final], **f64),
+        grad_norm=torch.tensor([np.abs(gr).max(initial=0.0) for _, gr in final], **f64),
+        nit=torch.tensor([r.nit for r in runs], **i64),
+        nfev=torch.tensor([r.nfev for r in runs], **i64),
+        status=torch.tensor([scipy_status(r, f, gr) for r, (f, gr) in zip(runs, final)], **i64),
+    )

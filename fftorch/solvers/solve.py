@@ -1,4 +1,5 @@
-"""One call from a graph to solved fields: :func:`solve` runs a method from an initialisation."""
+"""One call from a graph to solved fields: :func:`solve` runs any method of the registry
+(:data:`fftorch.solvers.registry.SOLVERS`) from an initialisation, the one dispatcher of the package."""
 
 from __future__ import annotations
 
@@ -7,28 +8,28 @@ from typing import Iterable
 
 import torch
 
-from fftorch.solvers.dedicated import solve_dedicated
 from fftorch.energy import energy
 from fftorch.graph import Graph
 from fftorch.init import INITS, _seeds_list, initial_field
 from fftorch.solvers import native as _native
-from fftorch.solvers.lbfgs import lbfgs
 from fftorch.solvers.base import LBFGSOptions
 from fftorch.solvers.objective import field_objective
-from fftorch.solvers.torch_lbfgs import torch_lbfgs
+from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
 from fftorch.topology import Singularities, singularities, twist
 
 __all__ = ["METHODS", "BACKENDS", "SolveResult", "solve"]
 
+#: Every method :func:`solve` runs: the names of :data:`fftorch.solvers.registry.SOLVERS`.
 #: ``lbfgs``: batched L-BFGS with per-seed state (:func:`fftorch.lbfgs`); ``torch-lbfgs``: ONE
 #: torch.optim.LBFGS over the stacked ``[B, n]`` seeds (coupled; per-seed with ``B = 1``);
-#: ``torch-lbfgs-seedwise``: torch.optim.LBFGS run seed by seed (the slow reference).
-METHODS = ("dedicated", "lbfgs", "torch-lbfgs", "torch-lbfgs-seedwise")
+#: ``torch-lbfgs-seedwise``: torch.optim.LBFGS run seed by seed (the slow reference); the others
+#: are described in :mod:`fftorch.solvers.registry`.
+METHODS = tuple(SOLVERS)
 
-#: Backends of method ``lbfgs``: ``torch`` is :func:`fftorch.lbfgs` (any device); ``native`` the C
-#: implementation of the same algorithm on the frame-field energy (:mod:`fftorch._native`, CPU,
-#: float64/float32, OpenMP over seeds); ``auto`` takes ``native`` where it applies and is built,
-#: else ``torch``.
+#: Backends of the methods with a native implementation (``lbfgs``): ``torch`` is
+#: :func:`fftorch.lbfgs` (any device); ``native`` the C implementation of the same algorithm on the
+#: frame-field energy (:mod:`fftorch.solvers.native`, CPU, float64/float32, OpenMP over seeds);
+#: ``auto`` takes ``native`` where it applies and is built, else ``torch``.
 BACKENDS = ("auto", "torch", "native")
 
 
@@ -37,14 +38,19 @@ class SolveResult:
     """Solved fields for a batch of seeds on one graph.
 
     Attributes:
+        method: the method's name (:data:`METHODS`).
+        init: the initialisation (``None`` for a method that takes none: ``dedicated``).
         theta: ``[B, N]`` angles (radians, node order of the graph).
         seeds: long ``[B]``.
         energy: ``[B]``.
         iterations, evaluations: long ``[B]`` (0 and 0 for ``dedicated``).
-        status: list of ``B`` status names (see :data:`fftorch.optim.STATUS`; ``"solved"`` for dedicated).
+        status: list of ``B`` status names (:data:`fftorch.solvers.base.STATUS`; ``"solved"`` for
+            dedicated).
         converged: bool ``[B]``.
         singularities: the :class:`~fftorch.topology.Singularities` of the final fields.
         twist: long ``[B, H]`` per-hole twists.
+        backend: the backend that ran, ``"native"`` or ``"torch"``, for a method with a backend
+            choice (``lbfgs``); ``None`` for the others.
     """
 
     method: str
@@ -58,68 +64,82 @@ class SolveResult:
     converged: torch.Tensor
     singularities: Singularities
     twist: torch.Tensor
+    backend: str | None = None
 
 
 def solve(
     graph: Graph,
     method: str = "lbfgs",
-    init: str = "random",
+    init: str | None = "random",
     seeds: int | Iterable[int] = 0,
     options: LBFGSOptions | None = None,
     *,
+    backend: str = "auto",
     chunk_size: int | None | str = "auto",
     progress: bool = False,
-    backend: str = "auto",
     threads: int | None = None,
+    **params,
 ) -> SolveResult:
-    """Solve the frame-field problem on ``graph`` for the given seeds.
+    """Solve the frame-field problem on ``graph`` for the given seeds, with any method.
 
     Args:
         graph: the graph (its dtype and device are used throughout).
-        method: one of :data:`METHODS`. ``"dedicated"`` ignores ``init`` and the seeds' values
-            (one identical row per seed).
-        init: one of :data:`fftorch.init.INITS` (for the L-BFGS methods).
+        method: one of :data:`METHODS` (the names of :data:`~fftorch.solvers.registry.SOLVERS`;
+            an unknown name raises a ValueError listing them). ``"dedicated"`` ignores ``init``
+            and the seeds' values (one identical row per seed).
+        init: one of :data:`fftorch.init.INITS`, the start of the seeded methods (``None`` is
+            accepted for ``dedicated``).
         seeds: an int or an iterable of non-negative ints.
-        options: :class:`~fftorch.optim.LBFGSOptions` (default settings when None).
-        chunk_size: seeds in flight at once for ``lbfgs`` with the torch backend (see
-            :func:`fftorch.lbfgs`; results do not depend on it).
-        progress: a tqdm progress bar for ``lbfgs``.
-        backend: one of :data:`BACKENDS`, for ``lbfgs``: ``"auto"`` runs the native C backend when
-            the graph is on the CPU, the dtype is float64/float32 and the library is built
-            (``fftorch._native.available()``), else the torch path; ``"native"`` insists (a
-            ValueError says why it cannot run); ``"torch"`` is :func:`fftorch.lbfgs`. Both run
-            the same algorithm; they differ by rounding only.
+        options: :class:`~fftorch.solvers.base.LBFGSOptions` (default settings when None); each
+            method reads the fields the registry's table names.
+        backend: one of :data:`BACKENDS`, for a method with a native implementation (``lbfgs``):
+            ``"auto"`` runs the native C backend when the graph is on the CPU, the dtype is
+            float64/float32 and the library is present or can be built now
+            (:func:`fftorch.solvers.native.auto_backend`), else the torch path, saying so once
+            on stderr; ``"native"`` insists (a ValueError says why it cannot run);
+            ``"torch"`` is the torch path. Both run the same algorithm; they differ by rounding
+            only. :attr:`SolveResult.backend` says which ran.
+        chunk_size: seeds in flight at once for ``lbfgs``/``gd`` on the torch path (see
+            :func:`fftorch.lbfgs`; results do not depend on it); other methods ignore it.
+        progress: a tqdm progress bar, for ``lbfgs``/``gd``; other methods ignore it.
         threads: CPU threads of the native backend (default ``torch.get_num_threads()``); results
             do not depend on it.
+        params: the method's own parameters (``SOLVERS[method].defaults``, e.g. ``lr``/``iters``
+            for ``adam``); an unknown one raises a ValueError naming the allowed ones.
     """
-    if method not in METHODS:
-        raise ValueError(f'Invalid method "{method}". Must be one of {set(METHODS)}')
+    solver = get_solver(method)
     if backend not in BACKENDS:
         raise ValueError(f'Invalid backend "{backend}". Must be one of {set(BACKENDS)}')
-    if backend == "native" and method != "lbfgs":
-        raise ValueError(f'backend "native" runs method "lbfgs" only, got method "{method}"')
-    if init not in INITS:
+    if backend == "native" and solver.native is None:
+        natives = " or ".join(f'"{name}"' for name, s in SOLVERS.items() if s.native is not None)
+        raise ValueError(f'backend "native" runs method {natives} only, got method "{method}"')
+    if not (init is None and not solver.seeded) and init not in INITS:
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
+    runtime = {k: v for k, v in dict(chunk_size=chunk_size, progress=progress).items() if k in solver.defaults}
+    unknown = sorted(set(params) - set(solver.defaults))  # chunk_size and progress are solve()'s own keywords
+    if unknown:
+        allowed = ", ".join(k for k in solver.defaults if k not in RUNTIME) or "none"
+        raise ValueError(f"{method}: unknown parameter(s) {', '.join(map(repr, unknown))}; allowed: {allowed}")
     seed_list = _seeds_list(seeds)
     b = len(seed_list)
     device = graph.device
-    zeros = torch.zeros(b, dtype=torch.int64, device=device)
-    if method == "dedicated":
-        theta = solve_dedicated(graph).theta.unsqueeze(0).repeat(b, 1)
+    used = None
+    if not solver.seeded:
+        theta = solver.fn(graph, **params).theta.unsqueeze(0).repeat(b, 1)
+        zeros = torch.zeros(b, dtype=torch.int64, device=device)
         iterations, evaluations, status = zeros, zeros.clone(), ["solved"] * b
         converged = torch.ones(b, dtype=torch.bool, device=device)
         init = None
     else:
-        options = options or LBFGSOptions()
         theta0 = initial_field(graph, init, seed_list)
-        objective, to_full = field_objective(graph)
+        _, to_full = field_objective(graph)
         x0 = theta0[:, graph.free_index]
-        if method == "lbfgs" and _use_native(backend, graph, x0.dtype):
-            res = _native.lbfgs_field(graph, x0, options, threads=threads, progress=progress)
-        elif method == "lbfgs":
-            res = lbfgs(objective, x0, options, chunk_size=chunk_size, progress=progress)
+        if solver.native is not None:
+            used = "native" if _use_native(backend, graph, x0.dtype) else "torch"
+        if used == "native":
+            res = solver.native(graph, x0, options or LBFGSOptions(), threads=threads, progress=progress, **params)
         else:
-            res = torch_lbfgs(objective, x0, options, stacked=method == "torch-lbfgs")
+            res = solver.fn(graph, x0, options, **params, **runtime)
         theta = to_full(res.x)
         iterations, evaluations, status, converged = res.nit, res.nfev, res.status_names(), res.converged
     return SolveResult(
@@ -134,23 +154,24 @@ def solve(
         converged=converged,
         singularities=singularities(theta, graph),
         twist=twist(theta, graph),
+        backend=used,
     )
 
 
 def _use_native(backend: str, graph: Graph, dtype: torch.dtype) -> bool:
-    """Whether ``lbfgs`` runs on the native backend; ``backend="native"`` raises when it cannot."""
+    """Whether a method with a native implementation runs it; ``backend="native"`` raises when it
+    cannot. ``"auto"`` is :func:`fftorch.solvers.native.auto_backend` (which builds the library on
+    the first native solve, and says once on stderr when it falls back to the torch path)."""
     if backend == "torch":
         return False
+    if backend == "auto":
+        return _native.auto_backend(graph, dtype) == "native"
     if graph.device.type != "cpu":
-        if backend == "native":
-            raise ValueError(f'backend "native" runs on the CPU; the graph is on {graph.device} (use backend "torch" or "auto")')
-        return False
+        raise ValueError(f'backend "native" runs on the CPU; the graph is on {graph.device} (use backend "torch" or "auto")')
     if dtype not in _native.DTYPES:
-        if backend == "native":
-            raise ValueError(f'backend "native" supports float64 and float32 fields, got {dtype}')
-        return False
-    if backend == "native":
-        if not _native.available():
-            raise ValueError(f'backend "native" is not available: {_native.unavailable_reason()}')
-        return True
-    return _native.available()
+        raise ValueError(f'backend "native" supports float64 and float32 fields, got {dtype}')
+    try:
+        _native.ensure_built()
+    except RuntimeError as exc:
+        raise ValueError(f'backend "native" is not available: {exc}') from None
+    return True

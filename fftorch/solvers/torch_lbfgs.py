@@ -2,7 +2,11 @@
 
 The torch defaults (20 iterations, no line search) stop far from a minimum, so every setting comes
 from :class:`~fftorch.solvers.base.LBFGSOptions`. Stacking ``B`` seeds into one parameter couples
-them (one step length, one history, one stopping test): see ``docs/lbfgs.md``.
+them (one step length, one history, one stopping test): see ``docs/lbfgs.md`` section 2.
+
+:func:`torch_lbfgs` takes any objective; :func:`torch_lbfgs_field` (one stack, ``SOLVERS["torch-lbfgs"]``)
+and :func:`torch_lbfgs_seedwise_field` (``SOLVERS["torch-lbfgs-seedwise"]``) run it on the frame-field
+energy with the registry's interface (:mod:`fftorch.solvers.registry`).
 """
 
 from __future__ import annotations
@@ -11,9 +15,11 @@ from dataclasses import fields
 
 import torch
 
-from fftorch.solvers.base import LBFGSOptions, OptimizeResult
+from fftorch.solvers._common import check_inputs, check_params, positive_int
+from fftorch.solvers.base import CHANGE, GRAD, MAX_EVAL, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
+from fftorch.solvers.objective import field_objective
 
-__all__ = ["torch_lbfgs"]
+__all__ = ["torch_lbfgs", "torch_lbfgs_field", "torch_lbfgs_seedwise_field", "TORCH_LBFGS_PARAMS", "SEEDWISE_PARAMS"]
 
 
 def torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(), *, stacked: bool = False) -> OptimizeResult:
@@ -26,14 +32,14 @@ def torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions = LBFGSOption
         stacked: False runs one torch.optim.LBFGS per seed (the honest reference). True runs ONE
             torch.optim.LBFGS on the whole ``[B, n]`` stack with the summed objective: seeds then
             share history, step length, line search and stopping tests, so they are coupled
-            (MATH.md section 8); the per-seed counters are then the shared ones.
+            (``docs/lbfgs.md`` section 2); the per-seed counters are then the shared ones.
     """
     if x0.dim() != 2:
         raise ValueError(f"x0 must be [B, n], got {list(x0.shape)}")
     if options.history_size < 1:
         raise ValueError(
             f"torch.optim.LBFGS needs history_size >= 1, got {options.history_size} "
-            '(history 0, gradient descent, runs in fftorch.lbfgs or fftorch.optimizers.OPTIMIZERS["gd"])'
+            '(history 0, gradient descent, runs in fftorch.lbfgs or fftorch.solvers.SOLVERS["gd"])'
         )
     if stacked:
         return _run_torch_lbfgs(objective, x0, options)
@@ -68,16 +74,58 @@ def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> Opti
     finite = bool(torch.isfinite(fun).all() and torch.isfinite(grad).all())
     # torch.optim.LBFGS does not say why it stopped: label in the order of its tests
     if not finite:
-        code = 5
+        code = NON_FINITE
     elif nit == 0 and gmax.max() <= options.tolerance_grad:
-        code = 0  # optimal at the start
+        code = GRAD  # optimal at the start
     elif nit >= options.max_iter:
-        code = 2
+        code = MAX_ITER
     elif nfev >= options.eval_limit:
-        code = 3
+        code = MAX_EVAL
     elif gmax.max() <= options.tolerance_grad:
-        code = 0
+        code = GRAD
     else:
-        code = 1
+        code = CHANGE
     full = lambda v: torch.full((b,), v, dtype=torch.int64, device=x.device)  # noqa: E731
     return OptimizeResult(x=x.detach(), fun=fun.detach(), grad_norm=gmax, nit=full(nit), nfev=full(nfev), status=full(code))
+
+
+# -- the registry's entries: the frame-field energy of the free angles --------------------------------
+#: Parameters of :func:`torch_lbfgs_field`: ``stack`` seeds per torch.optim.LBFGS (``None``: all).
+TORCH_LBFGS_PARAMS = dict(stack=None)
+SEEDWISE_PARAMS: dict = {}
+
+
+def torch_lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """ONE torch.optim.LBFGS over the stacked seeds of the frame-field energy (coupled seeds).
+
+    Params:
+        stack: seeds per torch.optim.LBFGS (default ``None``: all ``B`` seeds in one stack); with
+            ``stack=k`` the seeds are cut, in order, into consecutive stacks of ``k`` (the last may
+            be shorter), each run on its own: what a sweep's ``torch-lbfgs[stack=k]`` rows are. A
+            stack of one is the seed-by-seed reference.
+
+    Uses every field of ``options`` (``history_size >= 1``). The per-seed counters and status are
+    those of the seed's stack.
+    """
+    options = check_inputs(graph, x0, options)
+    p = check_params("torch-lbfgs", TORCH_LBFGS_PARAMS, params)
+    objective, _ = field_objective(graph)
+    stack = p["stack"]
+    if stack is None:
+        return torch_lbfgs(objective, x0, options, stacked=True)
+    stack = positive_int("torch-lbfgs", "stack", stack)
+    if stack >= x0.shape[0]:
+        return torch_lbfgs(objective, x0, options, stacked=True)
+    parts = [torch_lbfgs(objective, x0[k : k + stack], options, stacked=True) for k in range(0, x0.shape[0], stack)]  # loop over stacks
+    return OptimizeResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OptimizeResult)})
+
+
+def torch_lbfgs_seedwise_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """torch.optim.LBFGS seed by seed on the frame-field energy: the slow, honest reference.
+
+    No parameters; uses every field of ``options`` (``history_size >= 1``).
+    """
+    options = check_inputs(graph, x0, options)
+    check_params("torch-lbfgs-seedwise", SEEDWISE_PARAMS, params)
+    objective, _ = field_objective(graph)
+    return torch_lbfgs(objective, x0, options, stacked=False)

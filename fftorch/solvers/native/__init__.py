@@ -1,64 +1,75 @@
-"""Native CPU backend: the per-seed L-BFGS of :mod:`fftorch.batch_lbfgs` on the frame-field energy, in C.
+"""Native CPU backend: the per-seed L-BFGS of :func:`fftorch.solvers.lbfgs.lbfgs` on the frame-field energy, in C.
 
 ``lbfgs.c`` (beside this file, plain C, no torch headers) runs the algorithm of
 :func:`fftorch.lbfgs` (torch.optim.LBFGS's: two-loop recursion, pair acceptance ``y.s > 1e-10``,
 ``gamma = s.y / y.y``, first step ``min(1, 1/|g|_1) * lr``, strong Wolfe with torch's cubic
 interpolation, bracketing and zoom, or no line search, the same stopping tests in the same order
-and the status codes of :data:`fftorch.optim.STATUS`) for the energy of
-:func:`fftorch.field_objective`, one seed per OpenMP task: a seed's history stays in its
-thread's cache, and nothing it computes depends on the other seeds or on the thread count (a
-seed gives bitwise the same run alone, in any batch, with any number of threads).
+and the status codes of :data:`fftorch.solvers.base.STATUS`, checked when the library loads) for
+the energy of :func:`fftorch.field_objective`, one seed per OpenMP task: a seed's history stays
+in its thread's cache, and nothing it computes depends on the other seeds or on the thread count
+(a seed gives bitwise the same run alone, in any batch, with any number of threads).
+``docs/lbfgs.md`` (sections 5 and 6) describes the algorithm, the arithmetic and the status codes.
 
 What differs from the torch path is rounding only: dot products and the per-node gradient sums
 are added in another order, and each edge's ``sin``/``cos`` of the angle difference come from
 the nodes' ``sin``/``cos`` of ``2 theta`` (a vectorised polynomial within 2 ulp of libm, once
 per node) by the difference formulas; energies and gradients agree with
 :func:`fftorch.energy_and_grad` to 1e-16..1e-15 relative, and with a 30-digit reference to 1e-14
-where float64 angle differences round (huge angles). On the 1k-5k-node meshes of
-``../shared/meshes``, runs capped at 20-30 iterations take the same iterations, evaluations and
-statuses as :func:`fftorch.lbfgs` with iterates within 1e-10; over full runs (hundreds of
-iterations) the differences grow like between any two implementations of a non-convex descent
-(counts differ by some iterations, about one seed in a hundred ends in a neighbouring minimum;
-``tests/test_native.py``, ``scripts/bench_lbfgs.py --section agreement``). float32 fields keep ``x``, ``g``, ``d`` and the history in float32 but
-sum the energy and the gradient in double: more accurate than the float32 torch path, so the two
-part ways where float32 rounding decides a line-search test.
+where float64 angle differences round (huge angles). Runs capped at 20-30 iterations take the
+same iterations, evaluations and statuses as :func:`fftorch.lbfgs` with iterates within 1e-10;
+over full runs (hundreds of iterations) the differences grow like between any two
+implementations of a non-convex descent (counts differ by some iterations, about one seed in a
+hundred ends in a neighbouring minimum; ``tests/test_native.py``). float32 fields keep ``x``,
+``g``, ``d`` and the history in float32 but sum the energy and the gradient in double: more
+accurate than the float32 torch path, so the two part ways where float32 rounding decides a
+line-search test.
 
-The library is built at first use with ``$CC`` (default ``gcc``; ``-O3 -march=native -fopenmp``,
-no fast-math) into ``$FFTORCH_CACHE`` (default ``~/.cache/fftorch``), under a name keyed by a hash
-of the source, the flags, the compiler binary and the CPU, written atomically (compile to a
-temporary name, then ``os.replace``), so concurrent processes are safe. Without a working
-compiler :func:`available` is False, :func:`unavailable_reason` says why, and
-``fftorch.solve(..., backend="auto")`` uses the torch path. ``FFTORCH_NATIVE=0`` turns the
-backend off.
+The shared library (:mod:`fftorch.solvers.native.library`) is built explicitly (:func:`build`,
+``fftorch native build``) or on the first actual native solve (:func:`auto_backend`,
+:func:`ensure_built`, :func:`lbfgs_field`), never by a description (:func:`available`,
+:func:`status`); that module's docstring says where it goes and why it is not built at install
+time. ``FFTORCH_NATIVE=0`` turns the backend off.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import platform
-import shutil
-import subprocess
-import sys
-import tempfile
 import threading
-from pathlib import Path
+import weakref
 
 import numpy as np
 import torch
 
 from fftorch.solvers.base import LBFGSOptions, OptimizeResult
+from fftorch.solvers.native.library import (
+    available,
+    build,
+    build_log,
+    disabled,
+    ensure_built,
+    library_path,
+    loaded_library,
+    note_fallback,
+    status,
+    unavailable_reason,
+)
 
-__all__ = ["available", "unavailable_reason", "build_log", "library_path", "lbfgs_field", "energy_and_grad_free", "DTYPES"]
+__all__ = [
+    "available",
+    "unavailable_reason",
+    "status",
+    "build",
+    "ensure_built",
+    "auto_backend",
+    "build_log",
+    "library_path",
+    "lbfgs_field",
+    "energy_and_grad_free",
+    "DTYPES",
+]
 
-SOURCE = Path(__file__).with_name("lbfgs.c")
-ABI_VERSION = 1
 DTYPES = (torch.float64, torch.float32)
 LANES = 8  # rows of the energy's node classes are padded to whole vectors of this many doubles
-
-_lock = threading.Lock()
-_state: dict = {}  # "lib" and "path" once loaded; "reason" (one line) and "log" after a failure
 
 
 class _Graph(ctypes.Structure):
@@ -90,172 +101,6 @@ class _Options(ctypes.Structure):
         ("tolerance_change", ctypes.c_double),
         ("lr", ctypes.c_double),
     ]
-
-
-# -- building and loading ---------------------------------------------------------------------------
-def _cache_dir() -> Path:
-    env = os.environ.get("FFTORCH_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "fftorch"
-
-
-def _flag_sets() -> list[list[str]]:
-    """Compiler flags, best first; later sets are fallbacks for compilers or CPUs that refuse one."""
-    base = ["-O3", "-ffp-contract=off", "-fPIC", "-shared", "-std=gnu11"]
-    sets = []
-    if platform.machine().lower() in ("x86_64", "amd64"):
-        sets.append(base + ["-march=native", "-mprefer-vector-width=512", "-fopenmp"])
-    sets += [base + ["-march=native", "-fopenmp"], base + ["-fopenmp"], base]
-    return sets
-
-
-def _cpu_id() -> str:
-    """What ``-march=native`` depends on (a cache folder may be shared between machines)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            lines = [line for line in fh if line.startswith(("model name", "flags", "Features", "CPU part"))]
-        return "".join(sorted(set(lines)))
-    except OSError:
-        return f"{platform.machine()} {platform.processor()}"
-
-
-def _compiler() -> str | None:
-    cc = os.environ.get("CC", "gcc")
-    return shutil.which(cc)
-
-
-def _key(source: bytes, cc: str, flags: list[str]) -> str:
-    st = os.stat(os.path.realpath(cc))
-    h = hashlib.sha256()
-    for part in (source, " ".join(flags).encode(), f"{os.path.realpath(cc)}:{st.st_size}:{st.st_mtime_ns}".encode(), _cpu_id().encode(), sys.platform.encode()):
-        h.update(part)
-        h.update(b"\0")
-    return h.hexdigest()[:20]
-
-
-def _build(cc: str, flags: list[str], out: Path) -> tuple[str | None, bool]:
-    """Compile to a temporary name in ``out``'s folder, then rename.
-
-    Returns ``(error text or None, whether the failure is the compiler's verdict)``: only a
-    compiler that ran and refused is remembered (a ``.failed`` file, so that later processes skip
-    these flags); a timeout or an OS error is retried by the next process.
-    """
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        cmd = [cc, *flags, str(SOURCE), "-o", tmp, "-lm"]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return f"{exc}\n{' '.join(cmd)}: {exc}", False
-        if proc.returncode != 0:
-            err = proc.stderr.strip()
-            first = next((line.strip() for line in err.splitlines() if "error" in line), f"exit status {proc.returncode}")
-            return f"{first}\n{' '.join(cmd)} failed:\n{err[-2000:]}", True
-        os.replace(tmp, out)
-        return None, False
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _load():
-    """The loaded library, building it if needed; raises RuntimeError with the reason otherwise."""
-    with _lock:
-        if "lib" in _state:
-            return _state["lib"]
-        if "reason" in _state:
-            raise RuntimeError(_state["reason"])
-        try:
-            lib, path = _find_or_build()
-        except RuntimeError as exc:
-            text = str(exc)
-            _state["log"] = text
-            _state["reason"] = text.splitlines()[0] if text else "unknown"
-            raise RuntimeError(_state["reason"]) from None
-        _declare(lib)
-        _state["lib"], _state["path"] = lib, path
-        return lib
-
-
-def _find_or_build():
-    if os.environ.get("FFTORCH_NATIVE", "1").strip().lower() in ("0", "off", "no", "false"):
-        raise RuntimeError("the native backend is disabled (FFTORCH_NATIVE=0)")
-    if not SOURCE.is_file():
-        raise RuntimeError(f"native source {SOURCE} not found (installed without package data?)")
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError(f"no C compiler: {os.environ.get('CC', 'gcc')!r} not found on PATH (set CC)")
-    source = SOURCE.read_bytes()
-    cache = _cache_dir()
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise RuntimeError(f"cannot create the cache folder {cache}: {exc} (set FFTORCH_CACHE)") from None
-    errors = []
-    for flags in _flag_sets():
-        key = _key(source, cc, flags)
-        lib_path = cache / f"fftorch_native_{key}.so"
-        failed = cache / f"fftorch_native_{key}.failed"
-        if not lib_path.exists():
-            if failed.exists():
-                errors.append(failed.read_text(errors="replace"))
-                continue
-            err, verdict = _build(cc, flags, lib_path)
-            if err is not None:
-                errors.append(err)
-                if verdict:
-                    try:
-                        failed.write_text(err)
-                    except OSError:
-                        pass
-                continue
-        try:
-            lib = ctypes.CDLL(str(lib_path))
-            if lib.ff_abi_version() != ABI_VERSION:
-                raise OSError(f"ABI version {lib.ff_abi_version()} != {ABI_VERSION}")
-        except (OSError, AttributeError) as exc:
-            errors.append(f"cannot load {lib_path.name}: {exc}")
-            continue
-        return lib, lib_path
-    first = errors[0].splitlines()[0] if errors else "no flags to try"
-    raise RuntimeError(f"cannot build the native library with {cc}: {first} (fftorch._native.build_log() has the details)\n" + "\n".join(errors))
-
-
-def _declare(lib) -> None:
-    p, i64 = ctypes.c_void_p, ctypes.c_int64
-    for sfx in ("f64", "f32"):
-        f = getattr(lib, f"ff_lbfgs_{sfx}")
-        f.restype = ctypes.c_int
-        f.argtypes = [p, p, i64, p, p, p, p, p, p, p, p, ctypes.c_int, p, p]
-        e = getattr(lib, f"ff_energy_{sfx}")
-        e.restype = ctypes.c_int
-        e.argtypes = [p, i64, p, p, p, p]
-
-
-def available() -> bool:
-    """Whether the native library is built (or builds now) and loads. Never raises."""
-    try:
-        _load()
-        return True
-    except RuntimeError:
-        return False
-
-
-def unavailable_reason() -> str:
-    """Why :func:`available` is False, in one line (``""`` when it is True)."""
-    return "" if available() else _state.get("reason", "unknown")
-
-
-def build_log() -> str:
-    """The full text of the last failed build or load (compiler commands and output; ``""`` if none)."""
-    available()
-    return _state.get("log", "")
-
-
-def library_path() -> Path:
-    """Path of the loaded shared library (builds it if needed; RuntimeError when unavailable)."""
-    _load()
-    return _state["path"]
 
 
 # -- graph arrays -------------------------------------------------------------------------------------
@@ -362,8 +207,16 @@ class _Prepared:
         )
 
 
+# graph -> {dtype: _Prepared}: the C layout of each graph, built once per field dtype. Weak keys
+# (a Graph hashes by identity), so an entry goes with its graph; a copy from graph.to() is a new key.
+_PREPARED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
 def _prepared(graph, dtype: torch.dtype) -> _Prepared:
-    return graph._cached(("native", dtype), lambda: _Prepared(graph, dtype))
+    per_dtype = _PREPARED.setdefault(graph, {})
+    if dtype not in per_dtype:
+        per_dtype[dtype] = _Prepared(graph, dtype)
+    return per_dtype[dtype]
 
 
 def _check(graph, x: torch.Tensor) -> None:
@@ -383,6 +236,27 @@ def _ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
+# -- choosing the backend ---------------------------------------------------------------------------
+def auto_backend(graph, dtype: torch.dtype) -> str:
+    """The backend ``solve(..., "lbfgs", backend="auto")`` runs: ``"native"`` or ``"torch"``.
+
+    ``"native"`` where it applies (a CPU graph, a float64/float32 field) and its library is present
+    or builds now (the first native solve of a machine compiles it, a few seconds, once; see
+    :mod:`fftorch.solvers.native.library`); else ``"torch"``. Where it applies but cannot run (no
+    compiler, a build error), the first such call of the process says so on stderr, once; a CUDA
+    graph, a float16 field or ``FFTORCH_NATIVE=0`` take the torch path silently (nothing to fix).
+    """
+    if graph.device.type != "cpu" or dtype not in DTYPES:
+        return "torch"
+    try:
+        ensure_built()
+    except RuntimeError as exc:
+        if not disabled():
+            note_fallback(str(exc))
+        return "torch"
+    return "native"
+
+
 # -- public functions -------------------------------------------------------------------------------
 def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(), *, threads: int | None = None, progress: bool = False, desc: str = "lbfgs") -> OptimizeResult:
     """Per-seed L-BFGS of the energy of ``fftorch.field_objective(graph)`` from ``x0``, in C.
@@ -391,21 +265,23 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(),
         graph: a CPU graph.
         x0: float64 or float32 ``[B, n_free]`` starting free angles (columns in ``graph.free_index``
             order), on the CPU; the field is computed in this dtype, the boundary angles cast to it.
-        options: :class:`~fftorch.optim.LBFGSOptions` (both line searches).
+        options: :class:`~fftorch.solvers.base.LBFGSOptions` (both line searches).
         threads: OpenMP threads over seeds (default ``torch.get_num_threads()``); results do not
             depend on it.
         progress: a tqdm bar over finished seeds.
 
     Returns:
-        :class:`~fftorch.optim.OptimizeResult` like :func:`fftorch.lbfgs`'s (``x`` in ``x0``'s
+        :class:`~fftorch.solvers.base.OptimizeResult` like :func:`fftorch.lbfgs`'s (``x`` in ``x0``'s
         dtype; ``fun``/``grad_norm`` float64; ``nit``, ``nfev``, ``status`` int64).
 
     Raises:
         ValueError: bad inputs, or a graph or ``x0`` not on the CPU.
-        RuntimeError: the native library is not available (:func:`unavailable_reason`).
+        RuntimeError: the backend is off or its library cannot be built (:func:`ensure_built`
+            builds it on the first call).
     """
     _check(graph, x0)
-    lib = _load()
+    ensure_built()
+    lib = loaded_library()
     prep = _prepared(graph, x0.dtype)
     if threads is None:
         threads = torch.get_num_threads()
@@ -492,7 +368,8 @@ def energy_and_grad_free(graph, x: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     ``x`` with the boundary at ``graph.boundary_angle``: what :func:`lbfgs_field` minimises (the
     same function as ``fftorch.field_objective(graph)[0]``, up to rounding)."""
     _check(graph, x)
-    lib = _load()
+    ensure_built()
+    lib = loaded_library()
     prep = _prepared(graph, x.dtype)
     xc = x.detach().contiguous()
     f = torch.empty(x.shape[0], dtype=torch.float64)

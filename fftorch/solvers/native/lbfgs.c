@@ -1,10 +1,11 @@
 /* fftorch native CPU backend: per-seed L-BFGS on the frame-field energy.
  *
- * The algorithm is the one of fftorch/batch_lbfgs.py (torch.optim.LBFGS's): two-loop recursion,
+ * The algorithm is the one of fftorch/solvers/lbfgs.py (torch.optim.LBFGS's): two-loop recursion,
  * pair acceptance y.s > 1e-10, gamma = s.y / y.y, first step min(1, 1/|g|_1) * lr, the strong
  * Wolfe line search with torch's cubic interpolation, bracketing and zoom (c1 = 1e-4, c2 = 0.9,
  * its own tolerance_change 1e-9, max_ls = max_eval - evaluations so far), or no line search, and
- * the same stopping tests in the same order with the status codes of fftorch.optim.STATUS.
+ * the same stopping tests in the same order with the status codes of fftorch.solvers.base.STATUS
+ * (checked when the library is loaded: ff_status_codes). docs/lbfgs.md describes it all.
  * Line-search scalars (energies, g.d, steps) are double whatever the field type.
  *
  * Each seed is an independent run, written as plain sequential code over one seed's vectors; seeds
@@ -25,7 +26,7 @@
  * of the edges owned by the other end (a gather per edge). Energy row sums are added with
  * compensation: the energy is as accurate as torch's pairwise sum.
  *
- * The Python side (fftorch/_native/__init__.py) prepares the graph arrays: internal node ids put
+ * The Python side (fftorch/solvers/native/__init__.py) prepares the graph arrays: internal node ids put
  * the free nodes first (grouped by the number of edges they own; perm maps them to the columns of
  * x), then the fixed ones; the energy of fixed-fixed edges is a constant.
  *
@@ -40,7 +41,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define FF_ABI_VERSION 1
+#define FF_ABI_VERSION 2 /* 2: ff_status_codes */
 
 enum { ST_RUNNING = -1, ST_GRAD = 0, ST_CHANGE = 1, ST_MAX_ITER = 2, ST_MAX_EVAL = 3, ST_LS_FAILED = 4, ST_NON_FINITE = 5 };
 enum { FF_OK = 0, FF_NO_MEMORY = 1, FF_CANCELLED = 2 };
@@ -78,6 +79,16 @@ typedef struct {
 } ff_options;
 
 int ff_abi_version(void) { return FF_ABI_VERSION; }
+
+/* The status codes, for the loader's check against fftorch.solvers.base.STATUS, in the order
+ * running, converged_grad, converged_change, max_iter, max_eval, line_search_failed, non_finite:
+ * writes the first n to out and returns how many there are. */
+int ff_status_codes(int32_t *out, int n) {
+  const int32_t codes[] = {ST_RUNNING, ST_GRAD, ST_CHANGE, ST_MAX_ITER, ST_MAX_EVAL, ST_LS_FAILED, ST_NON_FINITE};
+  const int count = (int)(sizeof codes / sizeof codes[0]);
+  for (int k = 0; k < n && k < count; k++) out[k] = codes[k];
+  return count;
+}
 
 /* ---- sin and cos of a (|a| <= 2^20), vectorisable ----------------------------------------
  * a = k pi/2 + r, |r| <= pi/4 (Cody-Waite with fused multiply-adds), Taylor polynomials to r^17

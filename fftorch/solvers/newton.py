@@ -1,0 +1,174 @@
+"""Truncated Newton (Newton-CG, ``SOLVERS["newton"]``) with the exact sparse Hessian, per seed."""
+
+from __future__ import annotations
+
+import torch
+
+from fftorch._rows import rowamax, rowdot
+from fftorch.energy import hessian_operator
+from fftorch.graph import Graph
+from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, positive_int
+from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
+from fftorch.solvers.objective import field_objective
+
+__all__ = ["newton", "NEWTON_PARAMS"]
+
+#: Parameters of :func:`newton` and their defaults.
+NEWTON_PARAMS = dict(max_iter=200, cg_iter=50)
+
+ARMIJO_C1 = 1e-4  # newton: sufficient decrease constant
+BACKTRACK = 0.5  # newton: step reduction per rejected trial
+MAX_BACKTRACK = 40  # newton: trials per line search (0.5**40 ~ 1e-12)
+
+
+def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
+    """Truncated Newton (Newton-CG) with the exact sparse Hessian of the energy, per seed.
+
+    Every iteration, for each seed: the edge curvatures ``32 cos(4 d)`` at the current point give
+    the exact Hessian ``H`` restricted to the free nodes as an operator
+    (:func:`fftorch.energy.hessian_operator`: one gather and two scatters per product, batched over
+    seeds); conjugate gradients on ``H p = -g`` from ``p = 0`` stop when the residual is below
+    ``eta |g|`` with the forcing term ``eta = min(0.5, sqrt(|g|))`` (Euclidean norms; superlinear
+    convergence), after ``cg_iter`` steps, or at the first direction ``d`` with ``d.Hd <= 0``
+    (negative curvature, Steihaug): the last iterate is then used, or ``-g`` if that happens at the
+    first CG step. A backtracking Armijo line search (``c1 = 1e-4``, halving from ``t = 1``, at most
+    40 trials; a trial within ``16 eps |f|`` of the Armijo bound, ``eps`` of the field's dtype, is
+    accepted, because near a minimum the predicted decrease is below the energy's rounding error)
+    takes the step. Every seed has its own CG state, step and line search (masks), and
+    a finished seed leaves the working set: a seed gives the same result alone as in a batch.
+
+    Stopping tests after each step, in the order of :func:`fftorch.lbfgs`'s: ``max_iter``;
+    ``max |g| <= options.tolerance_grad`` (``converged_grad``, also tested at the start);
+    ``max |t p| <= options.tolerance_change`` or ``|f - f_prev| < options.tolerance_change``
+    (``converged_change``); no descent (``g.p > -options.tolerance_change``) stops before the line
+    search (``converged_change``); no acceptable step (``line_search_failed``, x kept);
+    non-finite values (``non_finite``). ``nfev`` counts energy evaluations (the start, the line
+    search trials), not Hessian-vector products (at most ``cg_iter`` per iteration).
+
+    Params:
+        max_iter: Newton iteration limit (default 200).
+        cg_iter: CG steps per Newton iteration (default 50).
+
+    How the defaults were chosen (``duck.obj``, 8 random starts): with ``cg_iter`` 25, 50, 100 or
+    400 the runs end at the same energies (mean 358.90 primal, 360.60 dual) after 68-119 and
+    50-85 Newton iterations (0.6-0.9 s for 8 seeds); CG mostly stops on the forcing term or on
+    negative curvature well before 50 steps; ``cg_iter=10`` needs more iterations on the dual
+    graph (68-116). ``max_iter=200`` is well above the 119 needed there.
+
+    Uses ``options.tolerance_grad`` and ``options.tolerance_change``.
+    """
+    options = check_inputs(graph, x0, options)
+    p = check_params("newton", NEWTON_PARAMS, params)
+    max_iter = positive_int("newton", "max_iter", p["max_iter"])
+    cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
+    objective, to_full = field_objective(graph)
+    free = graph.free_index
+    out = Outputs(x0)
+    dev, dt = x0.device, x0.dtype
+    slack = 16 * torch.finfo(dt).eps
+    seeds = torch.arange(x0.shape[0], device=dev)
+    x = x0.detach().clone()
+    f, g = evaluate(objective, x)
+    nit = torch.zeros(seeds.numel(), dtype=torch.int64, device=dev)
+    nfev = torch.ones_like(nit)
+    gmax = rowamax(g)
+    status = torch.where(gmax <= options.tolerance_grad, GRAD, RUNNING)
+    status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
+    while True:
+        fin = status != RUNNING
+        idx = torch.nonzero(fin).reshape(-1)  # one host sync per iteration
+        if idx.numel():
+            out.write(seeds[idx], x[idx], f[idx], rowamax(g[idx]), nit[idx], nfev[idx], status[idx])
+            keep = torch.nonzero(~fin).reshape(-1)
+            seeds, x, f, g, nit, nfev = seeds[keep], x[keep], f[keep], g[keep], nit[keep], nfev[keep]
+        if seeds.numel() == 0:
+            break
+        w = seeds.numel()
+        nit = nit + 1
+        op = hessian_operator(to_full(x), graph)
+        n_all = graph.n_nodes
+
+        def hvp(v):  # H_FF v for v [W, n_free]
+            v_full = torch.zeros(w, n_all, dtype=dt, device=dev)
+            v_full[:, free] = v
+            return op(v_full)[:, free]
+
+        d = _steihaug_cg(hvp, g, cg_iter)
+        gtd = rowdot(g, d).double()  # [W]
+        no_descent = gtd > -options.tolerance_change
+        # backtracking Armijo, per seed, with a rounding allowance on the energy (near a minimum the
+        # predicted decrease falls below the energy's rounding error and exact Armijo would fail)
+        t = torch.ones(w, dtype=torch.float64, device=dev)
+        searching = ~no_descent
+        accepted = torch.zeros_like(searching)
+        f_new, g_new = f.clone(), g.clone()
+        for _ in range(MAX_BACKTRACK):  # loop over trials, vectorised over seeds
+            rows = torch.nonzero(searching).reshape(-1)
+            if rows.numel() == 0:
+                break
+            xt = x[rows] + t[rows].to(dt)[:, None] * d[rows]
+            ft, gt = evaluate(objective, xt)
+            nfev = nfev.index_add(0, rows, torch.ones_like(rows))
+            ok = ft <= f[rows] + ARMIJO_C1 * t[rows] * gtd[rows] + slack * f[rows].abs()  # False for NaN
+            f_new[rows] = torch.where(ok, ft, f_new[rows])
+            g_new[rows] = torch.where(ok[:, None], gt, g_new[rows])
+            accepted[rows] = ok
+            searching[rows] = ~ok
+            t[rows] = torch.where(ok, t[rows], t[rows] * BACKTRACK)
+        failed = searching  # still searching after MAX_BACKTRACK trials
+        stepped = accepted
+        x = torch.where(stepped[:, None], x + t.to(dt)[:, None] * d, x)
+        f_prev = f
+        f = torch.where(stepped, f_new, f)
+        g = torch.where(stepped[:, None], g_new, g)
+        gmax = rowamax(g)
+        step = rowamax(d) * t
+        status = torch.full((w,), RUNNING, dtype=torch.int64, device=dev)
+        tests = [
+            (no_descent, CHANGE),
+            (failed, LS_FAILED),
+            (nit >= max_iter, MAX_ITER),
+            (gmax <= options.tolerance_grad, GRAD),
+            (step <= options.tolerance_change, CHANGE),
+            ((f - f_prev).abs() < options.tolerance_change, CHANGE),
+        ]
+        decided = torch.zeros(w, dtype=torch.bool, device=dev)
+        for cond, code in tests:
+            hit = ~decided & cond
+            status = torch.where(hit, code, status)
+            decided = decided | hit
+        status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
+    return out.result()
+
+
+def _steihaug_cg(hvp, g: torch.Tensor, cg_iter: int) -> torch.Tensor:
+    """Approximate Newton direction per row: CG on ``H p = -g`` (see :func:`newton`)."""
+    gnorm = rowdot(g, g).sqrt()  # [W]
+    tol = torch.clamp(gnorm.sqrt(), max=0.5) * gnorm  # eta |g|
+    z = torch.zeros_like(g)
+    r = g.clone()  # residual H z + g
+    d = -r
+    rr = rowdot(r, r)
+    p = -g  # the answer for rows with negative curvature at the first step
+    active = torch.ones(g.shape[0], dtype=torch.bool, device=g.device)
+    for j in range(cg_iter):  # loop over CG steps, vectorised over rows
+        hd = hvp(d)
+        dhd = rowdot(d, hd)
+        neg = active & (dhd <= 0)
+        if j > 0:
+            p = torch.where(neg[:, None], z, p)
+        active = active & ~neg
+        alpha = torch.where(active, rr / dhd, torch.zeros_like(rr))
+        z = torch.where(active[:, None], z + alpha[:, None] * d, z)
+        r_new = r + alpha[:, None] * hd
+        rr_new = rowdot(r_new, r_new)
+        conv = active & (rr_new.sqrt() < tol)
+        p = torch.where(conv[:, None], z, p)
+        active = active & ~conv
+        beta = torch.where(active, rr_new / rr, torch.zeros_like(rr))
+        d = torch.where(active[:, None], -r_new + beta[:, None] * d, d)
+        r = torch.where(active[:, None], r_new, r)
+        rr = torch.where(active, rr_new, rr)
+        if not bool(active.any()):  # one host sync per CG step
+            break
+    return torch.where(active[:, None], z, p)  # rows that used every CG step take the last iterate

@@ -1,0 +1,111 @@
+"""The restructured package gives the very rows and numbers of the code before it (commit 033b1d9).
+
+``tests/data/reference/`` holds the output of the old code for the commands below (see its
+README): a sweep over three shipped models, both graphs and every method, once per L-BFGS
+backend, and the statistics and observations of ``fftorch reproduce --seeds 8``. The same
+commands are run here and compared value for value: a refactor that changes an energy's last bit,
+an iteration count, a status or a verdict fails.
+
+The reference is exact for the software and CPU it was made on (torch's kernels and the native
+``-march=native`` build depend on the instruction set); elsewhere the comparison is skipped and
+says why, since a difference there is not by itself a refactoring bug.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+from pathlib import Path
+
+import pytest
+import torch
+
+from fftorch.cli import main
+
+REFERENCE = Path(__file__).resolve().parent / "data" / "reference"
+RUNS = (
+    "dedicated,lbfgs:random,lbfgs:front,lbfgs:zero,lbfgs[m=5,max_iter=60]:random,gd[max_iter=60]:random,"
+    "torch-lbfgs[stack=2]:random,adam[iters=200]:random,smooth[iters=300]:random,newton[max_iter=20]:random,"
+    "scipy-lbfgsb:random"
+)
+SWEEP = ["sweep", "duck_coarse", "ring_coarse", "rocker_coarse", "--graphs", "primal,dual", "--runs", RUNS, "--seeds", "3", "--batch", "2", "--quiet"]
+#: Where the reference was made (tests/data/reference/README.md).
+MADE_ON = {"torch": "2.13.0+cpu", "cpu_capability": "AVX512", "machine": "x86_64"}
+
+
+def _here() -> dict:
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "machine": platform.machine()}
+
+
+exact_environment = pytest.mark.skipif(_here() != MADE_ON, reason=f"reference made on {MADE_ON}, this is {_here()}")
+
+
+def _native_or_skip() -> None:
+    from fftorch.solvers import native
+
+    try:
+        native.ensure_built()
+    except RuntimeError as exc:
+        pytest.skip(f"native backend unavailable: {exc}")
+
+
+def _normalise(row: dict) -> dict:
+    """A row in the reference's columns and encoding (seedless rows: empty seed and init)."""
+    out = {k: row[k] for k in _columns()}
+    if out["init"] == "none":
+        out["init"] = ""
+    if out["seed"] == "-1":
+        out["seed"] = ""
+    if out["twist"] == "none":
+        out["twist"] = ""
+    return out
+
+
+def _columns() -> list[str]:
+    with open(REFERENCE / "sweep_native.csv", newline="") as fh:
+        return next(csv.reader(fh))
+
+
+def _read(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _compare_rows(got: list[dict], want: list[dict]) -> None:
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert _normalise(g) == w, (g, w)
+
+
+@exact_environment
+@pytest.mark.parametrize("backend", ["native", "torch"])
+def test_sweep_rows_match_the_reference(backend, tmp_path, monkeypatch):
+    if backend == "native":
+        _native_or_skip()
+    else:
+        monkeypatch.setenv("FFTORCH_NATIVE", "0")
+    assert main(SWEEP + ["--backend", backend, "--out", str(tmp_path / "s")]) == 0
+    rows = _read(tmp_path / "s" / "runs.csv")
+    _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"))
+    if "backend" in rows[0]:  # each row records the backend it used
+        lbfgs = [r for r in rows if r["method"].startswith(("lbfgs", "gd"))]
+        assert {r["backend"] for r in lbfgs if not r["method"].startswith("gd")} == {backend}
+
+
+@exact_environment
+def test_reproduce_numbers_match_the_reference(tmp_path):
+    _native_or_skip()
+    ref = json.loads((REFERENCE / "reproduce_seeds8.json").read_text())
+    out = tmp_path / "r"
+    assert main(["reproduce", "--seeds", "8", "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    groups = [{k: v for k, v in g.items() if k != "seconds_total"} for g in summary["groups"]]
+    want = [{k: v for k, v in g.items() if k != "init" or v != ""} for g in ref["groups"]]
+    got = [{k: v for k, v in g.items() if k != "init" or v not in ("", "none")} for g in groups]
+    assert got == want
+    assert summary["comparisons"] == ref["comparisons"]
+    # the one intended change: the citation of the project's own docs instead of a file outside it
+    cited = json.dumps(summary["observations"]).replace("docs/topology.md section 5", "MATH.md section 5")
+    assert json.loads(cited) == ref["observations"]
+    assert (out / "summary.md").read_text() == ref["summary_md"]
