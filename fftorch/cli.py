@@ -4,17 +4,20 @@
 Thin by design: parse, call the library, write files. Every user error prints one line
 ``error: ...`` on stderr and exits with status 2, without a traceback and without an output file.
 Building the parser imports neither torch nor the numerical modules (each command imports what it
-needs), so ``fftorch --help`` and argument errors answer at once.
+needs), and each command checks its arguments (output paths, mesh names, folders, graph kinds,
+run methods and starts, device names) before it imports torch, so ``fftorch --help`` and argument
+errors answer at once; the library checks everything again.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 
-from fftorch.data import resolve_mesh_path  # noqa: F401  (the sweep section's lookup)
+from fftorch.data import resolve_mesh_path
 
 __all__ = ["main", "run"]
 
@@ -23,8 +26,9 @@ __all__ = ["main", "run"]
 # against the library's own constant (fftorch.graph.GRAPH_KINDS, fftorch.init.INITS, ...).
 GRAPH_KINDS = ("primal", "dual")  # fftorch.graph.GRAPH_KINDS
 INITS = ("random", "front", "zero", "dedicated")  # fftorch.init.INITS
-METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb")  # = fftorch.solvers.solve.METHODS (tested)
-BACKENDS = ("auto", "torch", "native")  # fftorch.solvers.solve.BACKENDS
+METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb")  # = fftorch.solvers.dispatch.METHODS (tested)
+UNSEEDED = ("dedicated",)  # the methods that take no start: SOLVERS[name].seeded is False (tested)
+BACKENDS = ("auto", "torch", "native")  # fftorch.solvers.dispatch.BACKENDS
 LINE_SEARCHES = ("strong_wolfe", "none")  # values of LBFGSOptions.line_search
 FORMATS = ("png", "pdf", "svg")  # fftorch.experiments.figures.FORMATS
 MAX_CROSSES = 700  # fftorch.experiments.figures.MAX_CROSSES
@@ -95,13 +99,7 @@ def _build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per seeded run (default 64)")
     w.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
     w.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (rows do not depend on it; default 64)")
-    w.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="auto",
-        help="L-BFGS backend of the lbfgs runs: auto (the native C backend on the CPU where it runs, else torch; default), "
-        "torch, native (an error if it cannot run). Each row records the backend it used; a folder may be resumed with another",
-    )
+    _add_backend_arg(w)
     _add_lbfgs_args(w, defaults)
     _add_device_args(w)
     w.add_argument("--out", required=True, metavar="DIR", help="output folder (rerun the same command to resume)")
@@ -123,6 +121,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sy.add_argument("name", choices=STUDIES, metavar="{" + ",".join(STUDIES) + "}", help="the study to run")
     sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution)")
     sy.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
+    _add_backend_arg(sy)
     _add_device_args(sy)
     sy.add_argument("--out", default=None, metavar="DIR", help="output folder (default results/study_NAME; rerun to resume)")
     sy.add_argument("--quiet", action="store_true", help="no progress bar and no log lines")
@@ -131,6 +130,7 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per graph and mesh (default 64)")
     r.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
     r.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
+    _add_backend_arg(r)
     _add_device_args(r)
     r.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
     r.add_argument("--out", default="results", metavar="DIR", help="output folder (default results/; rerun to resume)")
@@ -161,6 +161,16 @@ def _add_lbfgs_args(p, defaults) -> None:
         choices=LINE_SEARCHES,
         default=defaults.line_search,
         help=f"strong_wolfe (cubic interpolation) or none (unit steps) (default {defaults.line_search})",
+    )
+
+
+def _add_backend_arg(p) -> None:
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="auto",
+        help="L-BFGS backend of the lbfgs runs: auto (the native C backend on the CPU where it runs, else torch; default), "
+        "torch, native (an error if it cannot run). Each row records the backend it used; a folder may be resumed with another",
     )
 
 
@@ -195,7 +205,18 @@ _pos_float = _typed(float, lambda v: v > 0 and v != float("inf"), "a positive nu
 _nonneg_float = _typed(float, lambda v: v >= 0 and v != float("inf"), "a non-negative number")
 
 
+#: what --device accepts (torch.device's spelling of a CPU or CUDA device); checked before torch loads
+_DEVICE_RE = re.compile(r"(cpu|cuda)(:(0|[1-9][0-9]*))?")
+
+
+def _check_device_text(text: str | None) -> None:
+    """Reject a --device that is not ``cpu``, ``cuda`` or ``cuda:K`` without importing torch."""
+    if text is not None and not _DEVICE_RE.fullmatch(text):
+        raise CLIError(f"invalid --device {text!r}: expected cpu, cuda or cuda:K")
+
+
 def _device(text: str | None):
+    _check_device_text(text)
     import torch
 
     text = text or "cpu"
@@ -228,6 +249,7 @@ def _cmd_solve(args) -> None:
     if args.method == "dedicated" and args.init is not None:
         raise CLIError("--init does not apply to --method dedicated")
     out = _check_out(args.out, ".npz")
+    _check_device_text(args.device)
     path = _mesh_path(args.mesh)
 
     import numpy as np
@@ -236,7 +258,7 @@ def _cmd_solve(args) -> None:
     from fftorch._io import atomic_write
     from fftorch.graph import build_graph
     from fftorch.mesh import load_mesh
-    from fftorch.solvers.solve import solve
+    from fftorch.solvers.dispatch import solve
 
     device = _device(args.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[args.dtype]
@@ -311,10 +333,12 @@ def _cmd_mesh(args) -> None:
 def _cmd_info(args) -> None:
     path = _mesh_path(args.mesh)
 
-    from fftorch.graph import build_graph
-    from fftorch.mesh import load_mesh
+    from fftorch.mesh import load_mesh  # numpy only: a missing, unreadable or invalid file is reported before torch loads
 
     mesh = load_mesh(path)
+
+    from fftorch.graph import build_graph
+
     print(
         f"{mesh.source}: {_plural(mesh.n_vertices, 'vertex', 'vertices')}, {_plural(mesh.n_faces, 'triangle')} "
         f"({int(mesh.flipped.sum())} re-oriented), size {mesh.size:.4g}"
@@ -354,21 +378,17 @@ def _plural(n: int, word: str, plural: str | None = None) -> str:
 
 
 def _mesh_path(text: str) -> str:
-    """The file of a MESH argument: a path as given, or a shipped model name.
+    """The file of a MESH argument: a path as given, or a shipped model name
+    (:func:`fftorch.data.resolve_mesh_path`, which imports neither torch nor numpy).
 
     A bare name (no folder, no suffix) that is neither a file nor a shipped model is an error that
-    suggests the close shipped names (:func:`fftorch.data.close_models`), raised here so that the
-    mistake is reported without importing torch; other missing paths are left to the mesh
-    reader's ``no such file`` error.
+    suggests the close shipped names; other missing paths are left to the mesh reader's ``no such
+    file`` error.
     """
-    from fftorch import data
-
-    bare = not (os.sep in text or (os.altsep and os.altsep in text) or "." in os.path.basename(text))
-    if bare and not os.path.exists(text) and text not in data.shipped_models():
-        close = data.close_models(text)
-        hint = f"did you mean {' or '.join(close)}?" if close else f"shipped models: {', '.join(data.shipped_models()) or 'none'}"
-        raise CLIError(f"{text}: no such file, nor a shipped model ({hint})")
-    return data.resolve_mesh_path(text)
+    try:
+        return resolve_mesh_path(text)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
 
 
 def _split(text: str, what: str) -> list[str]:
@@ -402,13 +422,45 @@ def _check_dir(path: str) -> str:
     return path
 
 
+def _check_runs(runs: list[str]) -> None:
+    """The cheap part of :func:`fftorch.experiments.runs.parse_run` before torch loads: the syntax,
+    the method (:data:`METHODS`, the registry's) and the start (:data:`INITS`; none for
+    :data:`UNSEEDED`). The parameters in brackets are left to the library, which parses every run
+    again."""
+    from fftorch.experiments.run_text import split_run
+
+    for text in runs:
+        split_run(text, METHODS, UNSEEDED, INITS, CLIError)
+
+
+def _check_graphs(graphs: list[str]) -> None:
+    """Graph kinds against :data:`GRAPH_KINDS` (the library's message), before torch loads."""
+    for kind in graphs:
+        if kind not in GRAPH_KINDS:
+            raise CLIError(f'invalid graph "{kind}", expected {" or ".join(GRAPH_KINDS)}')
+
+
+def _check_sweep_folder(path: str) -> None:
+    """A sweep folder has a ``config.json`` (the library's message), checked before torch loads."""
+    if not os.path.isfile(os.path.join(path, "config.json")):
+        raise CLIError(f"{path}: not a sweep folder (no config.json)")
+
+
 def _cmd_sweep(args) -> None:
+    # argument errors first, without torch (the library checks everything again)
+    out = _check_dir(args.out)
+    _check_device_text(args.device)
+    meshes = tuple(_mesh_path(m) for m in args.meshes)
+    graphs = tuple(_split(args.graphs, "graphs"))
+    runs = tuple(_split(args.runs, "runs"))
+    _check_runs(runs)
+    _check_graphs(graphs)
+
     import torch
 
     from fftorch.experiments.distributed import distributed_sweep, in_torchrun
     from fftorch.experiments.sweep import SweepConfig, sweep
 
-    out = _check_dir(args.out)
     if in_torchrun():
         if args.device is None:
             device_type = "cuda" if torch.cuda.is_available() else "cpu"
@@ -419,9 +471,9 @@ def _cmd_sweep(args) -> None:
         device = _device(args.device)
         device_type = device.type
     config = SweepConfig(
-        meshes=tuple(resolve_mesh_path(m) for m in args.meshes),
-        graphs=tuple(_split(args.graphs, "graphs")),
-        runs=tuple(_split(args.runs, "runs")),
+        meshes=meshes,
+        graphs=graphs,
+        runs=runs,
         seeds=args.seeds,
         seed_offset=args.seed_offset,
         dtype=args.dtype,
@@ -442,6 +494,8 @@ def _cmd_sweep(args) -> None:
 
 
 def _cmd_stats(args) -> None:
+    _check_sweep_folder(args.dir)
+
     from fftorch.experiments.figures import draw_histograms
     from fftorch.experiments.stats import summarize, write_summary
     from fftorch.experiments.sweep import config_from_folder, plan, read_rows
@@ -460,23 +514,28 @@ def _cmd_stats(args) -> None:
 
 
 def _cmd_figure(args) -> None:
-    from fftorch.experiments.figures import draw_fields
-    from fftorch.experiments.sweep import config_from_folder
+    _check_sweep_folder(args.dir)
+    runs = _split(args.runs, "runs") if args.runs else None
+    if runs:
+        _check_runs(runs)
 
-    from fftorch.experiments.sweep import parse_run
+    from fftorch.experiments.figures import draw_fields
+    from fftorch.experiments.sweep import config_from_folder, parse_run
 
     config = config_from_folder(args.dir)
     meshes = args.mesh or list(config.mesh_names)
     unknown = [m for m in meshes if m not in config.mesh_names]
     if unknown:
         raise CLIError(f'{args.dir}: no mesh "{unknown[0]}" in this sweep (meshes: {", ".join(config.mesh_names)})')
-    columns = [parse_run(c).text for c in _split(args.runs, "runs")] if args.runs else None
+    columns = [parse_run(c).text for c in runs] if runs else None
     for mesh in meshes:
         path = draw_fields(args.dir, mesh, columns=columns, seed=args.seed, fmt=args.format, max_crosses=args.max_crosses)
         print(f"wrote {path}")
 
 
 def _cmd_study(args) -> None:
+    _check_device_text(args.device)
+
     from fftorch.experiments.study import run_study
 
     device = _device(args.device)
@@ -490,16 +549,19 @@ def _cmd_study(args) -> None:
         batch=args.batch,
         device=device,
         dtype=args.dtype,
+        backend=args.backend,
         progress=not args.quiet and sys.stderr.isatty(),
         log=(lambda *a: None) if args.quiet else print,
     )
 
 
 def _cmd_reproduce(args) -> None:
+    _check_device_text(args.device)
+    out = _check_dir(args.out)
+
     from fftorch.experiments.reproduce import reproduce
 
     device = _device(args.device)
-    out = _check_dir(args.out)
     command = "fftorch " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "fftorch reproduce"
     reproduce(
         out,
@@ -509,6 +571,7 @@ def _cmd_reproduce(args) -> None:
         device=device,
         dtype=args.dtype,
         fmt=args.format,
+        backend=args.backend,
         progress=not args.quiet and sys.stderr.isatty(),
         command=command,
         log=(lambda *a: None) if args.quiet else print,

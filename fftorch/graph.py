@@ -29,7 +29,10 @@ cycle_of          long ``[M]``        the cycle each directed edge belongs to
 cycle_site        long ``[C]``        the mesh element a cycle encloses, where its singularity
                                       sits (primal: the triangle; dual: the interior vertex)
 loops             list of long ``[n]`` boundary nodes of each boundary loop (outer first, then
-                                      holes), in boundary order
+                                      holes), in boundary order (primal: the loops of
+                                      :func:`fftorch.mesh.validate.boundary_loops`, each
+                                      from its lowest vertex; dual: the boundary triangles
+                                      along them, each once)
 twist_paths       list of long ``[k]`` one node path per hole, from a node on the hole to a node
                                       on the outer boundary (see :func:`fftorch.twist`)
 ================  ==================  =========================================================
@@ -66,7 +69,7 @@ import numpy as np
 import torch
 
 from fftorch import graph_derived
-from fftorch.mesh.validate import Mesh
+from fftorch.mesh.validate import Mesh, boundary_loops
 
 __all__ = ["Graph", "build_graph", "GRAPH_KINDS"]
 
@@ -356,43 +359,6 @@ def _vertex_rings(mesh: Mesh, topo: _HalfEdges):
     return cycles, length.astype(np.int64), centre
 
 
-def _loop_labels(mesh: Mesh, topo: _HalfEdges):
-    """Boundary loops of the mesh: ordered vertex arrays, outer loop first (then by lowest vertex)."""
-    nv = topo.nv
-    bc = np.flatnonzero(topo.is_boundary)
-    succ = np.full(nv, -1, dtype=np.int64)
-    succ[topo.src[bc]] = topo.dst[bc]
-    bverts = np.flatnonzero(succ >= 0)
-    # label each loop by its lowest vertex (min over the cycle via pointer doubling)
-    label = np.arange(nv)
-    jump = succ.copy()
-    lab = label.copy()
-    for _ in range(int(np.ceil(np.log2(max(bverts.size, 2)))) + 1):
-        lab[bverts] = np.minimum(lab[bverts], lab[jump[bverts]])
-        jump[bverts] = jump[jump[bverts]]
-    # rank along each loop from its lowest vertex (list ranking on the cycle cut before its start)
-    nxt = succ.copy()
-    starts = np.unique(lab[bverts])
-    pred = np.full(nv, -1, dtype=np.int64)
-    pred[succ[bverts]] = bverts
-    nxt[pred[starts]] = -1
-    dist = np.where(nxt >= 0, 1, 0)
-    for _ in range(int(np.ceil(np.log2(max(bverts.size, 2)))) + 1):
-        ok = bverts[nxt[bverts] >= 0]
-        dist[ok] = dist[ok] + dist[nxt[ok]]
-        nxt[ok] = nxt[nxt[ok]]
-    order = bverts[np.lexsort((-dist[bverts], lab[bverts]))]
-    labels_sorted = lab[order]
-    cuts = np.flatnonzero(np.diff(labels_sorted)) + 1
-    loops = np.split(order, cuts)
-    # shoelace area per loop: positive for the outer loop (CCW), negative for holes
-    p = mesh.vertices
-    areas = [0.5 * float(np.sum(p[l, 0] * p[np.roll(l, -1), 1] - p[np.roll(l, -1), 0] * p[l, 1])) for l in loops]
-    outer = int(np.argmax(areas))
-    loops = [loops[outer]] + [l for i, l in enumerate(loops) if i != outer]
-    return loops
-
-
 def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shortest-path distances from the set ``src`` over undirected edges ``i - j`` of length ``w > 0``.
 
@@ -417,7 +383,7 @@ def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src:
 
 
 def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
-    vloops = _loop_labels(mesh, topo)
+    _, _, vloops = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)  # outer first
     if kind == "primal":
         loops = vloops
     else:

@@ -7,7 +7,7 @@
   layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its neighbours set in earlier
   layers (the 4-fold average of ``docs/conventions.md`` section 5, unweighted).
 * ``zero``: free nodes at 0.
-* ``dedicated``: the dedicated solver's field (:func:`fftorch.solve_dedicated`, ``docs/dedicated.md``).
+* ``dedicated``: the dedicated solver's field (:func:`fftorch.solvers.dedicated.solve_dedicated`, ``docs/dedicated.md``).
 
 Device and dtype conventions: ``docs/conventions.md`` section 7.
 """

@@ -556,10 +556,14 @@ def test_cli_constants_equal_the_librarys():
     from fftorch.mesh import EXTRA_SHAPES, SHAPES
     from fftorch.solvers.base import LBFGSOptions
 
-    solve_module = importlib.import_module("fftorch.solvers.solve")  # (fftorch.solvers.solve is also the function)
+    solve_module = importlib.import_module("fftorch.solvers.dispatch")
     assert cli.GRAPH_KINDS == tuple(GRAPH_KINDS)
     assert cli.INITS == tuple(INITS)
     assert cli.METHODS == tuple(solve_module.METHODS)  # the command offers every solver of the registry
+    from fftorch.solvers.registry import SOLVERS
+
+    assert cli.METHODS == tuple(SOLVERS)  # the order of the sweep's "unknown method" message
+    assert cli.UNSEEDED == tuple(name for name, solver in SOLVERS.items() if not solver.seeded)
     assert cli.BACKENDS == tuple(solve_module.BACKENDS)
     assert cli.FORMATS == tuple(figures.FORMATS)
     assert cli.MAX_CROSSES == figures.MAX_CROSSES
@@ -637,6 +641,110 @@ def test_console_help_imports_no_torch(tmp_path):
     imported = [line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")]
     assert "fftorch.cli" in imported
     assert not [m for m in imported if m == "torch" or m.startswith("torch.") or m == "numpy"]
+
+
+BAD_SWEEP_FOLDER = "nodir"  # a folder name that does not exist in the test's working folder
+
+
+def _torch_free_error_cases():
+    """``(argv, pattern of the one error line)``: argument errors that must answer before torch loads."""
+    out = ["--out", "swept"]
+    return [
+        (["sweep", "duck_coarse", "--runs", "bogus:random", *out], r'invalid run "bogus:random": unknown method "bogus", expected one of dedicated, lbfgs'),
+        (["sweep", "duck_coarse", "--runs", "dedicated,lbfgs:randon", *out], r'invalid run "lbfgs:randon": unknown start "randon"'),
+        (["sweep", "duck_coarse", "--runs", "lbfgs", *out], r'invalid run "lbfgs": lbfgs needs a start'),
+        (["sweep", "duck_coarse", "--runs", "dedicated:zero", *out], r'invalid run "dedicated:zero": dedicated takes no start'),
+        (["sweep", "duck_coarse", "--runs", "lbfgs random", *out], r'invalid run "lbfgs random": expected METHOD\[:INIT\]'),
+        (["sweep", "duck_coarse", "--runs", "lbfgs:random,", *out], r"--runs 'lbfgs:random,': expected a comma-separated list"),
+        (["sweep", "duck_coarse", "--graphs", "primal,tree", *out], r'invalid graph "tree", expected primal or dual'),
+        (["sweep", "duck", *out], r"duck: no such file, nor a shipped model \(did you mean duck_coarse or duck_fine\?\)"),
+        (["sweep", "duck_coarse", "--device", "tpu", *out], r"invalid --device 'tpu': expected cpu, cuda or cuda:K"),
+        (["sweep", "duck_coarse", "--out", "no/such/folder"], r"--out no/such/folder: folder .* does not exist"),
+        (["stats", BAD_SWEEP_FOLDER], rf"^error: {BAD_SWEEP_FOLDER}: not a sweep folder \(no config.json\)$"),
+        (["figure", BAD_SWEEP_FOLDER], rf"^error: {BAD_SWEEP_FOLDER}: not a sweep folder \(no config.json\)$"),
+        (["reproduce", "--device", "tpu", "--out", "results"], r"invalid --device 'tpu'"),
+        (["reproduce", "--device", "cuda:01", "--out", "results"], r"invalid --device 'cuda:01'"),
+        (["study", "history", "--device", "gpu"], r"invalid --device 'gpu'"),
+        (["solve", "duck_coarse", "--device", "tpu", "--out", "o.npz"], r"invalid --device 'tpu'"),
+        (["info", "nofile.obj"], r"^error: nofile.obj: no such file$"),
+        (["info", "folder.obj"], r"^error: folder.obj: is a directory, expected a mesh file$"),
+        (["info", "bad.obj"], r"^error: bad.obj: face indices out of range"),
+        (["info", "qqq"], r"^error: qqq: no such file, nor a shipped model \(shipped models: "),
+    ]
+
+
+@pytest.mark.parametrize("argv, pattern", _torch_free_error_cases(), ids=lambda v: " ".join(v) if isinstance(v, list) else None)
+def test_argument_errors_answer_without_torch(tmp_path, argv, pattern):
+    """``python -X importtime -m fftorch ...`` as the user runs it: one ``error:`` line, exit 2, no
+    torch module in the import log, and nothing written in the working folder."""
+    (tmp_path / "folder.obj").mkdir()
+    (tmp_path / "bad.obj").write_text(BAD_OBJ)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "fftorch", *argv], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    imported = [line.rsplit("|", 1)[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")]
+    lines = [line for line in proc.stderr.splitlines() if not line.startswith("import time:")]
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == ""
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    assert re.search(pattern, lines[0]), (pattern, lines[0])
+    assert "fftorch.cli" in imported  # the log is there: it lists what was imported
+    assert [m for m in imported if m == "torch" or m.startswith("torch.")] == []
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def test_torch_free_run_check_agrees_with_the_library():
+    """The CLI's early check of a run text gives the library's own message, or lets the run through
+    to the library's full parse (which also checks the parameters in brackets)."""
+    import fftorch.cli as cli
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.runs import parse_run
+
+    texts = [
+        "dedicated", "lbfgs:random", "lbfgs[m=5]:front", "torch-lbfgs[stack=16]:random", "adam[lr=0.02]:zero",
+        "bogus:random", "lbfgs:randon", "lbfgs", "dedicated:zero", "lbfgs random", "Lbfgs:random", "lbfgs[m=5:front",
+        "lbfgs[q=1]:random", "lbfgs[m=0]:random", " lbfgs:random ", "smooth[mode=jacobi]:front", "torch-lbfgs-seedwise:random",
+    ]
+    for text in texts:
+        try:
+            parse_run(text)
+            library = None
+        except SweepError as exc:
+            library = str(exc)
+        try:
+            cli._check_runs([text])
+            ours = None
+        except cli.CLIError as exc:
+            ours = str(exc)
+        if ours is not None:
+            assert ours == library, text
+        elif library is not None:
+            assert "parameter" in library or "expects" in library or "must be" in library, (text, library)  # left to the library
+
+
+@pytest.mark.parametrize("command", ["reproduce", "study"])
+def test_reproduce_and_study_pass_the_backend(monkeypatch, tmp_path, command):
+    """``--backend {auto,torch,native}`` (default auto) reaches ``reproduce(..., backend=)`` and
+    ``run_study(..., backend=)``; another value is an argument error."""
+    import fftorch.experiments.reproduce as reproduce_module
+    import fftorch.experiments.study as study_module
+
+    calls = []
+
+    def record(*args, **kw):
+        calls.append(kw["backend"])
+        return tmp_path / "report.md"
+
+    monkeypatch.setattr(reproduce_module, "reproduce", record)
+    monkeypatch.setattr(study_module, "run_study", record)
+    argv = ["reproduce"] if command == "reproduce" else ["study", "history"]
+    argv += ["--out", tmp_path / "out", "--quiet"]
+    assert run(argv) == (0, "", "")
+    for backend in ("auto", "torch", "native"):
+        assert run([*argv, "--backend", backend]) == (0, "", "")
+    assert calls == ["auto", "auto", "torch", "native"]
+    rc, out, err = run([*argv, "--backend", "c"])
+    assert_one_error_line(rc, out, err, r"argument --backend: invalid choice: 'c'")
+    assert calls == ["auto", "auto", "torch", "native"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -790,14 +898,68 @@ def test_native_build_failure_is_exit_2_with_the_compilers_message(monkeypatch, 
     assert err.startswith("error: native backend build failed: ") and "gcc: error: unrecognized" in err
 
 
-def test_native_status_never_compiles(tmp_path, monkeypatch):
-    """The real ``status()``: with an empty cache it reports, and the cache stays empty."""
-    from fftorch.solvers import native
+RECORDING_CC = """#!/bin/sh
+echo "$@" >> "{log}"
+exit 1
+"""
 
-    if not hasattr(native, "status"):
-        pytest.skip("fftorch.solvers.native.status() not there yet")
-    monkeypatch.setenv("FFTORCH_CACHE", str(tmp_path))
-    rc, out, err = run(["native", "status"])
-    assert rc == 0, err
-    assert out.strip()
-    assert list(tmp_path.rglob("*.so")) == []
+
+def _native_env(tmp_path, cc):
+    """The environment of a fresh process with an empty native cache and ``CC`` set to ``cc``."""
+    env = {k: v for k, v in os.environ.items() if k != "FFTORCH_NATIVE"}
+    env["FFTORCH_CACHE"] = str(tmp_path / "cache")
+    env["CC"] = cc
+    return env
+
+
+def _recording_cc(tmp_path):
+    """A stand-in C compiler that records each call in ``cc-calls.txt`` and fails: ``(path, log)``."""
+    log = tmp_path / "cc-calls.txt"
+    cc = tmp_path / "record-cc"
+    cc.write_text(RECORDING_CC.format(log=log))
+    cc.chmod(0o755)
+    return cc, log
+
+
+@pytest.mark.parametrize("compiler", ["recording", "missing"])
+def test_native_status_never_compiles(tmp_path, compiler):
+    """The real ``fftorch native status`` in a fresh process (no library loaded by another test),
+    with an empty cache: it reports "not built" and never calls the compiler, whether one is
+    there (a stand-in that records its calls) or not."""
+    cc, log = _recording_cc(tmp_path)
+    env = _native_env(tmp_path, str(cc) if compiler == "recording" else str(tmp_path / "no-such-cc"))
+    proc = subprocess.run([sys.executable, "-m", "fftorch", "native", "status"], capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
+    assert (proc.returncode, proc.stderr) == (0, ""), proc.stderr
+    fields = dict(line.split(": ", 1) for line in proc.stdout.splitlines())
+    assert (fields["available"], fields["built"], fields["path"]) == ("False", "False", "-")
+    assert fields["cache"] == env["FFTORCH_CACHE"]
+    assert "not built" in fields["reason"]
+    if compiler == "recording":
+        assert fields["compiler"] == str(cc)
+    else:
+        assert fields["compiler"] == "-" and "no C compiler" in fields["reason"]
+    assert not log.exists()  # the compiler was never called
+    cache = Path(env["FFTORCH_CACHE"])
+    assert not cache.exists() or list(cache.iterdir()) == []
+
+
+@pytest.mark.parametrize("compiler", ["missing", "failing"])
+def test_auto_backend_fallback_says_what_to_do(tmp_path, duck, compiler):
+    """``--backend auto`` that cannot build the native library solves on the torch path and says so
+    in one line: install a compiler first when there is none, else build."""
+    cc, log = _recording_cc(tmp_path)
+    env = _native_env(tmp_path, str(cc) if compiler == "failing" else str(tmp_path / "no-such-cc"))
+    argv = ["solve", str(duck), "--batch", "2", "--max-iter", "3", "--quiet", "--out", "o.npz"]
+    proc = subprocess.run([sys.executable, "-m", "fftorch", *argv], capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    note = [line for line in proc.stderr.splitlines() if line.startswith("fftorch: native backend unavailable")]
+    assert len(note) == 1, proc.stderr
+    assert "using the torch path" in note[0] and note[0].endswith("run `fftorch native build`")
+    if compiler == "missing":
+        assert "no C compiler" in note[0] and "install a C compiler (gcc) and run `fftorch native build`" in note[0]
+        assert not log.exists()
+    else:
+        assert "install a C compiler" not in note[0]
+        assert log.exists()  # the build was tried, and failed
+    assert load_npz(tmp_path / "o.npz")["theta"].shape[0] == 2  # solved all the same

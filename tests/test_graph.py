@@ -151,6 +151,42 @@ def test_loops_outer_first_and_ordered():
     assert 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]) > 0
 
 
+def naive_dual_loop(mesh, walk):
+    """The boundary triangles along a vertex loop: the triangle of each boundary half-edge leaving
+    the walk's vertices, in walk order, each triangle once (where it first appears)."""
+    owner = {(f[k], f[(k + 1) % 3]): t for t, f in enumerate(mesh.faces.tolist()) for k in range(3)}
+    faces = []
+    for v, w in zip(walk, walk[1:] + walk[:1]):
+        if owner[(v, w)] not in faces:
+            faces.append(owner[(v, w)])
+    return faces
+
+
+def shuffled(mesh, seed):
+    from fftorch.mesh import mesh_from_arrays
+
+    rng = np.random.default_rng(seed)
+    perm, fperm = rng.permutation(mesh.n_vertices), rng.permutation(mesh.n_faces)
+    return mesh_from_arrays(mesh.vertices[perm], np.argsort(perm)[mesh.faces][fperm])
+
+
+@pytest.mark.parametrize("seed", [None, 3, 4])
+@pytest.mark.parametrize("make", [annulus, disk, lambda: fftorch.load_mesh("rocker_coarse")], ids=["annulus", "disk", "rocker"])
+def test_loops_are_the_mesh_boundary_loops(make, seed):
+    """Both graphs take their loops from fftorch.mesh.boundary_loops (one routine): the primal
+    loops are its walks, outer first, each from its lowest vertex; the dual loops the boundary
+    triangles along them. Shuffled copies move the lowest vertex onto a hole."""
+    from fftorch.mesh import boundary_loops
+
+    mesh = make() if seed is None else shuffled(make(), seed)
+    _, _, walks = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)
+    p, d = fftorch.build_graph(mesh, "primal"), fftorch.build_graph(mesh, "dual")
+    assert [l.tolist() for l in p.loops] == [w.tolist() for w in walks]
+    assert all(l[0] == min(l) for l in (w.tolist() for w in walks))
+    assert [l.tolist() for l in d.loops] == [naive_dual_loop(mesh, w.tolist()) for w in walks]
+    assert all(l.dtype == torch.int64 for l in p.loops + d.loops)
+
+
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_twist_path_connects_hole_to_outer(kind):
     g = fftorch.build_graph(annulus(), kind)

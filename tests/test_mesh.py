@@ -749,6 +749,77 @@ def test_boundary_loops_against_a_walk(path):
     assert lowest == sorted(lowest)
 
 
+def naive_walks(vertices, faces):
+    """Each boundary loop walked from its lowest vertex along the half-edges, in plain Python:
+    the outer loop (positive shoelace area) first, then the holes by lowest vertex."""
+    edges, _ = naive_boundary(faces)
+    succ = dict(edges)
+    walks = []
+    for start in sorted(succ):
+        if any(start in w for w in walks):
+            continue
+        walk = [start]
+        while succ[walk[-1]] != start:
+            walk.append(succ[walk[-1]])
+        walks.append(walk)
+
+    def area(w):
+        return sum(vertices[a][0] * vertices[b][1] - vertices[b][0] * vertices[a][1] for a, b in zip(w, w[1:] + w[:1]))
+
+    outer = [w for w in walks if area(w) > 0]
+    assert len(outer) == 1
+    return outer + [w for w in walks if w is not outer[0]]
+
+
+def renumbered(mesh, seed):
+    """The mesh with its vertices and faces shuffled (a mesh of the same shape, other numbers)."""
+    rng = np.random.default_rng(seed)
+    perm, fperm = rng.permutation(mesh.n_vertices), rng.permutation(mesh.n_faces)
+    return mesh_from_arrays(mesh.vertices[perm], np.argsort(perm)[mesh.faces][fperm], source=f"{mesh.source}|{seed}")
+
+
+WALK_MESHES = [pytest.param(p, id=p.name) for p in SHIPPED_FILES if "coarse" in p.name] + [
+    p for p in mesh_files((".obj",)) if p.id.startswith("shared/gmds_")]
+
+
+@pytest.mark.parametrize("seed", [None, 1, 2])
+@pytest.mark.parametrize("path", WALK_MESHES)
+def test_boundary_loop_walks_against_a_walk(path, seed):
+    """With coordinates: the loops walked from their lowest vertices, outer first, labels to
+    match; renumbered copies put a hole's vertex lowest too."""
+    mesh = load_mesh(path)
+    if seed is not None:
+        mesh = renumbered(mesh, seed)
+    edges, label, walks = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)
+    ref = naive_walks(mesh.vertices.tolist(), mesh.faces)
+    assert [w.tolist() for w in walks] == ref
+    assert all(w.dtype == np.int64 for w in walks)
+    plain_edges, plain_label = boundary_loops(mesh.faces, mesh.n_vertices)
+    assert np.array_equal(edges, plain_edges)  # the same half-edges, in face order
+    loop_of = {v: k for k, w in enumerate(ref) for v in w}
+    assert label.tolist() == [loop_of[a] for a in edges[:, 0].tolist()]  # walks[k] is loop k
+    # without coordinates the same partition, numbered by lowest vertex
+    by_lowest = sorted(range(len(ref)), key=lambda k: min(ref[k]))
+    assert plain_label.tolist() == [by_lowest.index(k) for k in label.tolist()]
+
+
+def test_boundary_loop_walks_of_a_square_and_degenerate_inputs():
+    g = grid(2, 2)  # vertex 0 is the corner (0, 0); the outer loop runs counter-clockwise
+    edges, label, walks = boundary_loops(g.faces, g.n_vertices, g.vertices)
+    assert [w.tolist() for w in walks] == [[0, 1, 2, 5, 8, 7, 6, 3]]
+    assert (label == 0).all() and len(edges) == 8
+    # a closed surface (tetrahedron): no boundary, no loops
+    tet = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    edges, label, walks = boundary_loops(tet, 4, np.zeros((4, 2)))
+    assert edges.shape == (0, 2) and label.size == 0 and walks == []
+    # two triangles touching at one vertex: no walk exists
+    bow = np.array([[0, 1, 2], [0, 3, 4]])
+    v = np.array([[0, 0], [1, 0], [1, 1], [-1, 0], [-1, -1]], dtype=float)
+    assert len(boundary_loops(bow, 5)[0]) == 6
+    with pytest.raises(ValueError, match="several boundary half-edges"):
+        boundary_loops(bow, 5, v)
+
+
 def naive_crossings(xy, src, dst, touching):
     """Pairs of segments sharing no vertex that cross (or touch), by testing every pair."""
     def orient(a, b, c):

@@ -21,7 +21,7 @@ PUBLIC = {
         "fftorch.graph": "Graph build_graph",
         "fftorch.energy": "energy FrameFieldEnergy",
         "fftorch.init": "initial_field",
-        "fftorch.solvers.solve": "solve SolveResult",
+        "fftorch.solvers.dispatch": "solve SolveResult",
         "fftorch.solvers.lbfgs": "lbfgs",
         "fftorch.solvers.base": "LBFGSOptions OptimizeResult",
         "fftorch.topology": "singularities twist",

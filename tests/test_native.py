@@ -29,7 +29,7 @@ from fftorch.solvers import native as _native
 from fftorch.solvers.base import STATUS, LBFGSOptions
 from fftorch.solvers.native import library
 from fftorch.solvers.objective import field_objective
-from fftorch.solvers.solve import solve
+from fftorch.solvers.dispatch import solve
 from _meshes import SHARED_MESHES, shared_files
 
 

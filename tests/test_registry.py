@@ -10,7 +10,7 @@ from fftorch.solvers import native as _native
 from fftorch.solvers.base import STATUS, LBFGSOptions, OptimizeResult
 from fftorch.solvers.dedicated import solve_dedicated
 from fftorch.solvers.objective import field_objective
-from fftorch.solvers.solve import BACKENDS, METHODS
+from fftorch.solvers.dispatch import BACKENDS, METHODS
 from fftorch.solvers.torch_lbfgs import torch_lbfgs
 from _meshes import annulus, disk
 

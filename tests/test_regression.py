@@ -88,9 +88,23 @@ def test_sweep_rows_match_the_reference(backend, tmp_path, monkeypatch):
     assert main(SWEEP + ["--backend", backend, "--out", str(tmp_path / "s")]) == 0
     rows = _read(tmp_path / "s" / "runs.csv")
     _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"))
-    if "backend" in rows[0]:  # each row records the backend it used
-        lbfgs = [r for r in rows if r["method"].startswith(("lbfgs", "gd"))]
-        assert {r["backend"] for r in lbfgs if not r["method"].startswith("gd")} == {backend}
+    lbfgs = [r for r in rows if r["method"].split("[")[0] == "lbfgs"]  # each row records the backend it used
+    assert lbfgs and {r["backend"] for r in lbfgs} == {backend}
+    assert {r["backend"] for r in rows if r["method"].split("[")[0] != "lbfgs"} == {"none"}
+
+
+def test_dedicated_rows_match_the_reference_anywhere(tmp_path):
+    """The dedicated solve is one sparse linear solve (no iteration to amplify rounding): on any
+    CPU and torch build its rows keep the reference's topology, and its energy to 1e-12."""
+    out = tmp_path / "s"
+    sweep = [a if a != RUNS else "dedicated" for a in SWEEP]
+    assert main(sweep + ["--backend", "torch", "--out", str(out)]) == 0
+    got = [_normalise(r) for r in _read(out / "runs.csv")]
+    want = [r for r in _read(REFERENCE / "sweep_native.csv") if r["method"] == "dedicated"]
+    assert len(got) == len(want) == 6
+    for g, w in zip(got, want):
+        assert float(g.pop("energy")) == pytest.approx(float(w.pop("energy")), rel=1e-12, abs=0)
+        assert g == w
 
 
 @exact_environment
@@ -109,3 +123,8 @@ def test_reproduce_numbers_match_the_reference(tmp_path):
     cited = json.dumps(summary["observations"]).replace("docs/topology.md section 5", "MATH.md section 5")
     assert json.loads(cited) == ref["observations"]
     assert (out / "summary.md").read_text() == ref["summary_md"]
+    _compare_rows(_read(out / "runs.csv"), _read(REFERENCE / "reproduce_seeds8_runs.csv"))
+    report = (out / "report.md").read_text().replace("docs/topology.md section 5", "MATH.md section 5").splitlines()
+    table = ref["report_observations_table"]
+    start = report.index(table[0])
+    assert report[start : start + len(table)] == table

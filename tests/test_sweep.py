@@ -520,10 +520,11 @@ def test_describing_a_sweep_never_touches_the_native_library(meshes, tmp_path, m
     def forbidden(*a, **k):
         raise AssertionError("the native backend was consulted")
 
-    for mod in (native, library):
-        for name in ("available", "build", "ensure_built", "status", "auto_backend", "unavailable_reason"):
-            if hasattr(mod, name):
-                monkeypatch.setattr(mod, name, forbidden)
+    looked_up = ("available", "build", "ensure_built", "status", "unavailable_reason", "library_path")
+    for mod, names in ((native, looked_up + ("auto_backend",)), (library, looked_up + ("_find", "_locate"))):
+        for name in names:
+            assert callable(getattr(mod, name, None)), f"{mod.__name__}.{name} is gone: update this test"
+            monkeypatch.setattr(mod, name, forbidden)
     monkeypatch.setattr(sp, "Popen", forbidden)
     cfg = S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=["dedicated", "lbfgs:random", "torch-lbfgs[stack=2]:random"], seeds=2)
     ident = cfg.identity()
@@ -533,6 +534,11 @@ def test_describing_a_sweep_never_touches_the_native_library(meshes, tmp_path, m
     list(S.sweep(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "torch-lbfgs[stack=2]:random"], seeds=2), tmp_path / "a"))
     list(S.sweep(cfg, tmp_path / "o", backend="torch"))
     assert S.finalize(tmp_path / "o", cfg)
+    for backend in S.BACKENDS:  # "native" is checked only where a run has a backend choice
+        S.check_backend(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "gd:random"]), backend)
+    for backend in ("auto", "torch"):
+        S.check_backend(cfg, backend)
+    list(S.sweep(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "adam[iters=5]:random"], seeds=2), tmp_path / "n", backend="native"))
 
 
 def _to_legacy(out: Path, backend: str) -> None:
@@ -574,3 +580,157 @@ def test_folders_of_the_older_version_are_read_and_resumed(meshes, tmp_path):
     assert _strip(S.read_rows(old)) == _strip(S.read_rows(ref))
     with pytest.raises(S.SweepError, match="different configuration"):  # the identity is still checked
         list(S.sweep(S.SweepConfig(meshes=meshes, runs=["dedicated", "lbfgs:random", "lbfgs:zero"], seeds=4), old))
+
+
+# --- the solver registry is the list of sweep methods; nothing written before a refusal ---------
+
+
+def _sample_value(kind):
+    """A valid run value of a parameter type of METHOD_PARAMS, and the value it parses to."""
+    if isinstance(kind, tuple):
+        return kind[-1], kind[-1]
+    return {int: ("3", 3), float: ("0.5", 0.5), bool: ("true", True), str: ("word", "word")}[kind]
+
+
+def test_every_registry_solver_is_a_sweep_method(meshes):
+    from fftorch.solvers.registry import RUNTIME, SOLVERS
+
+    assert list(S.METHOD_PARAMS) == list(SOLVERS)
+    for name, solver in SOLVERS.items():
+        params = S.METHOD_PARAMS[name]
+        # the solver's own parameters, but the run-time ones; the L-BFGS option keys where they apply
+        assert set(params) - {"m", "max_iter"} == set(solver.defaults) - set(RUNTIME) - {"max_iter"}
+        assert ("m" in params) == (name in ("lbfgs", "torch-lbfgs", "torch-lbfgs-seedwise", "scipy-lbfgsb"))
+        text = f"{name}:random" if solver.seeded else name
+        run = S.parse_run(text)
+        assert (run.method, run.init, run.params) == (name, "random" if solver.seeded else None, ())
+        for key, kind in params.items():  # each parameter parses, to the solver or to the options
+            word, value = _sample_value(kind)
+            one = S.parse_run(f"{name}[{key}={word}]" + (":random" if solver.seeded else ""))
+            assert one.params == ((key, value),) and S.parse_run(one.text) == one
+            options = one.options(fftorch.LBFGSOptions())
+            if key in solver.defaults:
+                assert one.optimizer_params() == {key: value} and options == fftorch.LBFGSOptions()
+            else:
+                assert one.optimizer_params() == {} and getattr(options, {"m": "history_size"}.get(key, key)) == value
+    with pytest.raises(S.SweepError, match=r'unknown parameter "chunk_size=4" for lbfgs \(parameters: m, max_iter\)'):
+        S.parse_run("lbfgs[chunk_size=4]:random")  # a run-time keyword, not a sweep parameter
+    with pytest.raises(S.SweepError, match='unknown parameter "m=3" for gd'):
+        S.parse_run("gd[m=3]:random")  # gd forces history 0
+    assert S.parse_run("newton[max_iter=7]:random").optimizer_params() == {"max_iter": 7}  # newton's own
+
+
+def test_every_registry_solver_runs_in_a_tiny_sweep(meshes, tmp_path):
+    from fftorch.solvers.registry import SOLVERS
+
+    small = {"adam": "[iters=20]", "smooth": "[iters=20]", "newton": "[max_iter=5]"}  # keep it tiny
+    runs = [f"{n}{small.get(n, '')}:random" if s.seeded else n for n, s in SOLVERS.items()]
+    cfg = S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=runs, seeds=2)
+    rows = list(S.sweep(cfg, tmp_path / "o", backend="torch"))
+    assert [(r["method"], r["seed"]) for r in rows] == [(S.parse_run(t).label, s) for t in runs for s in (("",) if t == "dedicated" else (0, 1))]
+    g = fftorch.build_graph(fftorch.load_mesh(meshes[0]), "dual")
+    for text in runs:
+        run = S.parse_run(text)
+        ref = fftorch.solve(g, run.method, run.init, [0, 1] if run.init else [0], backend="torch", **run.optimizer_params())
+        assert [r["energy"] for r in rows if r["method"] == run.label] == ref.energy.tolist(), text
+    assert _strip(S.read_rows(tmp_path / "o")) == _strip([R.parse_row(R.format_row(r), "x") for r in rows])
+
+
+def test_a_new_registry_solver_runs_in_a_sweep_unchanged(meshes, tmp_path, monkeypatch):
+    """One registry line is all a sweep needs: its parameters typed by their defaults."""
+    from fftorch.solvers import registry
+    from fftorch.solvers.lbfgs import lbfgs_field
+
+    seen = []
+
+    def scaled(graph, x0, options=None, *, scale=1.0, turns=1, flavour="plain", chunk_size="auto"):
+        seen.append((scale, turns, flavour))
+        return lbfgs_field(graph, x0 * scale, options)
+
+    monkeypatch.setitem(registry.SOLVERS, "scaled", registry.Solver(scaled, dict(scale=1.0, turns=1, flavour="plain", chunk_size="auto"), "test"))
+    assert S.METHOD_PARAMS["scaled"] == {"scale": float, "turns": int, "flavour": str}
+    run = S.parse_run("scaled[turns=2,scale=0.5,flavour=odd]:random")
+    assert run.params == (("flavour", "odd"), ("scale", 0.5), ("turns", 2)) and run.options(fftorch.LBFGSOptions()) == fftorch.LBFGSOptions()
+    with pytest.raises(S.SweepError, match="turns expects an integer"):
+        S.parse_run("scaled[turns=x]:random")
+    rows = list(S.sweep(S.SweepConfig(meshes=meshes[:1], graphs=("dual",), runs=[run.text], seeds=2), tmp_path / "o"))
+    assert [r["method"] for r in rows] == ["scaled[flavour=odd,scale=0.5,turns=2]"] * 2 and seen == [(0.5, 2, "odd")]
+
+
+def _tree(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_native_backend_is_checked_before_the_folder_is_touched(meshes, tmp_path, monkeypatch):
+    monkeypatch.setenv("FFTORCH_NATIVE", "0")
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=2)
+    with pytest.raises(S.SweepError, match=r'backend "native" is not available: .*FFTORCH_NATIVE=0'):
+        list(S.sweep(cfg, tmp_path / "new", backend="native"))
+    assert not (tmp_path / "new").exists()
+    old = tmp_path / "old"
+    list(S.sweep(cfg, old, backend="torch", units=[0]))  # a folder started on the torch path
+    before = _tree(old)
+    with pytest.raises(S.SweepError, match='backend "native" is not available'):
+        list(S.sweep(cfg, old, backend="native"))
+    assert _tree(old) == before  # no invocation recorded, no rows file touched
+    # the command: one line, exit 2, no folder
+    out = tmp_path / "cli"
+    p = _cli("sweep", meshes[0], "--runs", "lbfgs:random", "--seeds", "2", "--backend", "native", "--out", str(out), env={**os.environ, "FFTORCH_NATIVE": "0"})
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 2 and stderr.startswith("error: ") and stderr.count("\n") == 1 and "FFTORCH_NATIVE=0" in stderr, stderr
+    assert stdout == "" and not out.exists()
+
+
+def test_a_malformed_rows_file_is_refused_before_anything_is_recorded(meshes, tmp_path, monkeypatch):
+    opened = []
+
+    class Recorded(R.RowFile):
+        def __init__(self, path):
+            super().__init__(path)
+            opened.append(self)
+
+    monkeypatch.setattr(S, "RowFile", Recorded)
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "lbfgs:random"], seeds=2)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out, units=[0]))
+    assert opened and all(f.fh.closed for f in opened)
+    with open(out / "runs.csv", "a") as fh:
+        fh.write("ann,dual,lbfgs,random,0\n")  # a complete but malformed line
+    before = _tree(out)
+    for setup in (True, False):
+        with pytest.raises(S.SweepError, match="malformed row"):
+            list(S.sweep(cfg, out, setup=setup))
+        assert _tree(out) == before and all(f.fh.closed for f in opened)
+    # an error after the rows file is open closes it too
+    (out / "runs.csv").write_bytes(before["runs.csv"].rsplit(b"ann,dual", 1)[0])
+
+    def boom(*a, **k):
+        raise RuntimeError("solver failed")
+
+    monkeypatch.setattr(S, "_solve_seeds", boom)
+    n = len(opened)
+    with pytest.raises(RuntimeError, match="solver failed"):
+        list(S.sweep(cfg, out))
+    assert len(opened) == n + 1 and all(f.fh.closed for f in opened)
+    # the command says so in one line, with no unclosed-file warning
+    monkeypatch.undo()
+    (out / "runs.csv").write_bytes(before["runs.csv"])
+    again = _tree(out)
+    p = subprocess.run(
+        [sys.executable, "-X", "dev", "-W", "error::ResourceWarning", "-m", "fftorch", "sweep", meshes[0], "--runs", "dedicated,lbfgs:random", "--seeds", "2", "--out", str(out), "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert p.returncode == 2 and p.stderr.startswith("error: ") and "malformed row" in p.stderr and p.stderr.count("\n") == 1, p.stderr
+    assert _tree(out) == again
+
+
+def test_rows_of_another_format_are_refused_without_setup(meshes, tmp_path):
+    cfg = S.SweepConfig(meshes=meshes[:1], runs=["dedicated"], seeds=1)
+    out = tmp_path / "o"
+    list(S.sweep(cfg, out, units=[0]))
+    _to_legacy(out, "torch")
+    with pytest.raises(S.SweepError, match="rows in another format") as info:
+        list(S.sweep(cfg, out, setup=False))
+    assert "setup" not in str(info.value) and "fftorch sweep" in str(info.value)
+    list(S.sweep(cfg, out))  # as the message says: a sweep that sets up the folder converts them
+    assert (out / "runs.csv").read_text().splitlines()[0] == ",".join(S.COLUMNS)

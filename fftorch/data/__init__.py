@@ -56,16 +56,16 @@ def resolve_mesh_path(text: str) -> str:
     """The file a mesh argument names: a path as given, or a shipped model name (``duck_coarse``).
 
     A path (anything that exists, or has a folder or a suffix) is returned unchanged, so a missing
-    file gets :func:`fftorch.mesh.load_mesh`'s ``no such file`` error. A bare name that is neither
-    a file nor a shipped model raises :class:`fftorch.mesh.MeshError` (a ValueError), one line that
+    file gets :func:`fftorch.mesh.load_mesh`'s ``no such file`` error (a
+    :class:`fftorch.mesh.MeshError`: errors of files stay MeshErrors). A bare name that is neither
+    a file nor a shipped model raises a plain ValueError (like :func:`model_path`), one line that
     suggests the close shipped names: ``duck: no such file, nor a shipped model (did you mean
-    duck_coarse or duck_fine?)``.
+    duck_coarse or duck_fine?)``. This module imports neither numpy nor torch, so the command line
+    reports a mistyped name at once.
     """
     if os.path.exists(text) or os.sep in text or (os.altsep and os.altsep in text) or "." in os.path.basename(text):
         return text
     path = _folder() / f"{text}.obj"
     if path.is_file():
         return os.fspath(path)
-    from fftorch.mesh.validate import MeshError  # imported here: this module stays light for the CLI
-
-    raise MeshError(f"{text}: no such file, nor a shipped model ({_hint(text)})")
+    raise ValueError(f"{text}: no such file, nor a shipped model ({_hint(text)})")

@@ -84,7 +84,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
     from fftorch.experiments.errors import SweepError
     from fftorch.experiments.folder import complete_keys, finalize, prepare_folder
     from fftorch.experiments.plan import pending, plan
-    from fftorch.experiments.sweep import sweep
+    from fftorch.experiments.sweep import check_backend, sweep
     from fftorch.mesh import load_mesh
 
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
@@ -102,9 +102,10 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
     if own:
         dist.init_process_group(backend=group_backend, timeout=_timeout())
     try:
-        # 1. the same configuration on every rank
+        # 1. the same configuration on every rank, and a native backend that runs on each
         try:
             mine = (_digest(config), None)
+            check_backend(config, backend, device)  # before rank 0 touches the folder
         except (OSError, ValueError) as exc:
             mine = (None, f"rank {rank}: {exc}")
         every = [None] * world

@@ -158,8 +158,9 @@ def prepare_folder(
     extra: dict | None = None,
     meshes: dict | None = None,
 ) -> None:
-    """Create ``out`` if needed, refuse it if it holds another configuration (:class:`SweepError`),
-    convert rows files of an older version, and record this invocation in ``config.json``.
+    """Create ``out`` if needed, refuse it if it holds another configuration or a rows file that
+    does not read (:class:`SweepError`, before anything is recorded), record this invocation in
+    ``config.json`` and convert rows files of an older version.
 
     ``backend``: the L-BFGS backend asked for (recorded; rows record the one each used).
     ``meshes``: already loaded meshes by name (the others are read from their files for the
@@ -171,6 +172,8 @@ def prepare_folder(
     identity = config.identity()
     out.mkdir(parents=True, exist_ok=True)
     _check_folder(out, identity)
+    for path in row_files(out):
+        read_rows(path)  # every rows file reads (a malformed one is refused before anything is recorded)
     previous = json.loads((out / "config.json").read_text())["invocations"] if (out / "config.json").exists() else []
     _write_config(out, config, identity, torch.device(device), batch, backend, extra)
     for folder in (out, out / "fields", out / "fields" / "parts", out / "meshes"):

@@ -92,7 +92,7 @@ _INTS = ("iterations", "evaluations", "n_singularities", "n_positive", "n_negati
 
 
 def result_rows(result, mesh: str, graph, run, seeds: list, seconds: float, backend: str = "") -> list[dict]:
-    """The rows of one solve call (a :class:`fftorch.solvers.solve.SolveResult` for ``seeds``,
+    """The rows of one solve call (a :class:`fftorch.solvers.dispatch.SolveResult` for ``seeds``,
     ``None`` for a seedless run), as :func:`fftorch.experiments.sweep.sweep` yields them:
     ``seed`` ``""`` when seedless, ``twist`` as its text, ``backend`` ``""`` without a choice."""
     sing = result.singularities
@@ -267,7 +267,7 @@ class RowFile:
             if cut == 0:
                 path.unlink()
             elif data[: data.find(b"\n")].decode(errors="replace") != ",".join(COLUMNS):
-                raise SweepError(f"{path}: rows in another format than {','.join(COLUMNS)}; resume the sweep with its folder set up (setup=True) to convert them")
+                raise SweepError(f"{path}: rows in another format than {','.join(COLUMNS)}; a sweep converts them when it sets up its folder: run `fftorch sweep` (or fftorch.experiments.sweep.sweep) on this folder once first")
         new = not path.exists()
         self.fh = open(path, "a", newline="")
         if new:

@@ -41,7 +41,7 @@ from fftorch.experiments.fields import field_keys, fields_path, load_fields, wri
 from fftorch.experiments.folder import complete_keys, config_from_folder, finalize, load_config, load_mesh_copy, prepare_folder
 from fftorch.experiments.plan import UNIT_SEEDS, WorkUnit, pending, plan, row_key
 from fftorch.experiments.rows import COLUMNS, PART_GLOB, RowFile, done_keys, read_rows, result_rows
-from fftorch.experiments.runs import DEFAULT_STACK, METHOD_PARAMS, RunSpec, parse_run
+from fftorch.experiments.runs import DEFAULT_STACK, METHOD_PARAMS, OPTION_KEYS, RunSpec, parse_run
 from fftorch.solvers.base import LBFGSOptions
 
 __all__ = [
@@ -50,6 +50,7 @@ __all__ = [
     "DEFAULT_STACK",
     "MAX_SEEDS",
     "METHOD_PARAMS",
+    "OPTION_KEYS",
     "PART_GLOB",
     "UNIT_SEEDS",
     "RunSpec",
@@ -57,6 +58,7 @@ __all__ = [
     "SweepError",
     "SweepWarning",
     "WorkUnit",
+    "check_backend",
     "complete_keys",
     "config_from_folder",
     "done_keys",
@@ -101,10 +103,12 @@ def sweep(
         batch: seeds per solve call (rows do not depend on it).
         device: where to solve; its type must match ``config.device_type``.
         backend: the backend of the runs whose method has a choice (``lbfgs``; :data:`BACKENDS`),
-            passed to :func:`fftorch.solvers.solve.solve`: ``auto`` takes the native C backend
+            passed to :func:`fftorch.solvers.dispatch.solve`: ``auto`` takes the native C backend
             where it applies and runs (CPU, float64/float32), else torch; ``torch``; ``native``
-            (an error where it cannot run). Each row records the backend that ran.
-            Nothing about the backend is looked up before the first such solve.
+            (an error where it cannot run). Each row records the backend that ran. ``native``
+            is checked (its library built if needed) before the folder is touched
+            (:func:`check_backend`); for ``auto`` nothing about the backend is looked up before
+            the first such solve.
         progress: a tqdm bar over the sweep's rows.
         units: only these work-unit indices (:func:`plan`); default all.
         rows_file: file name of the rows inside ``out``: ``runs.csv`` (default) or a part
@@ -123,36 +127,33 @@ def sweep(
     device = torch.device(device)
     if device.type != config.device_type:
         raise SweepError(f"device {device} does not match the configuration's device type {config.device_type}")
-    if backend == "native" and device.type != "cpu" and any(r.has_backend for r in config.runs):
-        raise SweepError(f'backend "native" runs on the CPU, the sweep is on {device} (use backend "torch" or "auto")')
+    rows_file = rows_file or "runs.csv"
+    if rows_file != "runs.csv" and not Path(rows_file).match(PART_GLOB):
+        raise SweepError(f'rows_file "{rows_file}" must be runs.csv or match {PART_GLOB}')
     dtype = getattr(torch, config.dtype)
     all_units = plan(config)
     chosen = all_units if units is None else [all_units[i] for i in sorted(set(units))]
     paths = dict(zip(config.mesh_names, config.meshes))
     meshes = {name: load_mesh(paths[name]) for name in dict.fromkeys(u.mesh for u in chosen)}  # validate first
-    done = set()
-    writer = None
+    check_backend(config, backend, device)  # before the folder is touched
+    done, complete = set(), set()
     if out is not None:
         out = Path(out)
         if setup:
             prepare_folder(config, out, device=device, batch=batch, backend=backend, meshes=meshes)
-        rows_file = rows_file or "runs.csv"
-        if rows_file != "runs.csv" and not Path(rows_file).match(PART_GLOB):
-            raise SweepError(f'rows_file "{rows_file}" must be runs.csv or match {PART_GLOB}')
-        writer = RowFile(out / rows_file)
         done = done_keys(out)
         complete = done & field_keys(out, config)
-    else:
-        complete = set()
     todo = pending(chosen, complete)
     total = sum(len(u.seeds) for u in chosen)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=total - sum(len(m) for _, m in todo), unit="row", desc="sweep", dynamic_ncols=True)
+    writer, bar = None, None
     graph_key, graph = None, None  # one graph in memory at a time
     try:
+        if out is not None:
+            writer = RowFile(out / rows_file)  # closed below, whatever happens after it opens
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, initial=total - sum(len(m) for _, m in todo), unit="row", desc="sweep", dynamic_ncols=True)
         for key, group in _groups(todo):
             mesh_name, kind = key[0], key[1]
             if graph_key != (mesh_name, kind):
@@ -189,6 +190,25 @@ def sweep(
         finalize(out, config)
 
 
+def check_backend(config: SweepConfig, backend: str, device="cpu") -> None:
+    """Where ``backend`` is ``"native"`` and a run of ``config`` has a backend choice, check that
+    the native backend can run on ``device`` and that its library is there, building it if needed
+    (an explicit request may build): :class:`SweepError` with the reason when it cannot run.
+    :func:`sweep` (and each rank of a distributed sweep) calls it before anything is written.
+    Nothing is looked up for ``"auto"`` or ``"torch"``, nor when no run has a choice."""
+    if backend != "native" or not any(r.has_backend for r in config.runs):
+        return
+    device = torch.device(device)
+    if device.type != "cpu":
+        raise SweepError(f'backend "native" runs on the CPU, the sweep is on {device} (use backend "torch" or "auto")')
+    from fftorch.solvers import native
+
+    try:
+        native.ensure_built()
+    except RuntimeError as exc:
+        raise SweepError(f'backend "native" is not available: {exc}') from None
+
+
 def _groups(todo):
     """Consecutive units of one (mesh, graph, run), with their missing seeds."""
     group, key = [], None
@@ -220,10 +240,10 @@ def _calls(group, batch: int, run: RunSpec):
 
 
 def _solve_seeds(graph, run: RunSpec, seeds: list, options: LBFGSOptions, backend: str):
-    """One :func:`fftorch.solvers.solve.solve` call for ``seeds`` (``[None]`` for a seedless run,
+    """One :func:`fftorch.solvers.dispatch.solve` call for ``seeds`` (``[None]`` for a seedless run,
     solved as seed 0): the run's method, start, options and parameters; ``backend`` for a method
     with a backend choice (``"auto"`` for the others)."""
-    from fftorch.solvers.solve import solve
+    from fftorch.solvers.dispatch import solve
 
     values = [0 if s is None else s for s in seeds]
     return solve(graph, run.method, run.init, values, run.options(options), backend=backend, **run.optimizer_params())

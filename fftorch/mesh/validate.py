@@ -107,29 +107,81 @@ def corner_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def _open_half_edges(a: np.ndarray, b: np.ndarray, n_vertices: int) -> np.ndarray:
-    """bool ``[H]``: the half-edges ``a -> b`` whose twin ``b -> a`` is absent (the boundary)."""
-    return ~np.isin(b * n_vertices + a, a * n_vertices + b)
+    """bool ``[H]``: the half-edges ``a -> b`` whose twin ``b -> a`` is absent (the boundary).
+
+    Exact membership of the twins' keys among the half-edges' keys, by a sorted search of the
+    sorted twins (as ``~np.isin``, several times faster: this runs on every mesh and graph)."""
+    keys = np.sort(a * n_vertices + b)
+    twin = b * n_vertices + a
+    absent = np.ones(twin.size, dtype=bool)
+    if twin.size:
+        order = np.argsort(twin)
+        sorted_twin = twin[order]
+        pos = np.minimum(np.searchsorted(keys, sorted_twin), keys.size - 1)
+        absent[order] = keys[pos] != sorted_twin
+    return absent
 
 
-def boundary_loops(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """Boundary half-edges of an oriented edge-manifold mesh and their loop labels.
+def boundary_loops(faces: np.ndarray, n_vertices: int, vertices: np.ndarray | None = None) -> tuple:
+    """Boundary half-edges of an oriented edge-manifold mesh, their loop labels and, given the
+    coordinates, each loop's vertices in boundary order (the one routine for boundary loops: the
+    graphs' ``loops`` come from here).
 
     Args:
-        faces: int64 ``[F, 3]``, consistently oriented.
+        faces: int64 ``[F, 3]``, consistently oriented (counter-clockwise for ``vertices``).
         n_vertices: V.
+        vertices: optional float ``[V, 2]`` coordinates; with them the loops are also walked, and
+            the outer one found, which needs a vertex-manifold boundary (each boundary vertex
+            starts one boundary half-edge, as in every :class:`Mesh`).
 
     Returns:
         ``(edges int64 [B, 2], loop int64 [B])``: each boundary half-edge ``a -> b`` (as in its
         triangle, in face order) and the loop it belongs to, ``0 .. n_loops - 1`` numbered in the
         order of the loops' lowest vertices.
+
+        With ``vertices``: ``(edges, loop, walks)``, the loops numbered outer first (the loop of
+        largest signed area, the only positive one), then the holes in the order of their lowest
+        vertices; ``walks[k]`` (int64 ``[n_k]``) is the vertices of loop ``k`` from its lowest
+        vertex along its half-edges (interior on the left: the outer loop counter-clockwise, the
+        holes clockwise).
     """
     a, b = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
     boundary = _open_half_edges(a, b, n_vertices)
     edges = np.stack([a[boundary], b[boundary]], axis=1)
     if len(edges) == 0:
-        return edges, np.zeros(0, dtype=np.int64)
+        empty = np.zeros(0, dtype=np.int64)
+        return (edges, empty) if vertices is None else (edges, empty, [])
     _, label = _components(n_vertices, edges[:, 0], edges[:, 1])  # [V], interior vertices alone
-    return edges, np.unique(label[edges[:, 0]], return_inverse=True)[1].astype(np.int64)
+    loop = np.unique(label[edges[:, 0]], return_inverse=True)[1].reshape(-1).astype(np.int64)
+    if vertices is None:
+        return edges, loop
+    walks = _walk_loops(edges, loop)
+    p = np.asarray(vertices)
+    # shoelace area per loop: positive for the outer loop (CCW), negative for holes
+    areas = [0.5 * float(np.sum(p[w, 0] * p[np.roll(w, -1), 1] - p[np.roll(w, -1), 0] * p[w, 1])) for w in walks]
+    outer = int(np.argmax(areas))
+    order = [outer] + [k for k in range(len(walks)) if k != outer]
+    rank = np.empty(len(walks), dtype=np.int64)
+    rank[order] = np.arange(len(walks))
+    return edges, rank[loop], [walks[k] for k in order]
+
+
+def _walk_loops(edges: np.ndarray, loop: np.ndarray) -> list[np.ndarray]:
+    """Vertices of each loop ``0 .. n_loops - 1`` (labelled by :func:`boundary_loops`, in the order
+    of their lowest vertices), from the lowest along the half-edges ``edges [B, 2]``: one
+    breadth-first order (scipy) per loop on the successor graph, where each vertex has one
+    out-edge, so the order is the walk."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    nodes, first = np.unique(edges[:, 0], return_index=True)  # boundary vertices, increasing
+    if nodes.size != len(edges) or not np.array_equal(np.unique(edges[:, 1]), nodes):
+        raise ValueError("boundary is not a union of simple loops (a vertex starts several boundary half-edges)")
+    n = nodes.size
+    succ = np.searchsorted(nodes, edges[first, 1])  # local successor of nodes[i]
+    graph = csr_matrix((np.ones(n), succ, np.arange(n + 1)), shape=(n, n))
+    _, start = np.unique(loop[first], return_index=True)  # the lowest local vertex of each loop
+    return [nodes[breadth_first_order(graph, int(s), directed=True, return_predecessors=False)].astype(np.int64) for s in start]
 
 
 def _components(n: int, i: np.ndarray, j: np.ndarray) -> tuple[int, np.ndarray]:

@@ -1,6 +1,6 @@
 """Solvers of the frame-field problem: one file per method, one registry, one dispatcher.
 
-* :func:`solve` (``solve.py``) runs any method by name from an initialisation and returns a
+* :func:`solve` (``dispatch.py``) runs any method by name from an initialisation and returns a
   :class:`SolveResult`;
 * :data:`SOLVERS` (``registry.py``) maps each name to a :class:`Solver`; :func:`get_solver` looks
   one up with an error that lists the valid names;
@@ -21,7 +21,7 @@ from fftorch.solvers.base import STATUS, LBFGSOptions, OptimizeResult
 from fftorch.solvers.dedicated import DedicatedResult, solve_dedicated
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import SOLVERS, Solver, get_solver
-from fftorch.solvers.solve import BACKENDS, METHODS, SolveResult, solve
+from fftorch.solvers.dispatch import BACKENDS, METHODS, SolveResult, solve
 
 __all__ = [
     "solve",

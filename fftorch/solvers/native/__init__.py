@@ -34,6 +34,7 @@ time. ``FFTORCH_NATIVE=0`` turns the backend off.
 from __future__ import annotations
 
 import ctypes
+import sys
 import threading
 import weakref
 
@@ -41,6 +42,7 @@ import numpy as np
 import torch
 
 from fftorch.solvers.base import LBFGSOptions, OptimizeResult
+from fftorch.solvers.native import library as _library
 from fftorch.solvers.native.library import (
     available,
     build,
@@ -49,7 +51,6 @@ from fftorch.solvers.native.library import (
     ensure_built,
     library_path,
     loaded_library,
-    note_fallback,
     status,
     unavailable_reason,
 )
@@ -252,9 +253,21 @@ def auto_backend(graph, dtype: torch.dtype) -> str:
         ensure_built()
     except RuntimeError as exc:
         if not disabled():
-            note_fallback(str(exc))
+            _note_fallback(str(exc))
         return "torch"
     return "native"
+
+
+def _note_fallback(reason: str) -> None:
+    """Say once per process, in one line on stderr, that ``backend="auto"`` takes the torch path,
+    why, and what fixes it: a compiler first where none was found, else a build."""
+    with _library._lock:  # the library module's flag: said once whoever says it
+        if _library._state.get("warned"):
+            return
+        _library._state["warned"] = True
+    reason = reason.splitlines()[0] if reason else "unknown"
+    fix = "install a C compiler (gcc) and run `fftorch native build`" if "no C compiler" in reason else "run `fftorch native build`"
+    print(f"fftorch: native backend unavailable ({reason}); using the torch path — {fix}", file=sys.stderr, flush=True)
 
 
 # -- public functions -------------------------------------------------------------------------------
