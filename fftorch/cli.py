@@ -71,7 +71,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "the other solvers of fftorch.solvers.SOLVERS with their default parameters (sweep runs take parameters)",
     )
     s.add_argument("--init", choices=INITS, default=None, help="initial field of the L-BFGS methods (default random; not for --method dedicated)")
-    s.add_argument("--seed", type=_nonneg_int, default=0, help="first seed S; seeds S..S+B-1 are run (default 0)")
+    s.add_argument("--seed", type=_seed_int, default=0, help="first seed S; seeds S..S+B-1 are run (default 0)")
     s.add_argument("--batch", type=_pos_int, default=1, help="number of seeds B (default 1)")
     _add_lbfgs_args(s, defaults)
     s.add_argument("--chunk-size", type=_pos_int, default=None, help="lbfgs: seeds in flight at once (default: cache-sized on CPU, all on GPU)")
@@ -151,9 +151,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _add_lbfgs_args(p, defaults) -> None:
-    p.add_argument("--max-iter", type=_pos_int, default=defaults.max_iter, help=f"L-BFGS iteration limit per seed (default {defaults.max_iter})")
-    p.add_argument("--history", type=_pos_int, default=defaults.history_size, help=f"L-BFGS history size m (default {defaults.history_size})")
-    p.add_argument("--max-eval", type=_pos_int, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
+    p.add_argument("--max-iter", type=_pos_int32, default=defaults.max_iter, help=f"L-BFGS iteration limit per seed (default {defaults.max_iter})")
+    p.add_argument("--history", type=_pos_int32, default=defaults.history_size, help=f"L-BFGS history size m (default {defaults.history_size})")
+    p.add_argument("--max-eval", type=_pos_int32, default=None, help="L-BFGS evaluation limit per seed (default max-iter * 5 // 4)")
     p.add_argument("--tolerance-grad", type=_nonneg_float, default=defaults.tolerance_grad, help=f"stop when max |grad| <= G (default {defaults.tolerance_grad:g})")
     p.add_argument("--tolerance-change", type=_nonneg_float, default=defaults.tolerance_change, help=f"stop when the step or energy change < C (default {defaults.tolerance_change:g})")
     p.add_argument(
@@ -199,8 +199,20 @@ def _typed(conv, ok, what):
     return parse
 
 
+#: limits of integer options: L-BFGS counts go to the native backend as int32, seeds are int64
+_INT32_MAX = 2**31 - 1
+_INT64_MAX = 2**63 - 1
+
 _pos_int = _typed(int, lambda v: v > 0, "a positive integer")
 _nonneg_int = _typed(int, lambda v: v >= 0, "a non-negative integer")
+_pos_int32 = _typed(int, lambda v: 0 < v <= _INT32_MAX, f"a positive integer <= 2**31-1 = {_INT32_MAX}")
+_seed_int = _typed(int, lambda v: 0 <= v <= _INT64_MAX, f"a non-negative integer <= 2**63-1 = {_INT64_MAX}")
+
+
+def _check_seed_range(first: int, count: int, first_opt: str, count_opt: str) -> None:
+    """Refuse seeds ``first .. first + count - 1`` that leave int64, naming the options."""
+    if first + count - 1 > _INT64_MAX:
+        raise CLIError(f"{first_opt} {first} with {count_opt} {count}: the last seed {first + count - 1} exceeds 2**63-1 = {_INT64_MAX}; use {first_opt} <= {_INT64_MAX - count + 1}")
 _pos_float = _typed(float, lambda v: v > 0 and v != float("inf"), "a positive number")
 _nonneg_float = _typed(float, lambda v: v >= 0 and v != float("inf"), "a non-negative number")
 
@@ -249,6 +261,7 @@ def _cmd_solve(args) -> None:
     if args.method == "dedicated" and args.init is not None:
         raise CLIError("--init does not apply to --method dedicated")
     out = _check_out(args.out, ".npz")
+    _check_seed_range(args.seed, args.batch, "--seed", "--batch")
     _check_device_text(args.device)
     path = _mesh_path(args.mesh)
 

@@ -15,7 +15,8 @@ Device and dtype conventions: ``docs/conventions.md`` section 7.
 from __future__ import annotations
 
 import math
-from typing import Iterable
+import numbers
+from collections.abc import Iterable
 
 import torch
 
@@ -26,15 +27,30 @@ __all__ = ["INITS", "initial_field", "front_field"]
 INITS = ("random", "front", "zero", "dedicated")
 
 
+#: Largest seed: seeds are stored as int64 (``OptimizeResult`` rows, ``.npz`` files, ``runs.csv``).
+SEED_MAX = 2**63 - 1
+
+
 def _seeds_list(seeds) -> list[int]:
-    if isinstance(seeds, int):
+    """The seeds as Python ints, each in ``[0, SEED_MAX]`` (numpy integers accepted; bool, float and
+    other types refused, never truncated). Duplicates are kept: each seed gives its own row."""
+    if isinstance(seeds, torch.Tensor):
+        if seeds.dtype == torch.bool or seeds.dtype.is_floating_point or seeds.dtype.is_complex:
+            raise TypeError(f"seeds must be integers, got a {seeds.dtype} tensor")
+        seeds = seeds.reshape(-1).tolist()
+    elif isinstance(seeds, (numbers.Integral, str, bytes)) or not isinstance(seeds, Iterable):
         seeds = [seeds]
-    seeds = [int(s) for s in seeds]
-    if not seeds:
+    out = []
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, numbers.Integral):
+            raise TypeError(f"seeds must be integers, got {s!r} ({type(s).__name__})")
+        s = int(s)
+        if not 0 <= s <= SEED_MAX:
+            raise ValueError(f"seeds must be non-negative integers <= 2**63-1 = {SEED_MAX}, got {s}")
+        out.append(s)
+    if not out:
         raise ValueError("seeds must not be empty")
-    if any(s < 0 for s in seeds):
-        raise ValueError(f"seeds must be non-negative integers, got {seeds}")
-    return seeds
+    return out
 
 
 def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> torch.Tensor:

@@ -180,6 +180,9 @@ class RunSpec:
         return {k: v for k, v in self.params if k not in keys}
 
 
+INT32_MAX = 2**31 - 1
+
+
 def _value(text: str, key: str, kind, value: str):
     """``value`` read as a parameter of type ``kind``; SweepError naming the run if it is not one."""
     if isinstance(kind, tuple):
@@ -201,6 +204,8 @@ def _value(text: str, key: str, kind, value: str):
         raise SweepError(f'invalid run "{text}": {key} expects {what}, got "{value}"') from None
     if kind is int and number < 1:
         raise SweepError(f'invalid run "{text}": {key} must be >= 1')
+    if kind is int and number > INT32_MAX:  # the native backend and the option types take int32
+        raise SweepError(f'invalid run "{text}": {key} must be <= {INT32_MAX} (2**31-1), got {number}')
     if kind is float and not 0 < number < float("inf"):
         raise SweepError(f'invalid run "{text}": {key} must be a positive number')
     return number

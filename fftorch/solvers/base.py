@@ -8,6 +8,8 @@ section 6.
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections import Counter
 from dataclasses import dataclass
 
@@ -57,6 +59,31 @@ def _status_name(code: int) -> str:
     return STATUS[code] if 0 <= code < len(STATUS) else "running" if code == RUNNING else f"unknown({code})"
 
 
+#: Largest integer option (history_size, max_iter, max_eval): the native C backend takes int32.
+INT32_MAX = 2**31 - 1
+
+
+def _checked_int(name: str, value, lo: int) -> int:
+    """``value`` as a Python int in ``[lo, INT32_MAX]`` (numpy integers accepted; bool and float refused)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if value < lo:
+        raise ValueError(f"{name} must be >= {lo}, got {value}")
+    if value > INT32_MAX:
+        raise ValueError(f"{name} must be <= {INT32_MAX} (2**31-1), got {value}")
+    return value
+
+
+def _checked_float(name: str, value):
+    """``value`` unchanged if it is a finite real number (int or float, numpy ones included; bool refused)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class LBFGSOptions:
     """L-BFGS settings shared by every L-BFGS path of the package.
@@ -84,16 +111,19 @@ class LBFGSOptions:
     lr: float = 1.0
 
     def __post_init__(self):
-        if self.history_size < 0:
-            raise ValueError(f"history_size must be >= 0, got {self.history_size}")
-        if self.max_iter < 1:
-            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
-        if self.max_eval is not None and self.max_eval < 1:
-            raise ValueError(f"max_eval must be >= 1, got {self.max_eval}")
-        if self.line_search not in ("strong_wolfe", "none"):
+        for name, lo in (("history_size", 0), ("max_iter", 1)):
+            object.__setattr__(self, name, _checked_int(name, getattr(self, name), lo))
+        if self.max_eval is not None:
+            object.__setattr__(self, "max_eval", _checked_int("max_eval", self.max_eval, 1))
+        if not isinstance(self.line_search, str) or self.line_search not in ("strong_wolfe", "none"):
             raise ValueError(f'Invalid line_search "{self.line_search}". Must be one of {{"strong_wolfe", "none"}}')
-        if not (self.tolerance_grad >= 0 and self.tolerance_change >= 0):
-            raise ValueError("tolerances must be non-negative")
+        for name in ("tolerance_grad", "tolerance_change"):
+            value = _checked_float(name, getattr(self, name))
+            if not value >= 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        lr = _checked_float("lr", self.lr)
+        if not lr > 0:
+            raise ValueError(f"lr must be a finite number > 0, got {lr!r}")
 
     @property
     def eval_limit(self) -> int:
