@@ -76,11 +76,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
 
     if suffix == ".off":
         return mesh_from_arrays(*read_off(path), source=name)
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise MeshError(f"{name}: cannot read ({exc.strerror})") from None
+    data = _read_bytes(name)
     if suffix == ".ply":
         data, n_faces = _check_ply(name, data)
     else:
@@ -108,6 +104,15 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     return mesh_from_arrays(vertices, faces, source=name)
 
 
+def _read_bytes(path: str) -> bytes:
+    """The whole file, or a one-line MeshError naming it."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read()
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+
+
 def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Vertices and triangles of an OBJ file, in file order (no validation beyond the format).
 
@@ -128,11 +133,7 @@ def read_obj(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             also a file without vertices or triangles.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+    data = _read_bytes(path)
     vertex_rows, vertex_lines, face_rows, face_lines, face_nv = [], [], [], [], []
     for number, line in _logical_lines(data):  # one mesh file, read once: not a hot path
         tokens = line.split(b"#", 1)[0].split()
@@ -191,11 +192,7 @@ def read_off(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             is not a triangle (the dual graph's nodes are the file's faces), an index out of range.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read()
-    except OSError as exc:
-        raise MeshError(f"{path}: cannot read ({exc.strerror})") from None
+    data = _read_bytes(path)
     rows = [(n, t) for n, line in enumerate(data.splitlines(), 1) if (t := line.split(b"#", 1)[0].split())]
     if not rows:
         raise MeshError(f"{path}: no triangles found (empty or unreadable mesh)")
