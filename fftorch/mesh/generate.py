@@ -3,15 +3,18 @@
 :func:`generate_mesh` meshes a model of :mod:`fftorch.mesh.outlines` with a target edge length
 (:func:`mesh_outline` any polygon with holes): every loop is resampled at about that spacing along
 its arc length (sharp corners kept exactly), the polygon with holes is triangulated (boundary
-samples plus a hexagonal lattice of interior points, Delaunay, outside triangles dropped, any
-missing boundary edge recovered by splitting it), the triangulation is remeshed isotropically by
-pymeshlab with the boundary kept fixed (a strip of guard triangles outside it makes it a selection
-border), and interior vertices are then smoothed with moves that never lower the minimum angle or
-fold a triangle. The result must pass the one validator, :func:`fftorch.mesh.mesh_from_arrays`,
-with every input triangle counter-clockwise, plus the generator's own requirements (the expected
-boundary loops, boundary edges that do not even touch, the minimum angle); a failed attempt is
-retried with another lattice, and :class:`MeshGenerationError` is raised if no attempt passes, so a
-folded mesh is never returned.
+samples plus a hexagonal lattice of interior points, Delaunay, outside and zero-area triangles
+dropped, any missing boundary edge recovered by splitting it), the triangulation is remeshed
+isotropically by pymeshlab with the boundary kept fixed (a strip of guard triangles outside it
+makes it a selection border), and interior vertices are then smoothed with moves that never lower
+the minimum angle or fold a triangle. A large triangulation (over :data:`WHOLE_REMESH_MAX_FACES`
+triangles) is remeshed and smoothed only in a band along the boundary, its equilateral lattice
+interior kept, so the cost grows about linearly with the number of triangles. The result must
+pass the one validator, :func:`fftorch.mesh.mesh_from_arrays`, with every input triangle
+counter-clockwise, plus the generator's own requirements (the expected boundary loops, boundary
+edges that do not even touch, the minimum angle); a failed attempt is retried with another
+lattice, and :class:`MeshGenerationError` is raised if no attempt passes, so a folded mesh is
+never returned.
 
 ``scripts/make_meshes.py`` regenerates the shipped files ``meshes/{name}_{coarse,fine}.obj`` with
 :func:`default_mesh` (:data:`DEFAULT_EDGE_LENGTHS`). Everything is deterministic: the same
@@ -37,6 +40,8 @@ __all__ = [
     "RESOLUTIONS",
     "DEFAULT_EDGE_LENGTHS",
     "MIN_ANGLE_DEG",
+    "WHOLE_REMESH_MAX_FACES",
+    "BAND_WIDTH",
     "MeshGenerationError",
     "generate_mesh",
     "default_mesh",
@@ -58,10 +63,20 @@ DEFAULT_EDGE_LENGTHS = {
 #: Default lower bound on every triangle angle of a generated mesh (degrees).
 MIN_ANGLE_DEG = 20.0
 
+#: Initial triangulations with up to this many triangles (every shipped mesh, the resolution
+#: study's finest) are remeshed and smoothed whole. Larger ones only in the faces with a vertex
+#: within :data:`BAND_WIDTH` edge lengths of the boundary: the rest is the Delaunay triangulation
+#: of a regular hexagonal lattice, equilateral already, and remeshing it whole would make pymeshlab
+#: the bulk of the cost (about 0.1 ms per triangle).
+WHOLE_REMESH_MAX_FACES = 60_000
+#: Width of that band, in edge lengths.
+BAND_WIDTH = 3.0
+
 
 class MeshGenerationError(ValueError):
-    """No valid mesh could be generated (the message says which checks failed). A ValueError, like
-    ``fftorch.mesh.MeshError``: the usual cause is an edge length too coarse for the outline."""
+    """No valid mesh could be generated. A ValueError, like ``fftorch.mesh.MeshError``. The message
+    says which checks failed and whether the outline is narrower than 2 edge lengths anywhere (the
+    usual cause: an edge length too coarse for the outline) or nowhere."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -75,33 +90,49 @@ def _quality(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.where(signed_areas(v, f) > 0, q, -q - 1e-9)
 
 
-def _inside(points: np.ndarray, loops: list[np.ndarray], chunk: int = 2048) -> np.ndarray:
-    """Even-odd point-in-polygon test of points [P, 2] against closed loops, bool [P]."""
+def _inside(points: np.ndarray, loops: list[np.ndarray]) -> np.ndarray:
+    """Even-odd point-in-polygon test of points [P, 2] against closed loops, bool [P].
+
+    A point crosses loop edge a -> b when ``min(a_y, b_y) <= y < max(a_y, b_y)`` and it lies left
+    of the edge's crossing with its horizontal line. The straddling points of each edge are a range
+    of the points sorted by y (a sorted search), so the cost is about (P + crossings) log P rather
+    than P times the number of edges."""
     result = np.zeros(len(points), dtype=bool)
-    for loop in loops:
+    if len(points) == 0:
+        return result
+    order = np.argsort(points[:, 1], kind="stable")
+    ys = points[order, 1]
+    for loop in loops:  # a loop over outline loops
         a, b = loop, np.roll(loop, -1, axis=0)
-        dy = b[:, 1] - a[:, 1]
-        dy = np.where(dy == 0, np.inf, dy)  # horizontal edges never cross (guarded by `straddle`)
-        for i in range(0, len(points), chunk):
-            q = points[i:i + chunk, None, :]  # [c, 1, 2]
-            straddle = (a[:, 1] > q[..., 1]) != (b[:, 1] > q[..., 1])
-            x_cross = a[:, 0] + (q[..., 1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / dy
-            result[i:i + chunk] ^= (np.count_nonzero(straddle & (q[..., 0] < x_cross), axis=1) % 2).astype(bool)
+        lo = np.searchsorted(ys, np.minimum(a[:, 1], b[:, 1]), side="left")
+        n = np.searchsorted(ys, np.maximum(a[:, 1], b[:, 1]), side="left") - lo  # straddling points
+        edge = np.repeat(np.arange(len(a)), n)
+        pt = order[np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + lo[edge]]
+        ae, be = a[edge], b[edge]
+        x_cross = ae[:, 0] + (points[pt, 1] - ae[:, 1]) * (be[:, 0] - ae[:, 0]) / (be[:, 1] - ae[:, 1])
+        result ^= (np.bincount(pt[points[pt, 0] < x_cross], minlength=len(points)) % 2).astype(bool)
     return result
 
 
-def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
-    """Distance from each point [P, 2] to the nearest segment a[S]-b[S], float64 [P]."""
+def _far_from_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> np.ndarray:
+    """bool [P]: each point [P, 2] is farther than ``radius`` from every segment a[S]-b[S].
+
+    Only the point-segment pairs that can be that close (the point within ``radius`` plus half
+    the longest segment of the segment's midpoint, found by k-d trees) are measured, so the cost
+    is about linear in P + S."""
+    from scipy.spatial import cKDTree
+
     ab = b - a
     ab2 = np.maximum((ab * ab).sum(axis=1), 1e-300)
-    out = np.empty(len(points))
-    step = max(1, chunk // max(1, len(a)))
-    for i in range(0, len(points), step):
-        p = points[i:i + step, None, :]
-        t = np.clip(((p - a) * ab).sum(axis=-1) / ab2, 0.0, 1.0)
-        d = p - (a + t[..., None] * ab)
-        out[i:i + step] = np.sqrt((d * d).sum(axis=-1).min(axis=1))
-    return out
+    reach = (radius + 0.5 * float(np.sqrt(ab2.max()))) * (1.0 + 1e-9)  # conservative: never misses a pair
+    pairs = cKDTree(points).sparse_distance_matrix(cKDTree(0.5 * (a + b)), reach, output_type="ndarray")
+    i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+    p = points[i]
+    t = np.clip(((p - a[j]) * ab[j]).sum(axis=-1) / ab2[j], 0.0, 1.0)
+    d = p - (a[j] + t[:, None] * ab[j])
+    far = np.ones(len(points), dtype=bool)
+    far[i[np.sqrt((d * d).sum(axis=-1)) <= radius]] = False
+    return far
 
 
 # ----------------------------------------------------------------------------------------------
@@ -241,6 +272,7 @@ def _initial_triangulation(loops: list[_Loop], h: float, rng: np.random.Generato
     shift = rng.uniform(0, 1, size=2) * [h, h * np.sqrt(3) / 2]
     rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
     pts0, _ = _boundary(loops)
+    scale = float(np.linalg.norm(pts0.max(axis=0) - pts0.min(axis=0)))
     center = 0.5 * (pts0.min(axis=0) + pts0.max(axis=0))
     radius = 0.5 * np.linalg.norm(pts0.max(axis=0) - pts0.min(axis=0)) + 2 * h
     rows = np.arange(-np.ceil(radius / (h * np.sqrt(3) / 2)), np.ceil(radius / (h * np.sqrt(3) / 2)) + 1)
@@ -248,20 +280,31 @@ def _initial_triangulation(loops: list[_Loop], h: float, rng: np.random.Generato
     jj, ii = np.meshgrid(cols, rows)
     lattice = np.stack([(jj + 0.5 * (ii % 2)) * h, ii * h * np.sqrt(3) / 2], axis=-1).reshape(-1, 2) + shift
     lattice = lattice @ rot.T + center
+    # Points farther than h outside the samples' bounding box are outside the polygon: drop them
+    # before the point-in-polygon test (the lattice covers a square about the bounding circle).
+    lattice = lattice[((lattice >= pts0.min(axis=0) - h) & (lattice <= pts0.max(axis=0) + h)).all(axis=1)]
 
     for _ in range(8):
         pts, edges = _boundary(loops)
         polygon = [pts[idx] for idx in _loop_indices(loops)]
         interior = lattice[_inside(lattice, polygon)]
-        interior = interior[_distance_to_segments(interior, pts[edges[:, 0]], pts[edges[:, 1]]) > 0.8 * h]
+        interior = interior[_far_from_segments(interior, pts[edges[:, 0]], pts[edges[:, 1]], 0.8 * h)]
         verts = np.concatenate([pts, interior])
         tri = Delaunay(verts).simplices.astype(np.int64)
         tri = tri[_inside(verts[tri].mean(axis=1), polygon)]
-        flip = signed_areas(verts, tri) < 0
+        # Three collinear boundary samples (an outline segment longer than 2 h) can make a Delaunay
+        # sliver whose centroid is on the boundary, so the test above may keep it: such a
+        # (near) zero-area triangle is never part of the polygon.
+        area = signed_areas(verts, tri)
+        keep = np.abs(area) > 1e-9 * h * scale
+        tri, area = tri[keep], area[keep]
+        flip = area < 0
         tri[flip] = tri[flip][:, [0, 2, 1]]
         nv = len(verts)
-        present = np.isin(np.minimum(edges[:, 0], edges[:, 1]) * nv + np.maximum(edges[:, 0], edges[:, 1]),
-                          np.minimum(tri, np.roll(tri, -1, axis=1)) * nv + np.maximum(tri, np.roll(tri, -1, axis=1)))
+        nxt = np.roll(tri, -1, axis=1)
+        tri_keys = np.sort((np.minimum(tri, nxt) * nv + np.maximum(tri, nxt)).reshape(-1))
+        wanted = np.minimum(edges[:, 0], edges[:, 1]) * nv + np.maximum(edges[:, 0], edges[:, 1])
+        present = tri_keys[np.minimum(np.searchsorted(tri_keys, wanted), len(tri_keys) - 1)] == wanted
         if present.all():
             return verts, tri, len(pts)
         start = 0
@@ -301,39 +344,72 @@ def _guard_strip(vertices: np.ndarray, faces: np.ndarray, width: float) -> tuple
     return np.concatenate([vertices, vertices[a] + width * direction]), np.concatenate([faces, strip])
 
 
-def _remesh(vertices: np.ndarray, faces: np.ndarray, h: float, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+def _remesh(vertices: np.ndarray, faces: np.ndarray, h: float, iterations: int,
+            band: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Isotropic remeshing by pymeshlab (``meshing_isotropic_explicit_remeshing``) with absolute
     target edge length ``h``, boundary kept: a guard strip (:func:`_guard_strip`) is added and only
     the original faces are selected and remeshed, then the guard is dropped, and z too.
 
+    With ``band`` (bool [F]) only those faces are remeshed: pymeshlab gets them, the faces sharing
+    a vertex with them (kept, so the band's inner border is a selection border too) and the guard,
+    and the faces outside the band are kept unchanged; the band's border vertices must come back
+    exactly where they were.
+
     Every filter parameter is passed explicitly: pymeshlab remembers the last values used in the
     process, so relying on a default would make the result depend on earlier calls.
 
-    Returns float64 [V, 2] (unreferenced vertices removed) and int64 [F, 3].
+    Returns float64 [V, 2] (unreferenced vertices removed), int64 [F, 3] and the number of leading
+    faces that pymeshlab made (all of them without ``band``; the kept faces follow).
     """
     import pymeshlab
 
     absolute = getattr(pymeshlab, "PureValue", None) or getattr(pymeshlab, "AbsoluteValue")
     percentage = getattr(pymeshlab, "PercentageValue", None) or getattr(pymeshlab, "Percentage")
     gv, gf = _guard_strip(vertices, faces, 0.3 * h)
+    if band is None:
+        sub_ids, sub_faces, n_selected = None, gf, len(faces)
+    else:
+        touched = np.zeros(len(gv), dtype=bool)
+        touched[faces[band].reshape(-1)] = True
+        around = touched[gf].any(axis=1) & ~np.r_[band, np.zeros(len(gf) - len(faces), dtype=bool)]
+        sub_ids, local = np.unique(np.concatenate([gf[:len(faces)][band], gf[around]]), return_inverse=True)
+        sub_faces, n_selected, gv = local.reshape(-1, 3), int(band.sum()), gv[sub_ids]
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.c_[gv, np.zeros(len(gv))], face_matrix=gf.astype(np.int32)))
-    ms.compute_selection_by_condition_per_face(condselect=f"fi < {len(faces)}")
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.c_[gv, np.zeros(len(gv))], face_matrix=sub_faces.astype(np.int32)))
+    ms.compute_selection_by_condition_per_face(condselect=f"fi < {n_selected}")
     ms.meshing_isotropic_explicit_remeshing(
         iterations=int(iterations), adaptive=False, selectedonly=True, targetlen=absolute(float(h)),
         featuredeg=30.0, checksurfdist=True, maxsurfdist=percentage(1.0), splitflag=True,
         collapseflag=True, swapflag=True, smoothflag=True, reprojectflag=True)
     m = ms.current_mesh()
     v = np.asarray(m.vertex_matrix(), dtype=np.float64)
-    f = np.asarray(m.face_matrix(), dtype=np.int64)[np.asarray(m.face_selection_array(), dtype=bool)]
-    if len(f) == 0:
+    f_all = np.asarray(m.face_matrix(), dtype=np.int64)
+    selected = np.asarray(m.face_selection_array(), dtype=bool)
+    f = f_all[selected]
+    n_made = len(f)
+    if n_made == 0:
         raise MeshGenerationError("pymeshlab returned no triangles")
     if np.abs(v[:, 2]).max() > 1e-9 * max(1.0, np.abs(v[:, :2]).max()):
         raise MeshGenerationError("pymeshlab moved vertices out of the plane")
+    if sub_ids is not None:  # back to the ids of `vertices`, new vertices after them
+        from scipy.spatial import cKDTree
+
+        dist, nearest = cKDTree(gv).query(v[:, :2])
+        kept = dist == 0  # an input vertex, where it was
+        old_id = sub_ids[nearest]
+        fixed = np.zeros(len(v), dtype=bool)
+        fixed[f_all[~selected].reshape(-1)] = True
+        if (fixed & ~kept).any():
+            raise MeshGenerationError("remeshing moved vertices where the remeshed band meets the kept faces")
+        if (kept[f] & (old_id[f] >= len(vertices))).any():
+            raise MeshGenerationError("remeshing changed the boundary (a remeshed triangle uses a guard vertex)")
+        new_id = np.where(kept, old_id, len(vertices) + np.cumsum(~kept) - 1)
+        v = np.concatenate([vertices, v[~kept, :2]])
+        f = np.concatenate([new_id[f], faces[~band]])
     used = np.zeros(len(v), dtype=bool)
     used[f.reshape(-1)] = True
     remap = np.cumsum(used) - 1
-    return np.ascontiguousarray(v[used, :2]), remap[f]
+    return np.ascontiguousarray(v[used, :2]), remap[f], n_made
 
 
 def _snap_boundary(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray, sample_edges: np.ndarray):
@@ -392,7 +468,9 @@ def _smooth(vertices: np.ndarray, faces: np.ndarray, movable: np.ndarray, *, ite
     for _ in range(iterations):
         moved = movable.copy()
         trial = v.copy()
-        trial[moved] += relax * ((adj @ v) / degree[:, None] - v)[moved]
+        mean = adj @ v
+        np.divide(mean, degree[:, None], out=mean, where=degree[:, None] > 0)  # vertices of no face: 0
+        trial[moved] += relax * (mean - v)[moved]
         while True:
             worst = worst_incident(_quality(trial, faces))
             revert = moved & (worst < floor)
@@ -405,6 +483,42 @@ def _smooth(vertices: np.ndarray, faces: np.ndarray, movable: np.ndarray, *, ite
         v = trial
         floor = np.minimum(worst, good_deg)
     return v
+
+
+def _narrowest_gap(loops: list[_Loop], h: float) -> float | None:
+    """Width of the narrowest part of the sampled outline when it is below ``2 h``, else None.
+
+    Two boundary samples closer than ``2 h`` face each other across a narrow part (of the domain
+    or of a gap outside it) when they lie on different loops, or on one loop more than 1.5 times
+    their distance apart along it (a neck, a slot, a notch, a small hole) with other than exactly
+    one sharp corner between them: the sides of one sharp corner come close near it at every edge
+    length. The smallest distance of such a pair is returned."""
+    from scipy.spatial import cKDTree
+
+    pts, _ = _boundary(loops)
+    sizes = [len(lp.t) for lp in loops]
+    loop_of = np.repeat(np.arange(len(loops)), sizes)
+    length = np.array([lp.length for lp in loops])
+    offset = np.r_[0.0, np.cumsum(length)[:-1]]
+    t = np.concatenate([np.mod(lp.t, lp.length) for lp in loops]) + offset[loop_of]  # along all loops
+    n_corners = np.array([len(sharp_corners(lp.points)) for lp in loops])  # a loop over outline loops
+    corners = np.concatenate([np.sort(np.mod(lp.corner_t, lp.length)) + o if k else np.zeros(0)
+                              for lp, o, k in zip(loops, offset, n_corners)])  # along all loops
+    pairs = cKDTree(pts).query_pairs(2.0 * h, output_type="ndarray")
+    if len(pairs) == 0:
+        return None
+    i, j = pairs[:, 0], pairs[:, 1]
+    dist = np.linalg.norm(pts[i] - pts[j], axis=1)
+    x, y = np.minimum(t[i], t[j]), np.maximum(t[i], t[j])
+    span, loop_len = y - x, length[loop_of[i]]
+    between = np.searchsorted(corners, y, side="left") - np.searchsorted(corners, x, side="right")
+    at_ends = np.isin(x, corners).astype(int) + np.isin(y, corners)
+    other = n_corners[loop_of[i]] - between - at_ends  # corners strictly inside the other way round
+    shorter = span <= loop_len - span
+    along = np.where(shorter, span, loop_len - span)
+    corners_on_way = np.where(shorter, between, other)
+    facing = (loop_of[i] != loop_of[j]) | ((along > 1.5 * dist) & (corners_on_way != 1))
+    return float(dist[facing].min()) if facing.any() else None
 
 
 def mesh_outline(loops: list[np.ndarray], edge_length: float, *, iterations: int = 10, seed: int = 0,
@@ -447,15 +561,30 @@ def mesh_outline(loops: list[np.ndarray], edge_length: float, *, iterations: int
             v0, f0, n_samples = _initial_triangulation(sampled, h, rng)
             samples = v0[:n_samples]
             sample_edges = _boundary(sampled)[1]
-            v, f = _remesh(v0, f0, h, iterations + 5 * attempt)
+            band = None
+            if len(f0) > WHOLE_REMESH_MAX_FACES:  # remesh (and smooth) along the boundary only
+                from scipy.spatial import cKDTree
+
+                band = (cKDTree(samples).query(v0)[0][f0] < BAND_WIDTH * h).any(axis=1)
+            v, f, n_made = _remesh(v0, f0, h, iterations + 5 * attempt, band)
             v, is_boundary = _snap_boundary(v, f, samples, sample_edges)
-            v = _smooth(v, f, ~is_boundary)
+            if band is None:
+                v = _smooth(v, f, ~is_boundary)
+            else:
+                movable = np.zeros(len(v), dtype=bool)
+                movable[f[:n_made].reshape(-1)] = True
+                movable &= ~is_boundary
+                v = _smooth(v, f[movable[f].any(axis=1)], movable)
             _check(v, f, n_loops=len(loops), min_angle_deg=min_angle_deg)
             return v, f
         except MeshGenerationError as exc:
             reasons.append(f"attempt {attempt}: {exc}")
-    raise MeshGenerationError(f"could not mesh the outline with edge length {h} ({'; '.join(reasons)}); "
-                              "features smaller than the edge length need a smaller edge_length")
+    gap = _narrowest_gap([_Loop(lp, h) for lp in loops], h)
+    advice = (f"the outline is only {gap:.3g} wide in places, less than 2 edge lengths: an edge_length "
+              f"below {gap / 2:.3g} puts 2 edges across it" if gap is not None else
+              "the outline is nowhere narrower than 2 edge lengths, so the edge length is not too coarse "
+              "for it; another seed may succeed")
+    raise MeshGenerationError(f"could not mesh the outline with edge length {h} ({'; '.join(reasons)}); {advice}")
 
 
 def generate_mesh(name: str, edge_length: float, *, iterations: int = 10, seed: int = 0,
@@ -466,7 +595,8 @@ def generate_mesh(name: str, edge_length: float, *, iterations: int = 10, seed: 
     sharp corners (:func:`sharp_corners`) exactly; the polygon with holes is triangulated and then
     remeshed isotropically by pymeshlab (``meshing_isotropic_explicit_remeshing``, absolute target
     length) with the boundary kept, and interior vertices are smoothed without lowering triangle
-    quality. The result is checked; a failed attempt is retried with another interior lattice.
+    quality (beyond :data:`WHOLE_REMESH_MAX_FACES` triangles only along the boundary). The result
+    is checked; a failed attempt is retried with another interior lattice.
 
     Args:
         name: one of :data:`fftorch.mesh.SHAPES` or :data:`fftorch.mesh.EXTRA_SHAPES`.
