@@ -43,6 +43,8 @@ def _build_once() -> str:
 
 
 BUILD_ERROR = _build_once()
+#: the library built in the user's cache (read only: the tests that damage libraries use copies)
+BUILT = library._state.get("path")
 pytestmark = pytest.mark.skipif(BUILD_ERROR != "", reason=f"native backend cannot be built: {BUILD_ERROR}")
 
 
@@ -315,10 +317,14 @@ def test_float32_fields():
     assert torch.equal(f, res.fun)
     theta = to_full(res.x)
     assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(4, -1))
+    # with its double sums the float32 native path follows the float64 torch path (the float32
+    # torch path does not: its strong Wolfe tests on float32 sums take other steps within 5
+    # iterations on this mesh, 0.6 rad apart)
     short = _native.lbfgs_field(g, x0[:1], LBFGSOptions(max_iter=5, max_eval=50))
-    ref = fftorch.lbfgs(objective, x0[:1], LBFGSOptions(max_iter=5, max_eval=50))
+    objective64, _ = field_objective(g64)
+    ref = fftorch.lbfgs(objective64, x0[:1].double(), LBFGSOptions(max_iter=5, max_eval=50))
     assert short.nit.tolist() == ref.nit.tolist() == [5]
-    assert (short.x - ref.x).abs().max() < 1e-4
+    assert (short.x.double() - ref.x).abs().max() < 1e-5
 
 
 def test_progress_bar_does_not_change_results(capsys):
@@ -532,3 +538,284 @@ def test_first_solve_builds_in_a_fresh_cache_concurrently(tmp_path):
     assert any("building the native backend" in err for _, err in outs)
     names = sorted(f.name for f in tmp_path.iterdir())
     assert len(names) == 2 and names[0].startswith("fftorch_native_") and [n.rsplit(".", 1)[1] for n in names] == ["json", "so"], names
+
+
+# -- a damaged cache, the flag sets, transient build errors (issue 12) ------------------------------
+def fake_compiler(tmp_path, body: str) -> Path:
+    """An executable $CC: a shell script (``$@`` the compiler's arguments) that logs each call."""
+    cc = tmp_path / "fake-cc"
+    cc.write_text(f'#!/bin/sh\necho call >> "{tmp_path}/calls"\n{body}\n')
+    cc.chmod(0o755)
+    return cc
+
+
+def calls(tmp_path) -> int:
+    p = tmp_path / "calls"
+    return len(p.read_text().splitlines()) if p.exists() else 0
+
+
+#: a fake compiler's body that "compiles" by copying the library built for these tests (the real
+#: compiler is tested by the other tests; this keeps the many rebuilds here cheap)
+COPY = 'while [ $# -gt 0 ]; do if [ "$1" = "-o" ]; then exec cp "{lib}" "$2"; fi; shift; done; exit 1'
+
+
+def copying_compiler(monkeypatch, tmp_path, prefix: str = "") -> Path:
+    lib = tmp_path / "prebuilt.so"
+    lib.write_bytes(BUILT.read_bytes())  # only read from the user's cache
+    cc = fake_compiler(tmp_path, prefix + COPY.format(lib=lib))
+    monkeypatch.setenv("CC", str(cc))
+    return cc
+
+
+NEXT_RUN = """
+import hashlib, sys, torch, fftorch
+from fftorch.data import model_path
+from fftorch.solvers import native
+from fftorch.solvers.base import LBFGSOptions
+g = fftorch.build_graph(fftorch.load_mesh(model_path("duck_coarse")), "dual")
+x0 = fftorch.initial_field(g, "random", range(4))[:, g.free_index]
+r = native.lbfgs_field(g, x0, LBFGSOptions(max_iter=100))
+print(native.library_path(), "|", native.status()["flags"], "|", hashlib.sha256(b"".join(t.numpy().tobytes() for t in (r.x, r.fun, r.nit, r.nfev, r.status))).hexdigest())
+"""
+
+
+def next_run(cache):
+    """A later process, its first native solve in ``cache``: (library, flags, digest of the results), stderr."""
+    env = {**os.environ, "FFTORCH_CACHE": str(cache / "cache"), "OMP_NUM_THREADS": "1"}
+    env.pop("FFTORCH_NATIVE", None)
+    p = subprocess.run([sys.executable, "-c", NEXT_RUN], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, (p.returncode, p.stderr[-2000:])  # a damaged library loaded: SIGBUS / SIGILL (-7 / -4)
+    path, flags, digest = (part.strip() for part in p.stdout.strip().splitlines()[-1].split("|"))
+    return (Path(path), flags, digest), p.stderr
+
+
+def damage(path: Path, how: str) -> None:
+    """Damage a built library or its record. A new file replaces the library (the one this
+    process may have mapped keeps its inode, so this process does not crash)."""
+    record = path.with_suffix(".json")
+    if how == "no record":
+        record.unlink()
+        return
+    if how == "bad record":
+        record.write_text("{")
+        return
+    data = path.read_bytes()
+    mid = len(data) // 2
+    new = {"truncated": data[:mid], "overwritten": data[:mid] + b"\x0f\x0b" * 64 + data[mid + 128 :], "empty": b""}[how]
+    assert new != data
+    tmp = path.with_name(path.name + ".damage")
+    tmp.write_bytes(new)
+    os.replace(tmp, path)
+
+
+def run_with_copy(path: Path, tmp_path: Path, g, x0, options):
+    """Solve with a copy of the library at ``path`` under a new name (dlopen returns the library
+    loaded before for a name it has seen: a copy makes this process run the file now there)."""
+    copy = tmp_path / f"copy{len(list(tmp_path.glob('copy*')))}.so"
+    copy.write_bytes(path.read_bytes())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(library, "_state", {"lib": library._open(copy), "path": copy, "flags": [], "built_with": ""})
+        return _native.lbfgs_field(g, x0, options)
+
+
+DAMAGES = ("truncated", "overwritten", "empty", "no record", "bad record")
+
+
+def test_damaged_library_is_rebuilt_with_the_same_flags(monkeypatch, tmp_path, fresh, capsys):
+    """Each damage: descriptions say which file and why (no compiler runs, nothing is loaded); the
+    next solve rebuilds it once, with the same flags, and solves bitwise as before the damage."""
+    g, _, _, x0 = problem("duck_coarse", "dual", range(4))
+    options = LBFGSOptions(max_iter=60)
+    copying_compiler(monkeypatch, tmp_path)
+    path = _native.build()
+    flags = _native.status()["flags"]
+    before = run_with_copy(path, tmp_path, g, x0, options)
+    real_run = library.subprocess.run
+    for how in DAMAGES:
+        damage(path, how)
+        monkeypatch.setattr(library, "_state", {})
+        forbid_compiling(monkeypatch)
+        assert not _native.available(), how
+        reason = _native.unavailable_reason()
+        assert str(path) in reason and "rebuild with `fftorch native build --force`" in reason, (how, reason)
+        want = {"no record": "no build record", "bad record": "unreadable build record"}.get(how, "checksum mismatch")
+        assert want in reason, (how, reason)
+        if how == "bad record":  # the same case as "no record" for the build
+            path.with_suffix(".json").unlink()
+        compiled = []
+        monkeypatch.setattr(library.subprocess, "run", lambda *a, **k: compiled.append(a) or real_run(*a, **k))
+        capsys.readouterr()
+        assert _native.ensure_built() == path, how
+        assert len(compiled) == 1 and _native.status()["flags"] == flags, how  # rebuilt once, the same flag set
+        err = capsys.readouterr().err
+        assert "rebuilding the native backend" in err and path.name in err, (how, err)
+        record = path.with_suffix(".json")
+        assert library._unverified(path.read_bytes(), path, record) == "", how
+        assert sorted(p.name for p in fresh.iterdir()) == sorted([path.name, record.name]), how
+        assert_bitwise(run_with_copy(path, tmp_path, g, x0, options), before)
+
+
+@pytest.mark.parametrize("how", ["truncated", pytest.param("overwritten", marks=pytest.mark.slow), pytest.param("empty", marks=pytest.mark.slow)])
+def test_next_process_rebuilds_a_damaged_library(how, monkeypatch, tmp_path):
+    """The reported faults, as a user meets them: a later process (a bus error or an illegal
+    instruction before the checksum) rebuilds and gives the same results as before."""
+    copying_compiler(monkeypatch, tmp_path)
+    before, _ = next_run(tmp_path)
+    damage(before[0], how)
+    after, err = next_run(tmp_path)
+    assert after == before and "rebuilding the native backend" in err
+
+
+def test_damaged_library_without_a_compiler_is_refused(monkeypatch, tmp_path, fresh):
+    """No compiler to rebuild: the native backend is refused in one line naming the file; the
+    damaged file is never loaded and no other library is taken instead."""
+    g, _, _, x0 = problem("duck_coarse", "dual", range(2))
+    copying_compiler(monkeypatch, tmp_path)
+    path = _native.build()
+    loaded = []
+    real_cdll = library.ctypes.CDLL
+    monkeypatch.setattr(library.ctypes, "CDLL", lambda name, *a, **k: loaded.append(name) or real_cdll(name, *a, **k))
+    monkeypatch.setenv("CC", "/nonexistent")
+    for how in ("truncated", "overwritten", "empty"):
+        damage(path, how)
+        monkeypatch.setattr(library, "_state", {})
+        assert not _native.available()
+        reason = _native.unavailable_reason()
+        assert "\n" not in reason and str(path) in reason and "checksum mismatch" in reason and "fftorch native build --force" in reason
+        assert "no C compiler" in reason, reason
+        with pytest.raises(RuntimeError, match="checksum mismatch"):
+            _native.ensure_built()
+        with pytest.raises(ValueError, match='backend "native" is not available: .*checksum mismatch'):
+            solve(g, "lbfgs", "random", [0], backend="native")
+        with pytest.raises(RuntimeError, match="checksum mismatch"):
+            _native.lbfgs_field(g, x0)
+    damage(path, "no record")  # nothing records this library any more: not built, no compiler
+    monkeypatch.setattr(library, "_state", {})
+    assert not _native.available() and "no C compiler" in _native.unavailable_reason()
+    assert str(path) not in loaded and loaded == []
+
+
+def test_every_flag_set_gives_the_same_bits(tmp_path):
+    """Every flag set the module knows (where the compiler takes it) builds a library whose runs
+    are bitwise identical: no fast-math, no contraction, and no sum whose order the vector width,
+    -march or OpenMP picks; so a fallback set cannot change a row."""
+    sets = library._flag_sets()
+    assert all("-ffp-contract=off" in f and "-O3" in f and not any("fast" in x for x in f) for f in sets)
+    cc = library._compiler()
+    source = library.SOURCE.read_bytes()
+    cases = [problem(name, kind, range(4)) for name, kind in (("duck_coarse", "primal"), ("rocker_coarse", "dual"))]
+    results, built = [], []
+    for k, flags in enumerate(sets):
+        out = tmp_path / f"set{k}.so"
+        err, kind = library._compile(cc, flags, out, out.with_suffix(".json"), source)
+        if err is not None:
+            assert kind == "refused", err
+            continue
+        lib = library._open(out, out.with_suffix(".json"))
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(library, "_state", {"lib": lib, "path": out, "flags": flags, "built_with": cc})
+            mp.setattr(_native, "ensure_built", lambda: out)
+            results.append([_native.lbfgs_field(g, x0, threads=2) for g, _, _, x0 in cases])
+        built.append(" ".join(flags))
+    assert len(built) >= 2, built  # at least the default set and the plain one
+    for k in range(1, len(results)):
+        for a, b in zip(results[0], results[k]):
+            assert_bitwise(a, b)
+    assert all(r.converged.all() for r in results[0])
+
+
+@pytest.mark.parametrize(
+    "body,expected",
+    [
+        ('echo "/usr/bin/ld: final link failed: No space left on device" >&2\necho "collect2: error: ld returned 1 exit status" >&2\nexit 1', "No space left on device"),
+        ('echo "lbfgs.c: fatal error: error writing to /tmp/cc1.s: No space left on device" >&2\necho "compilation terminated." >&2\nexit 1', "No space left on device"),
+        ('echo "gcc: fatal error: Killed signal terminated program cc1" >&2\nexit 1', "Killed signal terminated program cc1"),
+        ("kill -9 $$", "killed by signal 9"),
+        ('echo "/usr/bin/ld: cannot open output file x.so: Permission denied" >&2\necho "collect2: error: ld returned 1 exit status" >&2\nexit 1', "Permission denied"),
+    ],
+    ids=["ld-no-space", "cc1-no-space", "cc1-killed", "compiler-killed", "permission"],
+)
+def test_transient_build_errors_leave_no_marker(monkeypatch, tmp_path, fresh, body, expected):
+    """A full disk, a killed compiler, a permission error: the real cause in the first line, no
+    ``.failed`` note (a later process builds), and no other flag set tried."""
+    mode = tmp_path / "mode"
+    mode.write_text("broken")
+    copying_compiler(monkeypatch, tmp_path, f'if [ "$(cat {mode})" != ok ]; then\n{body}\nfi\n')
+    with pytest.raises(RuntimeError) as info:
+        _native.build()
+    first = str(info.value).splitlines()[0]
+    assert expected in first, first
+    assert calls(tmp_path) == 1  # the machine's state, not the flags: no fallback set
+    assert [p for p in fresh.iterdir() if p.suffix != ".tmp"] == [] and not list(fresh.glob("*.tmp"))
+    assert expected in _native.build_log()
+    if expected != "No space left on device":
+        return
+    mode.write_text("ok")  # the disk has room again: the next process builds with the first set
+    monkeypatch.setattr(library, "_state", {})
+    path = _native.build()
+    assert calls(tmp_path) == 2 and _native.status()["flags"] == " ".join(library._flag_sets()[0])
+    assert sorted(p.suffix for p in fresh.iterdir()) == [".json", ".so"] and path.is_file()
+
+
+def test_timeouts_and_unwritable_caches_leave_no_marker(monkeypatch, fresh):
+    def timeout(cmd, **kwargs):
+        raise subprocess.TimeoutExpired(cmd, kwargs.get("timeout"))
+
+    monkeypatch.setattr(library.subprocess, "run", timeout)
+    with pytest.raises(RuntimeError, match="ran over 300 s"):
+        _native.build()
+    assert list(fresh.iterdir()) == []
+
+    def unwritable(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(fresh))
+
+    monkeypatch.setattr(library, "_state", {})
+    monkeypatch.setattr(library.tempfile, "mkstemp", unwritable)
+    with pytest.raises(RuntimeError, match=f"cannot write in the cache folder {re.escape(str(fresh))}: Permission denied"):
+        _native.build()
+    assert list(fresh.iterdir()) == []
+
+
+def test_a_refused_flag_is_remembered_with_the_compilers_message(monkeypatch, tmp_path, fresh):
+    """A compiler that rejects an option of a set: a ``.failed`` note holding its stderr; the next
+    set builds (bitwise the same results: test_every_flag_set_gives_the_same_bits); a later
+    process skips the refused set without running the compiler for it."""
+    sets = library._flag_sets()
+    refused = sets[0][-2] if len(sets) > 3 else "-fopenmp"  # -mprefer-vector-width=512 on x86-64
+    copying_compiler(monkeypatch, tmp_path, f'for a in "$@"; do if [ "$a" = "{refused}" ]; then echo "fake-cc: error: unrecognized command-line option \'{refused}\'" >&2; exit 1; fi; done\n')
+    path = _native.build()
+    markers = list(fresh.glob("*.failed"))
+    assert len(markers) == 1 and f"unrecognized command-line option '{refused}'" in markers[0].read_text()
+    assert refused not in _native.status()["flags"].split()
+    n = calls(tmp_path)
+    monkeypatch.setattr(library, "_state", {})
+    assert _native.build() == path and calls(tmp_path) == n  # nothing compiled again
+
+
+def test_compiler_messages_pick_the_informative_line():
+    ld = "/usr/bin/ld: final link failed: No space left on device\ncollect2: error: ld returned 1 exit status"
+    assert library._headline(ld, 1) == "/usr/bin/ld: final link failed: No space left on device"
+    assert library._verdict(ld, 1, ["-fopenmp"]) == "transient"
+    code = "lbfgs.c: In function 'f':\nlbfgs.c:3:1: error: expected ';' before '}' token\ncollect2: error: ld returned 1 exit status"
+    assert library._headline(code, 1) == "lbfgs.c:3:1: error: expected ';' before '}' token"
+    assert library._verdict(code, 1, ["-O3", "-fopenmp"]) == "failed"
+    clang = "clang: error: unsupported option '-fopenmp'"
+    assert library._verdict(clang, 1, ["-O3", "-fopenmp"]) == "refused"
+    gomp = "/usr/bin/ld: cannot find -lgomp: No such file or directory\ncollect2: error: ld returned 1 exit status"
+    assert library._headline(gomp, 1).startswith("/usr/bin/ld: cannot find -lgomp") and library._verdict(gomp, 1, ["-fopenmp"]) == "refused"
+    assert library._headline("", -9) == "the compiler was killed by signal 9" and library._verdict("", -9, []) == "transient"
+
+
+def test_chunk_size_is_checked_by_the_native_backend():
+    g, _, _, x0 = problem("duck_coarse", "dual", range(2))
+    for bad in (0, -1, 1.5, True, "all"):
+        with pytest.raises(ValueError, match="chunk_size must be a positive int"):
+            _native.lbfgs_field(g, x0, chunk_size=bad)
+    options = LBFGSOptions(max_iter=10, max_eval=100)
+    assert_bitwise(_native.lbfgs_field(g, x0, options, chunk_size=1), _native.lbfgs_field(g, x0, options))
+
+
+def test_solve_native_refuses_chunk_size_zero():
+    g = graph("duck_coarse", "dual")
+    with pytest.raises(ValueError, match="chunk_size"):
+        solve(g, "lbfgs", "random", range(2), backend="native", chunk_size=0)

@@ -7,7 +7,8 @@ interpolation, bracketing and zoom, or no line search, the same stopping tests i
 and the status codes of :data:`fftorch.solvers.base.STATUS`, checked when the library loads) for
 the energy of :func:`fftorch.field_objective`, one seed per OpenMP task: a seed's history stays
 in its thread's cache, and nothing it computes depends on the other seeds or on the thread count
-(a seed gives bitwise the same run alone, in any batch, with any number of threads).
+(a seed gives bitwise the same run alone, in any batch, with any number of threads, and with
+any of the library's flag sets).
 ``docs/lbfgs.md`` (sections 5 and 6) describes the algorithm, the arithmetic and the status codes.
 
 What differs from the torch path is rounding only: dot products and the per-node gradient sums
@@ -271,7 +272,16 @@ def _note_fallback(reason: str) -> None:
 
 
 # -- public functions -------------------------------------------------------------------------------
-def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(), *, threads: int | None = None, progress: bool = False, desc: str = "lbfgs") -> OptimizeResult:
+def lbfgs_field(
+    graph,
+    x0: torch.Tensor,
+    options: LBFGSOptions = LBFGSOptions(),
+    *,
+    threads: int | None = None,
+    progress: bool = False,
+    chunk_size: int | None | str = "auto",
+    desc: str = "lbfgs",
+) -> OptimizeResult:
     """Per-seed L-BFGS of the energy of ``fftorch.field_objective(graph)`` from ``x0``, in C.
 
     Args:
@@ -282,6 +292,8 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(),
         threads: OpenMP threads over seeds (default ``torch.get_num_threads()``); results do not
             depend on it.
         progress: a tqdm bar over finished seeds.
+        chunk_size: checked as :func:`fftorch.lbfgs` checks it (a positive int, None or
+            ``"auto"``), then unused: each thread holds one seed's state, whatever the batch.
 
     Returns:
         :class:`~fftorch.solvers.base.OptimizeResult` like :func:`fftorch.lbfgs`'s (``x`` in ``x0``'s
@@ -293,6 +305,8 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions = LBFGSOptions(),
             builds it on the first call).
     """
     _check(graph, x0)
+    if chunk_size != "auto" and chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
     ensure_built()
     lib = loaded_library()
     prep = _prepared(graph, x0.dtype)

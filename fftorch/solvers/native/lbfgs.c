@@ -31,7 +31,10 @@
  * x), then the fixed ones; the energy of fixed-fixed edges is a constant.
  *
  * Plain C99 + OpenMP (optional: without it one thread), no torch headers; the file includes
- * itself once per field type (double, float: vectors in float, energy sums in double).
+ * itself once per field type (double, float: vectors in float, energy sums in double). No sum's
+ * order is left to the compiler (no fast-math, no contraction, no `omp simd reduction`), so every
+ * flag set of fftorch/solvers/native/library.py (-march, vector width, OpenMP or not) gives
+ * bitwise the same results.
  */
 
 #ifndef FF_TEMPLATE
@@ -153,20 +156,31 @@ static void node_sin_cos(const double *restrict th, double *restrict cs, double 
  * trow[i] = 8 sin(4 delta_i) = 16 sin(2 delta_i) cos(2 delta_i), out[i] (+)= it; returns the sum
  * of sin^2(2 delta_i) over the real lanes i < len (lp: len rounded up to whole vectors).
  * sin and cos of 2 delta = 2 (theta_own - theta_nbr) come from the nodes' by the difference
- * formulas. */
-static inline double edge_row(const double *restrict co, const double *restrict so, const double *restrict cs, const double *restrict sn,
-                              const int32_t *restrict row, double *restrict trow, double *restrict out, int first, int len, int lp) {
-  double racc = 0.0;
-#pragma omp simd reduction(+ : racc)
-  for (int i = 0; i < lp; i++) {
-    const int j = row[i];
+ * formulas. The sum is spelled out (RLANES partial sums, lane l taking i = l mod RLANES, added in a
+ * fixed tree): an `omp simd reduction` would let the compiler pick the order by vector width, so
+ * -march, -mprefer-vector-width and -fopenmp would change the results. */
+#define RLANES 8
+static inline void edge_lanes(const double *restrict co, const double *restrict so, const double *restrict cs, const double *restrict sn,
+                              const int32_t *restrict row, double *restrict trow, double *restrict out, int first, int len, int i0, int m,
+                              double *restrict part) {
+#pragma omp simd
+  for (int l = 0; l < m; l++) {
+    const int i = i0 + l, j = row[i];
     const double s = so[i] * cs[j] - co[i] * sn[j], c = co[i] * cs[j] + so[i] * sn[j];
-    racc += i < len ? s * s : 0.0;
+    part[l] += i < len ? s * s : 0.0;
     const double v = 16.0 * (s * c);
     trow[i] = v;
     out[i] = first ? v : out[i] + v;
   }
-  return racc;
+}
+
+static inline double edge_row(const double *restrict co, const double *restrict so, const double *restrict cs, const double *restrict sn,
+                              const int32_t *restrict row, double *restrict trow, double *restrict out, int first, int len, int lp) {
+  double part[RLANES] = {0};
+  int i0 = 0;
+  for (; i0 + RLANES <= lp; i0 += RLANES) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, RLANES, part);
+  if (i0 < lp) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, lp - i0, part);
+  return ((part[0] + part[4]) + (part[2] + part[6])) + ((part[1] + part[5]) + (part[3] + part[7]));
 }
 
 static inline void other_row(const double *restrict te, const int32_t *restrict row, double *restrict out, int lp) {

@@ -1,14 +1,24 @@
-"""The native shared library: build it, find it, load it, describe it (no torch here).
+"""The native shared library: build it, find it, check it, load it, describe it (no torch here).
 
 See ``docs/lbfgs.md`` (section 5) for what the library computes; this module only handles the
 file. ``lbfgs.c`` is compiled with ``$CC`` (default ``gcc``; ``-O3 -march=native -fopenmp
 -ffp-contract=off``, no fast-math, with fallback flag sets for compilers or CPUs that refuse one)
 into ``$FFTORCH_CACHE`` (default ``~/.cache/fftorch``) as ``fftorch_native_<key>.so``, the key a
-hash of the source, the flags, the compiler binary and the CPU. The compiler writes a temporary
-name that is then renamed (``os.replace``), so concurrent processes are safe; a compiler that
-refuses a flag set leaves a ``.failed`` note that later processes skip; a build also writes a
-``.json`` record (source, CPU, flags, compiler), which lets a machine whose compiler is gone
-(or not on ``PATH``) still use the library built for this source and CPU.
+hash of the source, the flags, the compiler binary and the CPU. Every flag set gives bitwise the
+same results (``lbfgs.c`` spells out the order of every sum; ``tests/test_native.py`` compares
+them), so a fallback set changes speed only.
+
+Each build writes a ``.json`` record beside the library (its SHA-256, the source, CPU, flags and
+compiler); a library is loaded only after its bytes match that checksum. One that does not (a
+truncated, overwritten or empty file, a missing or unreadable record) is rebuilt with the same
+flags by the next build or solve, and refused by the descriptions and where no compiler can
+rebuild it, in one line naming the file. The record also lets a machine whose compiler is gone
+(or not on ``PATH``) use the library built for this source and CPU. The compiler writes a
+temporary name that is then renamed (``os.replace``), and builds hold a lock on the cache folder,
+so concurrent processes are safe. Only a compiler that refuses an option of a flag set leaves a
+``.failed`` note (with its message) that later processes skip; a full disk, a killed or timed-out
+compiler or an unwritable cache note nothing, stop the build, and say the compiler's own cause
+(``No space left on device``, not ``ld returned 1 exit status``).
 
 Where the build happens, and why there:
 
@@ -31,6 +41,7 @@ False and solves take the torch path; :func:`build` still builds (building is ex
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -124,27 +135,87 @@ def _settings() -> tuple:
 
 
 # -- compiling and loading ------------------------------------------------------------------------
-def _compile(cc: str, flags: list[str], out: Path) -> tuple[str | None, bool]:
-    """Compile to a temporary name in ``out``'s folder, then rename.
+#: stderr text of a failure that says nothing about the flags (the machine's state): never a ``.failed`` note
+_TRANSIENT = ("no space left", "disk quota", "quota exceeded", "read-only file system", "permission denied", "killed", "terminated program",
+              "cannot allocate memory", "out of memory", "resource temporarily unavailable", "too many open files", "interrupted",
+              "input/output error", "bus error", "segmentation fault", "internal compiler error")
+#: stderr text of a compiler that refuses an option (or the library an option needs): a ``.failed`` note
+_REFUSAL = ("unrecognized command-line option", "unrecognized command line option", "unrecognised command-line option", "unknown argument",
+            "unknown option", "unsupported option", "unsupported argument", "bad value", "invalid value", "unknown target cpu",
+            "cannot find -l", "library not found for -l")
 
-    Returns ``(error text or None, whether the failure is the compiler's verdict)``: only a
-    compiler that ran and refused is remembered (a ``.failed`` file, so that later processes skip
-    these flags); a timeout or an OS error is retried by the next process.
+
+def _headline(err: str, returncode: int) -> str:
+    """The most informative line of a compiler's stderr: the cause (disk full, killed, ...), else
+    the first fatal error, a refused option, an error or a linker message that is not the
+    linker's summary (``collect2: error: ld returned 1 exit status``), else any error, else the
+    first line."""
+    if returncode < 0:
+        return f"the compiler was killed by signal {-returncode}"
+    lines = [line.strip() for line in err.splitlines() if line.strip()]
+    low = [line.lower() for line in lines]
+    for pick in (
+        lambda t: any(m in t for m in _TRANSIENT),
+        lambda t: "fatal error" in t,
+        lambda t: any(m in t for m in _REFUSAL),
+        lambda t: "error" in t and "returned" not in t,
+        lambda t: "ld:" in t and "returned" not in t,  # a linker's message without the word
+        lambda t: "error" in t,
+        lambda t: True,
+    ):
+        hit = next((line for line, t in zip(lines, low) if pick(t)), None)
+        if hit is not None:
+            return hit
+    return f"exit status {returncode}"
+
+
+def _verdict(err: str, returncode: int, flags: list[str]) -> str:
+    """``"refused"`` (the compiler rejects an option of this set: deterministic, worth a ``.failed``
+    note), ``"transient"`` (a killed compiler, a full disk, ...: stop and say so, note nothing) or
+    ``"failed"`` (another error: try the next set, note nothing)."""
+    low = err.lower()
+    if returncode < 0 or any(m in low for m in _TRANSIENT):
+        return "transient"
+    errors = [line for line in low.splitlines() if "error" in line]
+    options = {part for f in flags if f.startswith(("-m", "-f")) for part in (f.lower(), f.lower().split("=")[0])}
+    if any(m in low for m in _REFUSAL) or any(opt in line for line in errors for opt in options):
+        return "refused"
+    return "failed"
+
+
+def _compile(cc: str, flags: list[str], out: Path, record: Path, source: bytes) -> tuple[str | None, str]:
+    """Compile ``flags`` into ``out``: a temporary name in its folder, its checksum written into the
+    build ``record``, then renamed (``os.replace``).
+
+    Returns ``(None, "")`` or ``(error text, kind)``, ``kind`` as :func:`_verdict` says (a timeout,
+    an OS error and a cache that cannot be written are ``"transient"``). The text's first line is
+    the cause (:func:`_headline`), the command and the compiler's stderr follow.
     """
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
+    except OSError as exc:
+        return f"cannot write in the cache folder {out.parent}: {exc.strerror or exc} (set FFTORCH_CACHE)", "transient"
     os.close(fd)
     try:
         cmd = [cc, *flags, str(SOURCE), "-o", tmp, "-lm"]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            return f"{exc}\n{' '.join(cmd)}: {exc}", False
+        except subprocess.TimeoutExpired:
+            return f"the compiler ran over 300 s\n{' '.join(cmd)}", "transient"
+        except OSError as exc:
+            return f"cannot run the compiler {cc}: {exc.strerror or exc}\n{' '.join(cmd)}", "transient"
         if proc.returncode != 0:
             err = proc.stderr.strip()
-            first = next((line.strip() for line in err.splitlines() if "error" in line), f"exit status {proc.returncode}")
-            return f"{first}\n{' '.join(cmd)} failed:\n{err[-2000:]}", True
-        os.replace(tmp, out)
-        return None, False
+            return f"{_headline(err, proc.returncode)}\n{' '.join(cmd)} failed (exit status {proc.returncode}):\n{err[-4000:]}", _verdict(err, proc.returncode, flags)
+        try:
+            data = Path(tmp).read_bytes()
+            if not data:
+                return f"the compiler wrote an empty library\n{' '.join(cmd)}", "transient"
+            _write_record(record, out.name, source, cc, flags, _sha(data))
+            os.replace(tmp, out)
+        except OSError as exc:
+            return f"cannot write {exc.filename or out}: {exc.strerror or exc}", "transient"
+        return None, ""
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -178,9 +249,25 @@ def _declare(lib) -> None:
         e.argtypes = [p, i64, p, p, p, p]
 
 
-def _open(path: Path):
-    """Load and verify a library (ABI version, status codes); OSError or AttributeError if it is not one."""
-    lib = ctypes.CDLL(str(path))
+class _Unverified(RuntimeError):
+    """A library file that does not match the checksum of its build record (or has no readable
+    record): never loaded."""
+
+
+def _open(path: Path, record: Path | None = None):
+    """Load a library and check it (ABI version, status codes); OSError or AttributeError if it is
+    not one. With ``record``, its bytes must first have the record's SHA-256 (:class:`_Unverified`
+    if not, and nothing is loaded), and the file loaded is the one hashed (same inode after
+    ``dlopen``)."""
+    with open(path, "rb") as fh:
+        if record is not None:
+            problem = _unverified(fh.read(), path, record)
+            if problem:
+                raise _Unverified(f"{path}: {problem}")
+        lib = ctypes.CDLL(str(path))
+        hashed, now = os.fstat(fh.fileno()), os.stat(path)
+    if (hashed.st_dev, hashed.st_ino) != (now.st_dev, now.st_ino):
+        raise _Unverified(f"{path}: replaced while it was being loaded")
     if lib.ff_abi_version() != ABI_VERSION:
         raise OSError(f"ABI version {lib.ff_abi_version()} != {ABI_VERSION}")
     _declare(lib)
@@ -188,13 +275,33 @@ def _open(path: Path):
     return lib
 
 
+def _unverified(data: bytes, path: Path, record: Path) -> str:
+    """Why ``data`` (the bytes of ``path``) is not the library ``record`` describes ("" if it is)."""
+    try:
+        rec = json.loads(record.read_text())
+        want, name = rec.get("sha256"), rec["library"]
+    except FileNotFoundError:
+        return f"no build record {record.name}"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return f"unreadable build record {record.name}"
+    if want is None:
+        return f"no checksum in its build record {record.name}"
+    if name != path.name or not isinstance(want, str):
+        return f"build record {record.name} describes another file"
+    if _sha(data) != want:
+        return f"checksum mismatch ({len(data)} bytes, not the library its record {record.name} describes)"
+    return ""
+
+
 def _record(cache: Path, key: str) -> Path:
     return cache / f"fftorch_native_{key}.json"
 
 
-def _write_record(cache: Path, key: str, source: bytes, cc: str, flags: list[str]) -> None:
+def _write_record(path: Path, library: str, source: bytes, cc: str, flags: list[str], sha256: str) -> None:
+    """The build record: what the library was built from, and its checksum (checked before every load)."""
     record = {
-        "library": f"fftorch_native_{key}.so",
+        "library": library,
+        "sha256": sha256,
         "abi": ABI_VERSION,
         "source_sha256": _sha(source),
         "cpu_sha256": _sha(_cpu_id().encode()),
@@ -203,14 +310,17 @@ def _write_record(cache: Path, key: str, source: bytes, cc: str, flags: list[str
         "compiler": os.path.realpath(cc),
         "compiler_id": _compiler_id(cc),
     }
-    try:
-        atomic_json(_record(cache, key), record)
-    except OSError:
-        pass  # the record only serves machines without the compiler
+    atomic_json(path, record)
+
+
+REBUILD = "rebuild with `fftorch native build --force`"
 
 
 def _from_records(cache: Path, source: bytes):
-    """The best library recorded for this source, CPU and platform, without a compiler to key it."""
+    """The best library recorded for this source, CPU and platform, without a compiler to key it.
+
+    RuntimeError when that library fails its checksum (no compiler to rebuild it; another flag
+    set's library is not taken instead)."""
     try:
         paths = sorted(cache.glob("fftorch_native_*.json"))
     except OSError:
@@ -222,27 +332,52 @@ def _from_records(cache: Path, source: bytes):
             rec = json.loads(p.read_text())
             ok = (rec["abi"], rec["source_sha256"], rec["cpu_sha256"], rec["platform"]) == (ABI_VERSION, _sha(source), _sha(_cpu_id().encode()), sys.platform)
             rank = order.index(" ".join(rec["flags"]))
+            lib_path = cache / rec["library"]
         except (OSError, ValueError, KeyError, TypeError):
             continue
-        lib_path = cache / rec["library"]
         if ok and lib_path.is_file():
-            found.append((rank, -lib_path.stat().st_mtime_ns, lib_path.name, lib_path, rec))
-    for *_, lib_path, rec in sorted(found):
+            found.append((rank, -lib_path.stat().st_mtime_ns, lib_path.name, lib_path, p, rec))
+    for *_, lib_path, record, rec in sorted(found):
         try:
-            return _open(lib_path), lib_path, rec["flags"], rec["compiler"]
+            return _open(lib_path, record), lib_path, rec["flags"], rec["compiler"]
+        except _Unverified as exc:
+            raise RuntimeError(f"{exc}; {REBUILD} (no C compiler: {_cc_name()!r} not found on PATH)") from None
         except (OSError, AttributeError):
             continue
     return None
 
 
+@contextlib.contextmanager
+def _cache_lock(cache: Path):
+    """Hold an exclusive lock on the cache folder (flock on the folder itself: no lock file) while
+    libraries are checked and built, so that processes do not rebuild over each other; no lock
+    where the platform or the folder does not allow one (the checksums still keep them safe)."""
+    fd = None
+    try:
+        import fcntl
+
+        fd = os.open(cache, os.O_RDONLY)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError):
+        pass
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
 def _locate(build: bool, force: bool = False, announce=None):
     """``(lib, path, flags, compiler)`` of the library for this source, compiler and CPU.
 
+    Every library is checked against the SHA-256 in its build record before it is loaded.
     ``build=False`` never compiles: it returns the library that a build would pick if nothing needs
     compiling (the first flag set, best first, whose library exists, skipping those the compiler
-    refused), else raises RuntimeError("not built ..."). ``build=True`` compiles the missing one (``force``:
-    recompiles, ignoring existing libraries and ``.failed`` notes; ``announce(cache)`` is called
-    once before the first compilation). RuntimeError says why not.
+    refused), else raises RuntimeError ("not built ...", or the file that fails its checksum).
+    ``build=True`` compiles the missing one, and rebuilds with the same flags one that fails its
+    checksum or does not load (``force``: recompiles, ignoring existing libraries and ``.failed``
+    notes; ``announce(cache, why)`` is called once before the first compilation). RuntimeError says
+    why not.
     """
     if not SOURCE.is_file():
         raise RuntimeError(f"native source {SOURCE} not found (installed without package data?)")
@@ -259,37 +394,52 @@ def _locate(build: bool, force: bool = False, announce=None):
         try:
             cache.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise RuntimeError(f"cannot create the cache folder {cache}: {exc} (set FFTORCH_CACHE)") from None
+            raise RuntimeError(f"cannot create the cache folder {cache}: {exc.strerror or exc} (set FFTORCH_CACHE)") from None
     errors = []
-    for flags in _flag_sets():
-        key = _key(source, cc, flags)
-        lib_path = cache / f"fftorch_native_{key}.so"
-        failed = cache / f"fftorch_native_{key}.failed"
-        if force or not lib_path.exists():
-            if failed.exists() and not force:
+    with _cache_lock(cache) if build else contextlib.nullcontext():
+        for flags in _flag_sets():
+            key = _key(source, cc, flags)
+            lib_path = cache / f"fftorch_native_{key}.so"
+            record = _record(cache, key)
+            failed = cache / f"fftorch_native_{key}.failed"
+            why = ""
+            if not force and lib_path.exists():
+                try:
+                    return _open(lib_path, record), lib_path, flags, os.path.realpath(cc)
+                except _Unverified as exc:
+                    if not build:
+                        raise RuntimeError(f"{exc}; {REBUILD}") from None
+                    why = str(exc)
+                except (OSError, AttributeError) as exc:
+                    if not build:
+                        raise RuntimeError(f"cannot load {lib_path}: {exc}; {REBUILD}") from None
+                    why = f"cannot load {lib_path}: {exc}"
+            elif not force and failed.exists():
                 errors.append(failed.read_text(errors="replace"))
                 continue
-            if not build:
+            elif not build:
                 raise RuntimeError(f"not built for this source, compiler ({cc}) and CPU in {cache} (`fftorch native build` or the first native solve builds it)")
+            # missing, damaged or forced: (re)build with these flags
             if announce is not None:
-                announce(cache)
+                announce(cache, why)
                 announce = None
-            err, verdict = _compile(cc, flags, lib_path)
+            err, kind = _compile(cc, flags, lib_path, record, source)
             if err is not None:
+                if kind == "transient":  # the machine's state, not the flags: no note, no other flag set
+                    raise RuntimeError(f"cannot build the native library with {cc}: {err.splitlines()[0]} (fftorch.solvers.native.build_log() has the details)\n{err}")
                 errors.append(err)
-                if verdict:
+                if kind == "refused":
                     try:
-                        failed.write_text(err)
+                        failed.write_text(err + "\n")
+                        if why:  # a damaged library of a set the compiler now refuses
+                            lib_path.unlink()
                     except OSError:
                         pass
                 continue
-            _write_record(cache, key, source, cc, flags)
-        try:
-            lib = _open(lib_path)
-        except (OSError, AttributeError) as exc:
-            errors.append(f"cannot load {lib_path.name}: {exc}")
-            continue
-        return lib, lib_path, flags, os.path.realpath(cc)
+            try:
+                return _open(lib_path, record), lib_path, flags, os.path.realpath(cc)
+            except (_Unverified, OSError, AttributeError) as exc:
+                errors.append(f"cannot load {lib_path}: {exc}")
     first = errors[0].splitlines()[0] if errors else "no flags to try"
     raise RuntimeError(f"cannot build the native library with {cc}: {first} (fftorch.solvers.native.build_log() has the details)\n" + "\n".join(errors))
 
@@ -395,9 +545,14 @@ def ensure_built() -> Path:
             _state["reason"], _state["log"] = failed
             raise RuntimeError(failed[0])
         try:
-            return _build(False, announce=lambda cache: print(f"fftorch: building the native backend into {cache} (once)", file=sys.stderr, flush=True))
+            return _build(False, announce=_announce)
         except RuntimeError as exc:
             raise RuntimeError(str(exc).splitlines()[0]) from None
+
+
+def _announce(cache: Path, why: str) -> None:
+    text = f"rebuilding the native backend in {cache} ({why})" if why else f"building the native backend into {cache} (once)"
+    print(f"fftorch: {text}", file=sys.stderr, flush=True)
 
 
 def loaded_library():
