@@ -6,7 +6,10 @@ split over K ranks (and ``--nnodes``/``--rdzv-*`` across machines). The protocol
 1. every rank builds the configuration from its own arguments; the ranks compare digests of
    their configurations (``all_gather_object``) and all stop with the same one-line error when
    they differ or when one of them cannot read a mesh;
-2. rank 0 checks the output folder (a folder from another configuration is refused), records the
+2. rank 0 takes the folder's lock (:class:`~fftorch.experiments.folder.FolderLock`, held for
+   every rank until the merge is done; the other ranks never touch it, and a folder another sweep
+   is using stops every rank with the same one-line error), checks the output folder (a folder
+   from another configuration is refused), records the
    invocation, reads the rows already there, and assigns the *missing* work units to ranks:
    longest first to the least-loaded rank, cost = graph nodes x seeds
    (:func:`assign`, deterministic); the assignment is broadcast;
@@ -82,7 +85,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
     import torch.distributed as dist
 
     from fftorch.experiments.errors import SweepError
-    from fftorch.experiments.folder import complete_keys, finalize, prepare_folder
+    from fftorch.experiments.folder import complete_keys, finalize, open_folder
     from fftorch.experiments.plan import pending, plan
     from fftorch.experiments.sweep import check_backend, sweep
     from fftorch.mesh import load_mesh
@@ -101,6 +104,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
     own = not dist.is_initialized()
     if own:
         dist.init_process_group(backend=group_backend, timeout=_timeout())
+    lock = None  # rank 0's hold on the folder, for every rank
     try:
         # 1. the same configuration on every rank, and a native backend that runs on each
         try:
@@ -122,7 +126,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
             try:
                 meshes = {name: load_mesh(path) for name, path in zip(config.mesh_names, config.meshes)}  # once
                 extra = {"world_size": world, "backend": group_backend}
-                prepare_folder(config, out, device=device, batch=batch, backend=backend, extra=extra, meshes=meshes)
+                lock = open_folder(config, out, device=device, batch=batch, backend=backend, extra=extra, meshes=meshes)
                 units = [u for u, _ in pending(plan(config), complete_keys(out, config))]  # as sweep() decides
                 parts = assign(unit_costs(config, units, meshes), world)
                 message = [{"units": [[units[k].index for k in p] for p in parts]}]
@@ -160,5 +164,7 @@ def distributed_sweep(config, out, *, batch: int, device_type: str, backend: str
         dist.barrier()
         return sum(counts)
     finally:
+        if lock is not None:
+            lock.release()
         if own:
             dist.destroy_process_group()

@@ -42,6 +42,11 @@ seconds            float      wall time of the solve call, shared equally by its
 ``none``, ``twist`` is a tuple of ints, ``converged`` a bool. It also reads the files of older
 versions (an empty ``seed``, ``init`` and ``twist`` for "none", and no ``backend`` column: the
 backend of their ``lbfgs`` rows is the ``lbfgs_backend`` their folder's ``config.json`` recorded).
+
+Files are UTF-8. A row that does not read (a cell that is not a number where one is expected, a
+missing or extra cell, a byte that is not UTF-8, a NUL byte) is a :class:`SweepError` that names
+the file and the line; a last line without its ``\\n`` is one cut off by a crash and is dropped.
+A non-finite energy (``nan``, ``inf``, as a diverged solve gives) is a value like any other.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ from pathlib import Path
 from fftorch._io import atomic_text
 from fftorch.experiments.errors import SweepError
 
-__all__ = ["COLUMNS", "NONE", "PART_GLOB", "RowFile", "done_keys", "format_row", "parse_row", "read_rows", "result_rows", "row_files", "upgrade_rows_file"]
+__all__ = ["COLUMNS", "NONE", "PART_GLOB", "RowFile", "done_keys", "format_row", "numbered_rows", "parse_row", "read_rows", "result_rows", "row_files", "upgrade_rows_file"]
 
 #: Columns of ``runs.csv``, in order (see the module docstring).
 COLUMNS = (
@@ -185,10 +190,49 @@ def _legacy_backend(folder: Path) -> str:
 
 
 def _complete_text(path: Path) -> str:
-    text = path.read_text()
-    if text and not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]  # a last line cut off by a crash
-    return text
+    """The text of a rows file without a last line cut off by a crash (cut as bytes, so a torn
+    multi-byte character goes with its line); a byte that is not UTF-8 is a :class:`SweepError`
+    naming the file and the line."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise SweepError(f"{path}: line {line}: invalid byte 0x{data[exc.start]:02x} (not UTF-8 text)") from None
+
+
+def numbered_rows(path, *, legacy_backend: str | None = None) -> list[tuple[int, dict]]:
+    """``(line number, row)`` for each row of a rows file, as :func:`read_rows` reads them (the
+    header is line 1). Every error names the file and the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"{path}: no such file")
+    text = _complete_text(path)
+    fed = [0]  # physical lines given to the reader so far: the line of a row, or of an error
+
+    def lines():
+        for line in io.StringIO(text):
+            fed[0] += 1
+            yield line
+
+    reader = csv.DictReader(lines())
+    try:
+        header = tuple(reader.fieldnames or ())
+        if text and header not in (COLUMNS, LEGACY_COLUMNS):
+            raise SweepError(f"{path}: unexpected header {reader.fieldnames}, expected {','.join(COLUMNS)}")
+        if header == LEGACY_COLUMNS and legacy_backend is None:
+            legacy_backend = _legacy_backend(path.parent)
+        out = []
+        for raw in reader:
+            where = f"{path}: line {fed[0]}"
+            if None in raw:
+                raise SweepError(f"{where}: malformed row (more cells than the {len(header)} columns)")
+            out.append((fed[0], parse_row(raw, where, legacy_backend or "")))
+    except csv.Error as exc:  # an oversized cell, a quote left open
+        raise SweepError(f"{path}: line {fed[0]}: malformed row ({exc})") from None
+    return out
 
 
 def read_rows(path, *, legacy_backend: str | None = None) -> list[dict]:
@@ -198,20 +242,13 @@ def read_rows(path, *, legacy_backend: str | None = None) -> list[dict]:
 
     A last line cut off by a crash is ignored. Files of older versions are read too (see the module
     docstring; ``legacy_backend`` overrides the backend their folder's ``config.json`` recorded).
+    A malformed row or a byte that is not UTF-8 is a :class:`SweepError` naming the file and the
+    line. A non-finite energy (``nan``, ``inf``: a diverged solve) is a value, not an error.
     """
     path = Path(path)
     if path.is_dir():
         path = path / "runs.csv"
-    if not path.is_file():
-        raise SweepError(f"{path}: no such file")
-    text = _complete_text(path)
-    reader = csv.DictReader(io.StringIO(text))
-    header = tuple(reader.fieldnames or ())
-    if text and header not in (COLUMNS, LEGACY_COLUMNS):
-        raise SweepError(f"{path}: unexpected header {reader.fieldnames}, expected {','.join(COLUMNS)}")
-    if header == LEGACY_COLUMNS and legacy_backend is None:
-        legacy_backend = _legacy_backend(path.parent)
-    return [parse_row(r, str(path), legacy_backend or "") for r in reader]
+    return [row for _, row in numbered_rows(path, legacy_backend=legacy_backend)]
 
 
 def write_rows(path: Path, rows) -> None:
@@ -228,7 +265,7 @@ def upgrade_rows_file(path: Path, legacy_backend: str | None = None) -> bool:
     """Rewrite a rows file of an older version in the current encoding (atomically); returns
     whether it was one. Its values are kept; its ``lbfgs`` rows get the recorded backend."""
     path = Path(path)
-    with open(path, newline="") as fh:
+    with open(path, newline="", encoding="utf-8", errors="replace") as fh:
         header = tuple(next(csv.reader(fh), ()))
     if header != LEGACY_COLUMNS:
         return False
@@ -269,7 +306,7 @@ class RowFile:
             elif data[: data.find(b"\n")].decode(errors="replace") != ",".join(COLUMNS):
                 raise SweepError(f"{path}: rows in another format than {','.join(COLUMNS)}; a sweep converts them when it sets up its folder: run `fftorch sweep` (or fftorch.experiments.sweep.sweep) on this folder once first")
         new = not path.exists()
-        self.fh = open(path, "a", newline="")
+        self.fh = open(path, "a", newline="", encoding="utf-8")
         if new:
             self._write([",".join(COLUMNS) + "\n"])
 

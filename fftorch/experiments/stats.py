@@ -14,6 +14,12 @@ A *group* is one (mesh, graph, method, init): its rows are the seeds of one run.
 
 Bootstrap draws come from a NumPy generator seeded from the group's name, and resample the sorted
 values, so a summary does not depend on the order of the rows or of the groups.
+
+A row whose energy is not finite (``nan`` or ``inf``: a solve that diverged) still counts in every
+statistic of singularity counts, twists, convergence and iterations; only the energy quantiles
+leave it out, and ``energy_nonfinite`` (only in the groups that have such rows) says how many
+they left out; the quantiles are None when no energy of the group is finite. Timings that are
+not finite are left out of ``seconds_total`` the same way. So the summary stays strict JSON.
 """
 
 from __future__ import annotations
@@ -98,6 +104,8 @@ def describe(rows, *, dedicated_count: int | None = None, n_boot: int = N_BOOT, 
         raise ValueError("describe() needs at least one row")
     counts = np.array([r["n_singularities"] for r in rows], dtype=np.float64)
     energies = np.array([r["energy"] for r in rows], dtype=np.float64)
+    finite = energies[np.isfinite(energies)]
+    seconds = np.array([r["seconds"] for r in rows], dtype=np.float64)
     lo, hi = bootstrap_mean_ci(np.sort(counts), n_boot=n_boot, level=level, rng=_rng("mean", *key))
     first = rows[0]
     out = {
@@ -117,12 +125,14 @@ def describe(rows, *, dedicated_count: int | None = None, n_boot: int = N_BOOT, 
         "max": int(counts.max()),
         "dedicated_count": dedicated_count,
         "share_dedicated": None if dedicated_count is None else float(np.mean(counts == dedicated_count)),
-        "energy_quantiles": {str(q): float(np.quantile(energies, q)) for q in ENERGY_QUANTILES},
+        "energy_quantiles": {str(q): float(np.quantile(finite, q)) if finite.size else None for q in ENERGY_QUANTILES},
         "twist_histogram": dict(sorted(Counter(_twist_text(r["twist"]) for r in rows).items())),
         "converged_share": float(np.mean([bool(r["converged"]) for r in rows])),
         "iterations_median": float(np.median([r["iterations"] for r in rows])),
-        "seconds_total": float(sum(r["seconds"] for r in rows)),
+        "seconds_total": float(seconds[np.isfinite(seconds)].sum()),
     }
+    if finite.size < energies.size:
+        out["energy_nonfinite"] = int(energies.size - finite.size)
     return out
 
 
@@ -207,10 +217,14 @@ def summary_markdown(summary: dict) -> str:
                 continue
             share = "" if g["share_dedicated"] is None else f"{100 * g['share_dedicated']:.0f}%"
             twist = ", ".join(f"{t or '-'} x{n}" for t, n in g["twist_histogram"].items())
+            median = g["energy_quantiles"]["0.5"]
+            energy = "-" if median is None else f"{median:.3f}"
+            if g.get("energy_nonfinite"):
+                energy += f" ({g['energy_nonfinite']} not finite)"
             lines.append(
                 f"| {g['graph']} | {g['run']} | {g['n']} | {g['mean']:.2f} [{g['ci_mean'][0]:.2f}, {g['ci_mean'][1]:.2f}] | "
                 f"{g['median']:g} | {g['std']:.2f} | {g['min']}-{g['max']} | {share} | "
-                f"{g['energy_quantiles']['0.5']:.3f} | {twist} | {100 * g['converged_share']:.0f}% |"
+                f"{energy} | {twist} | {100 * g['converged_share']:.0f}% |"
             )
         lines.append("")
         hist = [g for g in summary["groups"] if g["mesh"] == mesh and g["n"] > 1]

@@ -192,6 +192,12 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backe
 # optimizers
 
 
+
+def _median_text(group: dict) -> str:
+    """A group's median energy, or "-" when none of its energies is finite (stats leaves those out)."""
+    q = group["energy_quantiles"]["0.5"]
+    return "-" if q is None else f"{q:.2f}"
+
 def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
     from fftorch.data import resolve_mesh_path
     from fftorch.experiments.stats import compare, group_rows, summarize
@@ -214,7 +220,7 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None, ba
             err = _yerr(gs)
             ax.bar(x, [g["mean"] for g in gs], width=width, yerr=err, capsize=2, label=mesh)
             table.append(f"| {mesh} | {kind} | {by[(mesh, kind, 'dedicated')]['mean']:g} | " + " | ".join(_ci(g) for g in gs) + " |")
-            energy.append(f"| {mesh} | {kind} | " + " | ".join(f"{g['energy_quantiles']['0.5']:.2f} ({100 * g['converged_share']:.0f}%)" for g in gs) + " |")
+            energy.append(f"| {mesh} | {kind} | " + " | ".join(f"{_median_text(g)} ({100 * g['converged_share']:.0f}%)" for g in gs) + " |")
         ax.set_xticks(np.arange(len(runs)), [r.split(":")[0] for r in runs], rotation=20, fontsize=8)
         ax.set_ylabel("singularities (mean, 95% CI)")
         ax.set_title(f"{kind} graph, random starts", fontsize=10)

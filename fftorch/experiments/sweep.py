@@ -13,6 +13,12 @@ the units and yields one row per (mesh, graph, method, init, seed); with an outp
   the commands that ran, versions and devices;
 * ``fields/MESH.GRAPH.RUN.npz``: the final fields (:mod:`fftorch.experiments.fields`).
 
+One sweep at a time uses a folder: it holds the folder's lock (``.lock``,
+:class:`~fftorch.experiments.folder.FolderLock`) from its setup to its final rewrite, and a second
+sweep of the folder stops at once with :class:`FolderInUseError`, writing nothing. Damaged files
+are repaired as :mod:`fftorch.experiments.folder` describes (a fields file or mesh copy that does
+not read is written again; duplicate rows are decided by their fields).
+
 Runs are ``METHOD[key=value,...]:INIT`` (:mod:`fftorch.experiments.runs`). Rows do not depend
 on ``batch``: the batched L-BFGS gives every seed the run it has alone, and ``torch-lbfgs`` stacks
 seeds in fixed groups of ``stack`` consecutive seeds (a property of the run, not of the batch),
@@ -36,9 +42,9 @@ from typing import Iterable, Iterator
 import torch
 
 from fftorch.experiments.config import MAX_SEEDS, SweepConfig
-from fftorch.experiments.errors import SweepError, SweepWarning
+from fftorch.experiments.errors import FolderInUseError, SweepError, SweepWarning
 from fftorch.experiments.fields import field_keys, fields_path, load_fields, write_part
-from fftorch.experiments.folder import complete_keys, config_from_folder, finalize, load_config, load_mesh_copy, prepare_folder
+from fftorch.experiments.folder import FolderLock, complete_keys, config_from_folder, finalize, load_config, load_mesh_copy, open_folder, prepare_folder
 from fftorch.experiments.plan import UNIT_SEEDS, WorkUnit, pending, plan, row_key
 from fftorch.experiments.rows import COLUMNS, PART_GLOB, RowFile, done_keys, read_rows, result_rows
 from fftorch.experiments.runs import DEFAULT_STACK, METHOD_PARAMS, OPTION_KEYS, RunSpec, parse_run
@@ -48,6 +54,8 @@ __all__ = [
     "BACKENDS",
     "COLUMNS",
     "DEFAULT_STACK",
+    "FolderInUseError",
+    "FolderLock",
     "MAX_SEEDS",
     "METHOD_PARAMS",
     "OPTION_KEYS",
@@ -67,6 +75,7 @@ __all__ = [
     "load_config",
     "load_fields",
     "load_mesh_copy",
+    "open_folder",
     "parse_run",
     "pending",
     "plan",
@@ -99,7 +108,9 @@ def sweep(
         config: what to compute.
         out: output folder (created), or None to only yield rows. With a folder, rows already in
             ``runs.csv`` are not solved again (resume), and a folder holding another
-            configuration is refused with :class:`SweepError`.
+            configuration is refused with :class:`SweepError`. The sweep holds the folder's lock
+            from its setup to its :func:`finalize` (:class:`FolderLock`): a folder another sweep
+            is using is refused with :class:`FolderInUseError` before anything is written.
         batch: seeds per solve call (rows do not depend on it).
         device: where to solve; its type must match ``config.device_type``.
         backend: the backend of the runs whose method has a choice (``lbfgs``; :data:`BACKENDS`),
@@ -114,8 +125,9 @@ def sweep(
         rows_file: file name of the rows inside ``out``: ``runs.csv`` (default) or a part
             ``runs.part-NAME.csv`` (:data:`PART_GLOB`), merged by :func:`finalize`.
         finish: call :func:`finalize` when every row of the plan is in ``out``.
-        setup: check and record the configuration in ``out`` (:func:`prepare_folder`); a
-            distributed runner does it once, on rank 0, and passes False on every rank.
+        setup: take the folder's lock, check and record the configuration in ``out``
+            (:func:`open_folder`); a distributed runner does it once, on rank 0, which holds the
+            lock for every rank, and passes False on every rank.
     """
     from fftorch.graph import build_graph
     from fftorch.mesh import load_mesh
@@ -137,17 +149,19 @@ def sweep(
     meshes = {name: load_mesh(paths[name]) for name in dict.fromkeys(u.mesh for u in chosen)}  # validate first
     check_backend(config, backend, device)  # before the folder is touched
     done, complete = set(), set()
+    lock = None
     if out is not None:
         out = Path(out)
         if setup:
-            prepare_folder(config, out, device=device, batch=batch, backend=backend, meshes=meshes)
-        done = done_keys(out)
-        complete = done & field_keys(out, config)
-    todo = pending(chosen, complete)
-    total = sum(len(u.seeds) for u in chosen)
+            lock = open_folder(config, out, device=device, batch=batch, backend=backend, meshes=meshes)
     writer, bar = None, None
     graph_key, graph = None, None  # one graph in memory at a time
     try:
+        if out is not None:
+            done = done_keys(out)
+            complete = done & field_keys(out, config)
+        todo = pending(chosen, complete)
+        total = sum(len(u.seeds) for u in chosen)
         if out is not None:
             writer = RowFile(out / rows_file)  # closed below, whatever happens after it opens
         if progress:
@@ -181,13 +195,21 @@ def sweep(
                 if bar is not None:
                     bar.update(len(solved))
                 yield from rows
+        if bar is not None:
+            bar.close()
+            bar = None
+        if writer is not None:
+            writer.close()
+            writer = None
+        if out is not None and finish and units is None:
+            finalize(out, config)  # still under the lock
     finally:
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
-    if out is not None and finish and units is None:
-        finalize(out, config)
+        if lock is not None:
+            lock.release()
 
 
 def check_backend(config: SweepConfig, backend: str, device="cpu") -> None:
