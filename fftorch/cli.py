@@ -254,6 +254,8 @@ def _check_out(path: str, suffix: str) -> str:
         raise CLIError(f"--out {path}: folder {folder} does not exist")
     if os.path.isdir(path):
         raise CLIError(f"--out {path}: is a directory")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CLIError(f"--out {path}: folder {folder} is not writable")
     return path
 
 
@@ -432,6 +434,9 @@ def _check_dir(path: str) -> str:
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise CLIError(f"--out {path}: folder {parent} does not exist")
+    where = path if os.path.isdir(path) else parent
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise CLIError(f"--out {path}: folder {os.path.abspath(where)} is not writable")
     return path
 
 
@@ -509,6 +514,8 @@ def _cmd_sweep(args) -> None:
 def _cmd_stats(args) -> None:
     _check_sweep_folder(args.dir)
 
+    import math
+
     from fftorch.experiments.figures import draw_histograms
     from fftorch.experiments.stats import summarize, write_summary
     from fftorch.experiments.sweep import config_from_folder, plan, read_rows
@@ -520,6 +527,9 @@ def _cmd_stats(args) -> None:
     planned = sum(len(u.seeds) for u in plan(config))
     if len(rows) < planned:
         print(f"warning: {args.dir}: incomplete sweep ({len(rows)} of {planned} rows); statistics of the rows so far", file=sys.stderr)
+    nonfinite = sum(1 for r in rows if not math.isfinite(r["energy"]))
+    if nonfinite:
+        print(f"warning: {os.path.join(args.dir, 'runs.csv')}: {_plural(nonfinite, 'row')} with an energy that is not finite, left out of the energy quantiles", file=sys.stderr)
     summary = summarize(rows)
     write_summary(args.dir, summary)
     plots = draw_histograms(summary, args.dir, fmt=args.format)
@@ -628,6 +638,9 @@ def main(argv=None) -> int:
         return 0
     except (CLIError, ValueError, TypeError, OSError) as exc:  # fftorch.mesh.MeshError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except MemoryError as exc:  # a MemoryLimitError says what was needed; a bare one says nothing
+        print(f"error: {exc or 'out of memory'} (ask for fewer seeds at once or a shorter history)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         if command in RESUMABLE:

@@ -42,6 +42,15 @@ ENERGY_FORMS = ("gather", "sparse")
 REDUCTIONS = ("none", "sum", "mean")
 
 
+def check_graph(graph, name: str = "graph") -> Graph:
+    """``graph`` itself if it is a :class:`fftorch.Graph`; else a TypeError naming the parameter
+    (a :class:`fftorch.Mesh` gets the call that builds its graph)."""
+    if not isinstance(graph, Graph):
+        hint = ' (build one with fftorch.build_graph(mesh, "primal") or "dual")' if type(graph).__name__ == "Mesh" else ""
+        raise TypeError(f"{name} must be a fftorch.Graph, got {type(graph).__name__}{hint}")
+    return graph
+
+
 def _check_rows(x, n: int, device: torch.device, name: str, size: str, owner: str, fix: str) -> tuple[torch.Tensor, bool]:
     """``x`` as ``[B, n]`` (a ``[n]`` input becomes ``B = 1``) and whether it was 1-D."""
     if not isinstance(x, torch.Tensor):
@@ -58,6 +67,7 @@ def _check_rows(x, n: int, device: torch.device, name: str, size: str, owner: st
 
 
 def _check_theta(theta: torch.Tensor, graph: Graph) -> tuple[torch.Tensor, bool]:
+    check_graph(graph)
     return _check_rows(theta, graph.n_nodes, graph.device, "theta", "N", "graph", "use graph.to(theta.device)")
 
 
@@ -88,6 +98,7 @@ def with_boundary(x: torch.Tensor, graph: Graph) -> torch.Tensor:
     Differentiable in ``x``: ``energy(with_boundary(x, graph), graph)`` is the energy with the
     boundary held fixed, and autograd gives gradients for the free angles only.
     """
+    check_graph(graph)
     t, squeeze = _check_rows(x, graph.n_free, graph.device, "x", "n_free", "graph", "use graph.to(x.device)")
     full = _scatter_free(t, graph.free_index, graph.boundary_angle)
     return full[0] if squeeze else full
@@ -154,6 +165,8 @@ def hessian_operator(theta: torch.Tensor, graph: Graph):
     curvature = 32.0 * torch.cos(4.0 * (t[:, i] - t[:, j]).detach())  # [B, E]
 
     def apply(v: torch.Tensor) -> torch.Tensor:
+        if not isinstance(v, torch.Tensor):
+            raise TypeError(f"v must be a torch.Tensor, got {type(v).__name__}")
         if v.shape != t.shape:
             raise ValueError(f"v must be {list(t.shape)} like theta, got {list(v.shape)}")
         q = curvature * (v[:, i] - v[:, j])  # [B, E]
@@ -168,6 +181,8 @@ def hessian_operator(theta: torch.Tensor, graph: Graph):
 def hessian_vector_product(theta: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:
     """``H(theta) v`` for ``theta, v [B, N]`` (see :func:`hessian_operator`)."""
     t, squeeze = _check_theta(theta, graph)
+    if not isinstance(v, torch.Tensor):
+        raise TypeError(f"v must be a torch.Tensor, got {type(v).__name__}")
     out = hessian_operator(t, graph)(v.unsqueeze(0) if squeeze else v)
     return out[0] if squeeze else out
 
@@ -229,6 +244,7 @@ class FrameFieldEnergy(torch.nn.Module):
 
     def __init__(self, graph: Graph, form: str = "gather", *, reduction: str = "none", free_only: bool = False):
         super().__init__()
+        check_graph(graph)
         if form not in ENERGY_FORMS:
             raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
         if reduction not in REDUCTIONS:

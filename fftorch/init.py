@@ -20,6 +20,7 @@ from collections.abc import Iterable
 
 import torch
 
+from fftorch.energy import check_graph
 from fftorch.graph import Graph
 
 __all__ = ["INITS", "initial_field", "front_field"]
@@ -56,12 +57,21 @@ def _seeds_list(seeds) -> list[int]:
 def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> torch.Tensor:
     """Initial angles ``[B, N]`` (``B = len(seeds)``) in the graph's dtype and device.
 
-    Boundary nodes hold ``graph.boundary_angle``. Only ``random`` depends on the seeds.
+    Boundary nodes hold ``graph.boundary_angle``. Only ``random`` depends on the seeds. A request
+    whose fields would not fit in the memory available is refused before anything is allocated
+    (:class:`~fftorch.solvers.base.MemoryLimitError`).
     """
+    check_graph(graph)
+    if not isinstance(init, str):
+        raise TypeError(f"init must be a string, one of {', '.join(INITS)}; got {type(init).__name__}")
     if init not in INITS:
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
     seeds = _seeds_list(seeds)
     b = len(seeds)
+    # imported here: fftorch.solvers imports this module
+    from fftorch.solvers._common import check_memory, init_bytes, seeds_text
+
+    check_memory(init_bytes(graph, b), f"initial_field {init!r}", f"{seeds_text(b)} x {graph.n_nodes} nodes", graph.device)
     if init == "random":
         free = graph.free_index.cpu()
         theta = graph.boundary_angle.detach().cpu().double().repeat(b, 1)  # [B, N]
@@ -85,7 +95,7 @@ def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> to
 
 def front_field(graph: Graph) -> torch.Tensor:
     """Advancing-front field ``[N]`` (breadth-first layers from the boundary, vectorised per layer)."""
-    i, j = graph.edge_index
+    i, j = check_graph(graph).edge_index
     theta = torch.where(graph.boundary, graph.boundary_angle, torch.zeros_like(graph.boundary_angle))
     done = graph.boundary.clone()
     src = torch.cat([i, j])  # both directions: [2E]

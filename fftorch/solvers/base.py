@@ -27,6 +27,7 @@ __all__ = [
     "NON_FINITE",
     "LBFGSOptions",
     "OptimizeResult",
+    "MemoryLimitError",
 ]
 
 #: Status codes of :class:`OptimizeResult` (``status[b]`` indexes this tuple).
@@ -53,6 +54,14 @@ STATUS_MESSAGES = (
     "stopped: the line search found no acceptable step",
     "stopped: the energy or the gradient became NaN or infinite",
 )
+
+
+class MemoryLimitError(MemoryError, ValueError):
+    """A solve whose working set would not fit in the memory available, refused before anything
+    is allocated (:func:`fftorch.solvers._common.check_memory`, :func:`~fftorch.solvers._common.fit_rows`),
+    or an allocation that failed during a solve (:func:`~fftorch.solvers._common.memory_guard`).
+    A :class:`MemoryError`, and a :class:`ValueError` since it is the arguments (seeds, history)
+    that ask for too much; the message is one line."""
 
 
 def _status_name(code: int) -> str:

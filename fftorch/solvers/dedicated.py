@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from fftorch.energy import check_graph
 from fftorch.graph import Graph
 
 __all__ = ["DedicatedResult", "solve_dedicated"]
@@ -79,6 +80,7 @@ def solve_dedicated(graph: Graph) -> DedicatedResult:
     from scipy.sparse import diags
     from scipy.sparse.linalg import splu
 
+    check_graph(graph)
     free, bnd, deg, a_ii, a_ib = _laplacian_blocks(graph)
     theta_b = graph.boundary_angle.detach().cpu().double().numpy()[bnd]
     v_b = np.stack([np.cos(4 * theta_b), np.sin(4 * theta_b)], axis=1)  # [nb, 2]

@@ -8,10 +8,20 @@ from typing import Iterable
 
 import torch
 
-from fftorch.energy import energy
+from fftorch.energy import check_graph, energy
 from fftorch.graph import Graph
 from fftorch.init import INITS, _seeds_list, initial_field
 from fftorch.solvers import native as _native
+from fftorch.solvers._common import (
+    capped_history,
+    check_memory,
+    check_options,
+    fit_rows,
+    memory_guard,
+    native_thread_bytes,
+    seeds_text,
+    solve_bytes,
+)
 from fftorch.solvers.base import LBFGSOptions
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
@@ -106,7 +116,28 @@ def solve(
             do not depend on it.
         params: the method's own parameters (``SOLVERS[method].defaults``, e.g. ``lr``/``iters``
             for ``adam``); an unknown one raises a ValueError naming the allowed ones.
+
+    An argument of the wrong type raises a TypeError naming it (``graph must be a fftorch.Graph,
+    got Mesh``). Memory is planned before anything is allocated: a request whose fields or
+    working set would not fit in the memory available
+    (:func:`fftorch.solvers._common.available_memory`) is refused with
+    :class:`~fftorch.solvers.base.MemoryLimitError` (a MemoryError and a ValueError; one line
+    saying how much it needs for what, and how much is available); ``lbfgs``/``gd`` take fewer
+    seeds in flight, and the native backend fewer threads, where that makes it fit (the results do
+    not change); an allocation failure during the solve raises the same error. A history longer
+    than ``max_iter`` runs as ``max_iter`` (no run stores more pairs; the same result).
     """
+    check_graph(graph)
+    for name, value in (("method", method), ("backend", backend)):
+        if not isinstance(value, str):
+            raise TypeError(f"{name} must be a string, got {type(value).__name__}")
+    if init is not None and not isinstance(init, str):
+        raise TypeError(f"init must be a string or None, got {type(init).__name__}")
+    options = check_options(options)
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)):
+        raise TypeError(f"threads must be a positive int or None, got {type(threads).__name__}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be a positive int or None, got {threads}")
     solver = get_solver(method)
     if backend not in BACKENDS:
         raise ValueError(f'Invalid backend "{backend}". Must be one of {set(BACKENDS)}')
@@ -123,6 +154,15 @@ def solve(
     seed_list = _seeds_list(seeds)
     b = len(seed_list)
     device = graph.device
+    check_memory(solve_bytes(graph, b), method, f"{seeds_text(b)} x {graph.n_nodes} nodes", device)
+    with memory_guard(method):
+        return _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress)
+
+
+def _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress) -> SolveResult:
+    """:func:`solve` after its argument checks."""
+    b = len(seed_list)
+    device = graph.device
     used = None
     if not solver.seeded:
         theta = solver.fn(graph, **params).theta.unsqueeze(0).repeat(b, 1)
@@ -137,11 +177,16 @@ def solve(
         if solver.native is not None:
             used = "native" if _use_native(backend, graph, x0.dtype) else "torch"
         if used == "native":
-            res = solver.native(graph, x0, options or LBFGSOptions(), threads=threads, progress=progress, **params)
+            native_options, threads = _native_plan(graph, x0, options, threads)
+            res = solver.native(graph, x0, native_options, threads=threads, chunk_size=runtime.get("chunk_size", "auto"), progress=progress, **params)
         else:
             res = solver.fn(graph, x0, options, **params, **runtime)
         theta = to_full(res.x)
         iterations, evaluations, status, converged = res.nit, res.nfev, res.status_names(), res.converged
+    non_finite = ~torch.isfinite(theta).all(dim=1)
+    if bool(non_finite.any()):  # a solver's failure (finite starts, bounded energy): refused, not counted
+        bad = torch.tensor(seed_list)[non_finite.cpu()].tolist()
+        raise ValueError(f"{method}: the solved fields of {seeds_text(len(bad))} ({', '.join(map(str, bad[:5]))}{', ...' if len(bad) > 5 else ''}) hold NaN or inf angles; their topology is undefined")
     return SolveResult(
         method=method,
         init=init,
@@ -156,6 +201,21 @@ def solve(
         twist=twist(theta, graph),
         backend=used,
     )
+
+
+def _native_plan(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, threads: int | None):
+    """The options and thread count the native backend runs with: the history capped at
+    ``max_iter`` (the same result), and at most as many threads (each holds one seed's buffers,
+    :func:`~fftorch.solvers._common.native_thread_bytes`) as fit in the memory available (results
+    do not depend on the thread count); refused when not even one fits."""
+    options = capped_history(options)
+    b, n = x0.shape
+    m = options.history_size
+    wanted = min(threads if threads is not None else torch.get_num_threads(), b)
+    per_thread = native_thread_bytes(graph, m, x0.element_size())
+    outputs = b * (2 * n * x0.element_size() + 4 * 8)  # x0's contiguous copy, x, fun, grad_norm, nit, nfev, status
+    threads = fit_rows(wanted, per_thread, outputs, x0.device, "lbfgs (native)", lambda k: f"history {m} x {seeds_text(k)} x {n} nodes")
+    return options, threads
 
 
 def _use_native(backend: str, graph: Graph, dtype: torch.dtype) -> bool:

@@ -34,7 +34,18 @@ from dataclasses import replace
 import torch
 
 from fftorch._rows import rowamax, rowdot, rowsum
-from fftorch.solvers._common import check_inputs, check_params
+from fftorch.solvers._common import (
+    capped_history,
+    check_inputs,
+    check_options,
+    check_params,
+    field_eval_bytes,
+    fit_rows,
+    lbfgs_row_bytes,
+    memory_guard,
+    objective_output,
+    seeds_text,
+)
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.line_search import strong_wolfe, where_rows
 from fftorch.solvers.objective import field_objective
@@ -75,28 +86,53 @@ def lbfgs(
             first evaluation (for the losses-only form that one is evaluated again, with
             ``x.requires_grad``).
         x0: ``[B, n]`` starting points (float32 or float64, any device).
-        options: :class:`~fftorch.solvers.base.LBFGSOptions`.
+        options: :class:`~fftorch.solvers.base.LBFGSOptions` (``None``: the defaults). A
+            ``history_size`` above ``max_iter`` runs as ``max_iter``: no run stores more pairs,
+            so the result is the same.
         chunk_size: how many seeds are in flight at once (the working set; a finished seed's
             place goes to the next queued seed); ``"auto"`` picks a cache-sized working set on the
-            CPU and the whole batch on a GPU, ``None`` the whole batch. Results do not depend on it.
+            CPU and the whole batch on a GPU, ``None`` the whole batch. It shrinks to what fits in
+            the memory available. Results do not depend on it.
         progress: show a tqdm bar (iterations, active seeds, best/median energy).
 
     Returns:
         :class:`~fftorch.solvers.base.OptimizeResult` with per-seed ``x, fun, grad_norm, nit, nfev, status``.
+
+    Raises:
+        fftorch.solvers.base.MemoryLimitError: the working set does not fit with one seed in flight (estimated before
+            anything is allocated), or an allocation failed during the run.
     """
     if not isinstance(x0, torch.Tensor) or x0.dim() != 2 or not x0.is_floating_point():
         raise ValueError(f"x0 must be a floating point tensor [B, n], got {getattr(x0, 'shape', type(x0))}")
+    return _minimise(objective, x0, check_options(options), chunk_size, progress, desc, 0)
+
+
+def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, progress: bool, desc: str, eval_bytes: int) -> OptimizeResult:
+    """:func:`lbfgs` after its argument checks; ``eval_bytes`` is what one evaluation of the
+    objective allocates per row (known for the frame-field energy, 0 for any other objective).
+
+    The history is capped at ``max_iter`` (:func:`~fftorch.solvers._common.capped_history`: the
+    same result) and the working set is planned before anything is allocated: the chunk in flight
+    shrinks to what fits in the memory available (results do not depend on it), and a run that
+    does not fit with one seed in flight is refused (:class:`~fftorch.solvers.base.MemoryLimitError`).
+    """
     b, n = x0.shape
+    options = capped_history(options)
+    m, itemsize = options.history_size, x0.element_size()
     if chunk_size == "auto":
-        chunk_size = auto_chunk_size(n, options.history_size, x0.element_size(), x0.device)
-    elif chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        chunk_size = auto_chunk_size(n, m, itemsize, x0.device)
+    elif chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
     if b == 0:
         raise ValueError("x0 must hold at least one seed")
     capacity = b if chunk_size is None else min(b, chunk_size)
+    per_row = lbfgs_row_bytes(n, m, itemsize) + eval_bytes
+    outputs = b * (n * itemsize + 5 * 8)
+    capacity = fit_rows(capacity, per_row, outputs, x0.device, desc, lambda k: f"history {m} x {seeds_text(k)} x {n} nodes")
     bar = _Progress(b, desc) if progress else None
     try:
-        return _Run(objective, x0, options, capacity, bar).result()
+        with memory_guard(desc):
+            return _Run(objective, x0, options, capacity, bar).result()
     finally:
         if bar is not None:
             bar.close()
@@ -201,9 +237,7 @@ class _Run:
                 self.autograd = True
                 f, g = _autograd_evaluate(self.objective, x)
             else:
-                f, g = out
-        if f.shape != (x.shape[0],) or g.shape != x.shape:
-            raise ValueError(f"objective must return fun [{x.shape[0]}] and grad {list(x.shape)}, got {list(f.shape)} and {list(g.shape)}")
+                f, g = objective_output(out, x)
         return f.detach().to(torch.float64), g.detach().to(self.dtype)
 
     def _evaluate_rows(self, mask: torch.Tensor, x_trial: torch.Tensor, f_buf, g_buf) -> int:
@@ -431,7 +465,7 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     options = check_inputs(graph, x0, options)
     p = check_params("lbfgs", LBFGS_PARAMS, params)
     objective, _ = field_objective(graph)
-    return lbfgs(objective, x0, options, chunk_size=p["chunk_size"], progress=p["progress"])
+    return _minimise(objective, x0, options, p["chunk_size"], p["progress"], "lbfgs", field_eval_bytes(graph, x0.element_size()))
 
 
 def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -457,4 +491,4 @@ def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -
     options = check_inputs(graph, x0, options)
     p = check_params("gd", GD_PARAMS, params)
     objective, _ = field_objective(graph)
-    return lbfgs(objective, x0, replace(options, history_size=0), chunk_size=p["chunk_size"], progress=p["progress"], desc="gd")
+    return _minimise(objective, x0, replace(options, history_size=0), p["chunk_size"], p["progress"], "gd", field_eval_bytes(graph, x0.element_size()))

@@ -6,7 +6,7 @@ with no coupling between rows; every solver of :mod:`fftorch.solvers` takes one.
 
 from __future__ import annotations
 
-from fftorch.energy import energy_and_grad
+from fftorch.energy import check_graph, energy_and_grad
 from fftorch.graph import Graph
 
 __all__ = ["field_objective"]
@@ -20,7 +20,7 @@ def field_objective(graph: Graph, form: str = "gather"):
         and ``to_full(x [B, n_free]) -> theta [B, N]``. Rows are independent: any subset of seeds
         may be evaluated.
     """
-    free = graph.free_index
+    free = check_graph(graph).free_index
     base = graph.boundary_angle.detach()  # [N], free entries overwritten
 
     def to_full(x: torch.Tensor) -> torch.Tensor:

@@ -38,7 +38,10 @@ name                     method                                      params (def
 Per-seed independence: every solver but ``torch-lbfgs`` keeps its state per seed and no row's
 arithmetic reads another row, so a seed gives the same result alone as inside any batch (tested);
 ``scipy-lbfgsb`` and ``torch-lbfgs-seedwise`` run seed by seed by construction. ``torch-lbfgs``
-couples the seeds of a stack on purpose (it is what a user of torch.optim.LBFGS would write). The
+couples the seeds of a stack on purpose (it is what a user of torch.optim.LBFGS would write).
+Every solver takes a graph with no free node (``x0 [B, 0]``) and returns ``x0`` with ``nit`` 0 and
+``converged_grad``; the L-BFGS paths run a ``history_size`` above ``max_iter`` as ``max_iter`` (the
+same result) and plan their memory (:func:`fftorch.solve`). The
 defaults were chosen on ``../shared/meshes/duck.obj`` (both graphs, 8 random starts; each
 function's docstring gives the numbers; ``scripts/compare_optimizers.py`` reruns them).
 

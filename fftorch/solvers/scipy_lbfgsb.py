@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 from fftorch.graph import Graph
-from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
+from fftorch.solvers._common import capped_history, check_inputs, check_memory, check_params, fixed_result, non_negative, positive_int
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
+from fftorch.solvers.objective import field_objective
 
 __all__ = ["SCIPY_STOPPING", "SCIPY_PARAMS", "numpy_objective", "scipy_lbfgsb", "scipy_lbfgsb_runs", "scipy_status"]
 
@@ -113,7 +114,9 @@ def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = 
         gtol: default 1e-5 (SciPy's; compare ``options.tolerance_grad`` = 1e-7 of the others).
         maxls: default 20 (SciPy's).
 
-    Uses ``options.history_size`` (>= 1) and ``options.max_iter``.
+    Uses ``options.history_size`` (>= 1; above ``max_iter`` it runs as ``max_iter``, the same
+    result) and ``options.max_iter``. A graph with no free node gives
+    ``x0`` with no iteration and ``converged_grad``, like the other solvers.
     """
     options = check_inputs(graph, x0, options)
     p = check_params("scipy-lbfgsb", SCIPY_PARAMS, params)
@@ -124,6 +127,14 @@ def scipy_lbfgsb(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = 
         gtol=non_negative("scipy-lbfgsb", "gtol", p["gtol"]),
         maxls=positive_int("scipy-lbfgsb", "maxls", p["maxls"]),
     )
+    if graph.n_free == 0:  # L-BFGS-B reports an abnormal termination on an empty problem
+        return fixed_result(field_objective(graph)[0], x0)
+    options = capped_history(options)  # no run keeps more pairs than iterations (tested: same result)
+    m, n = options.history_size, graph.n_free
+    # L-BFGS-B's workspace per seed (2mn + 5n + 11m^2 + 8m doubles, one seed at a time), the energy's
+    # temporaries, and the float64 copies of x0 and the results
+    need = (2 * m * n + 5 * n + 11 * m * m + 8 * m + 6 * graph.n_edges + 3 * graph.n_nodes) * 8 + 3 * x0.shape[0] * n * 8
+    check_memory(need, "scipy-lbfgsb", f"history {m} x 1 seed x {n} nodes", "cpu")
     x_np = x0.detach().cpu().double().numpy()
     runs = scipy_lbfgsb_runs(graph, x_np, history=options.history_size, max_iter=options.max_iter, **stopping)
     final = [(float(r.fun), r.jac) for r in runs]  # SciPy's fun and jac are those of r.x

@@ -10,7 +10,7 @@ import torch
 from fftorch._rows import rowamax
 from fftorch.graph import Graph
 from fftorch.graph_derived import SMOOTH_MODES
-from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, non_negative, positive_int
+from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, fixed_result, non_negative, positive_int
 from fftorch.solvers.base import CHANGE, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
@@ -66,7 +66,8 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     1e-7, so ``iters=5000`` leaves room; ``tol=1e-12`` takes 1.3-1.5 times the sweeps for the same
     energies to 5 digits, ``tol=1e-6`` stops at ``max |grad|`` 1e-4.
 
-    ``options`` is not used (accepted for the common interface).
+    ``options`` is not used (accepted for the common interface). A graph with no free node takes
+    no sweep (``nit`` 0, ``converged_grad``, like the other solvers).
     """
     options = check_inputs(graph, x0, options)
     p = check_params("smooth", SMOOTH_PARAMS, params)
@@ -74,8 +75,10 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
         raise ValueError(f'smooth: Invalid mode "{p["mode"]}". Must be one of {set(SMOOTH_MODES)}')
     iters = positive_int("smooth", "iters", p["iters"])
     tol = max(non_negative("smooth", "tol", p["tol"]), 10 * torch.finfo(x0.dtype).eps)
-    classes = graph.smoothing_classes(p["mode"])
     objective, to_full = field_objective(graph)
+    if graph.n_free == 0:  # nothing to smooth: no sweep
+        return fixed_result(objective, x0)
+    classes = graph.smoothing_classes(p["mode"])
     eps = torch.finfo(x0.dtype).eps
     deg = torch.bincount(graph.edge_index.reshape(-1), minlength=graph.n_nodes).to(x0.dtype)  # [N]
     guards = [(64 * eps * deg[nodes]).square() for nodes, _, _ in classes]  # [k] per class, on |z|^2

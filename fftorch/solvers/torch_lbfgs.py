@@ -15,7 +15,19 @@ from dataclasses import fields
 
 import torch
 
-from fftorch.solvers._common import check_inputs, check_params, positive_int
+from fftorch.solvers._common import (
+    check_inputs,
+    check_memory,
+    check_options,
+    check_params,
+    field_eval_bytes,
+    fixed_result,
+    memory_guard,
+    objective_output,
+    positive_int,
+    seeds_text,
+    torch_lbfgs_row_bytes,
+)
 from fftorch.solvers.base import CHANGE, GRAD, MAX_EVAL, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
@@ -26,25 +38,49 @@ def torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions = LBFGSOption
     """Minimise ``objective`` with ``torch.optim.LBFGS``.
 
     Args:
-        objective: ``x [B, n] -> (fun [B], grad [B, n])``.
+        objective: ``x [B, n] -> (fun [B], grad [B, n])``; any other output (a ``[B, 1]`` fun, a
+            lone tensor) is refused with an error naming what came back.
         x0: ``[B, n]`` starting points.
-        options: the settings, passed explicitly to torch.optim.LBFGS.
+        options: the settings, passed explicitly to torch.optim.LBFGS (``None``: the defaults).
         stacked: False runs one torch.optim.LBFGS per seed (the honest reference). True runs ONE
             torch.optim.LBFGS on the whole ``[B, n]`` stack with the summed objective: seeds then
             share history, step length, line search and stopping tests, so they are coupled
             (``docs/lbfgs.md`` section 2); the per-seed counters are then the shared ones.
+
+    With ``n = 0`` (nothing to optimise) the result is ``x0`` after one evaluation, with no
+    iteration and ``converged_grad``, as :func:`fftorch.lbfgs` reports it. A stack whose
+    history (``min(history_size, max_iter)`` pairs of ``[B, n]``) would not fit in the memory
+    available is refused (:class:`~fftorch.solvers.base.MemoryLimitError`): the stack cannot be
+    split without changing the result.
     """
-    if x0.dim() != 2:
-        raise ValueError(f"x0 must be [B, n], got {list(x0.shape)}")
+    return _torch_lbfgs(objective, x0, options, stacked, 0, "torch-lbfgs" if stacked else "torch-lbfgs-seedwise")
+
+
+def _torch_lbfgs(objective, x0: torch.Tensor, options, stacked: bool, eval_bytes: int, what: str) -> OptimizeResult:
+    """:func:`torch_lbfgs`; ``eval_bytes``: what one evaluation allocates per row (0: unknown)."""
+    if not isinstance(x0, torch.Tensor) or not x0.is_floating_point():
+        raise TypeError(f"x0 must be a floating point tensor [B, n], got {getattr(x0, 'dtype', type(x0).__name__)}")
+    if x0.dim() != 2 or x0.shape[0] == 0:
+        raise ValueError(f"x0 must be [B, n] with B >= 1, got {list(x0.shape)}")
+    options = check_options(options)
     if options.history_size < 1:
         raise ValueError(
             f"torch.optim.LBFGS needs history_size >= 1, got {options.history_size} "
             '(history 0, gradient descent, runs in fftorch.lbfgs or fftorch.solvers.SOLVERS["gd"])'
         )
-    if stacked:
-        return _run_torch_lbfgs(objective, x0, options)
-    parts = [_run_torch_lbfgs(objective, x0[b : b + 1], options) for b in range(x0.shape[0])]  # the reference loops
-    return OptimizeResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OptimizeResult)})
+    b, n = x0.shape
+    if n == 0:  # torch.optim.LBFGS cannot take an empty parameter (max() of an empty gradient)
+        with memory_guard(what):
+            return fixed_result(objective, x0)
+    rows = b if stacked else 1
+    m = min(options.history_size, options.max_iter)  # pairs torch.optim.LBFGS can keep
+    need = rows * (torch_lbfgs_row_bytes(n, m, x0.element_size()) + eval_bytes) + b * (n * x0.element_size() + 40)
+    check_memory(need, what, f"history {m} x {seeds_text(rows)} x {n} nodes", x0.device)
+    with memory_guard(what):
+        if stacked:
+            return _run_torch_lbfgs(objective, x0, options)
+        parts = [_run_torch_lbfgs(objective, x0[k : k + 1], options) for k in range(b)]  # the reference loops
+        return OptimizeResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OptimizeResult)})
 
 
 def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> OptimizeResult:
@@ -61,13 +97,16 @@ def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> Opti
     )
 
     def closure():
-        fun, grad = objective(x.detach())
-        x.grad = grad.to(x.dtype)
-        return fun.sum()
+        xd = x.detach()
+        fun, grad = objective_output(objective(xd), xd)
+        x.grad = grad.detach().to(x.dtype)
+        return fun.detach().sum()
 
     opt.step(closure)
     state = opt.state[x]
-    fun, grad = objective(x.detach())
+    xd = x.detach()
+    fun, grad = objective_output(objective(xd), xd)
+    fun, grad = fun.detach(), grad.detach()
     b = x.shape[0]
     gmax = grad.abs().amax(dim=1) if grad.numel() else torch.zeros(b, dtype=x.dtype, device=x.device)
     nit, nfev = int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
@@ -86,7 +125,7 @@ def _run_torch_lbfgs(objective, x0: torch.Tensor, options: LBFGSOptions) -> Opti
     else:
         code = CHANGE
     full = lambda v: torch.full((b,), v, dtype=torch.int64, device=x.device)  # noqa: E731
-    return OptimizeResult(x=x.detach(), fun=fun.detach(), grad_norm=gmax, nit=full(nit), nfev=full(nfev), status=full(code))
+    return OptimizeResult(x=x.detach(), fun=fun.double(), grad_norm=gmax.double(), nit=full(nit), nfev=full(nfev), status=full(code))
 
 
 # -- the registry's entries: the frame-field energy of the free angles --------------------------------
@@ -110,13 +149,14 @@ def torch_lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = No
     options = check_inputs(graph, x0, options)
     p = check_params("torch-lbfgs", TORCH_LBFGS_PARAMS, params)
     objective, _ = field_objective(graph)
+    eval_bytes = field_eval_bytes(graph, x0.element_size())
     stack = p["stack"]
     if stack is None:
-        return torch_lbfgs(objective, x0, options, stacked=True)
+        return _torch_lbfgs(objective, x0, options, True, eval_bytes, "torch-lbfgs")
     stack = positive_int("torch-lbfgs", "stack", stack)
     if stack >= x0.shape[0]:
-        return torch_lbfgs(objective, x0, options, stacked=True)
-    parts = [torch_lbfgs(objective, x0[k : k + stack], options, stacked=True) for k in range(0, x0.shape[0], stack)]  # loop over stacks
+        return _torch_lbfgs(objective, x0, options, True, eval_bytes, "torch-lbfgs")
+    parts = [_torch_lbfgs(objective, x0[k : k + stack], options, True, eval_bytes, "torch-lbfgs") for k in range(0, x0.shape[0], stack)]  # loop over stacks
     return OptimizeResult(**{f.name: torch.cat([getattr(p, f.name) for p in parts]) for f in fields(OptimizeResult)})
 
 
@@ -128,4 +168,4 @@ def torch_lbfgs_seedwise_field(graph, x0: torch.Tensor, options: LBFGSOptions | 
     options = check_inputs(graph, x0, options)
     check_params("torch-lbfgs-seedwise", SEEDWISE_PARAMS, params)
     objective, _ = field_objective(graph)
-    return torch_lbfgs(objective, x0, options, stacked=False)
+    return _torch_lbfgs(objective, x0, options, False, field_eval_bytes(graph, x0.element_size()), "torch-lbfgs-seedwise")
