@@ -257,17 +257,90 @@ class _HalfEdges:
         return np.where(hit, self._order[pos], -1)
 
 
-def _outward_normal_terms(mesh: Mesh, topo: _HalfEdges):
-    """For boundary half-edges: (corner ids, length * exp(4i phi)) with phi the outward normal angle."""
+# A node's 4-fold sum is "cancelled" when |z| <= CANCEL_RTOL * (sum of its edge lengths). Near
+# cancellation arg(z) / 4 is ill-conditioned: a perturbation delta of the normals (rounding, or a
+# small difference of edge lengths) moves it by about delta / (4 |z| / sum l). Below CANCEL_RTOL
+# the corner takes its bisector instead, so the amplification never exceeds 1 / (4 CANCEL_RTOL) = 5.
+# (Two equal edges cancel within 5% when their normals differ by 45 +- 1.4 degrees.)
+CANCEL_RTOL = 0.05
+
+
+def _edge_normals(mesh: Mesh, topo: "_HalfEdges"):
+    """Boundary half-edges: ``(corner ids, length, unit outward normal as complex)``."""
     corners = np.flatnonzero(topo.is_boundary)
     d = mesh.vertices[topo.dst[corners]] - mesh.vertices[topo.src[corners]]  # [nb, 2]
     length = np.hypot(d[:, 0], d[:, 1])
-    phi = np.arctan2(-d[:, 0], d[:, 1])  # CCW triangles: interior on the left, outward = (dy, -dx)
-    return corners, length * np.exp(4j * phi)
+    # CCW triangles: interior on the left, outward normal (dy, -dx)
+    return corners, length, _complex(d[:, 1] / length, -(d[:, 0] / length))
 
 
-def _angle_from_sum(z: np.ndarray) -> np.ndarray:
-    return np.angle(z) / 4.0
+def _complex(re: np.ndarray, im: np.ndarray) -> np.ndarray:
+    """``re + i im`` keeping the sign of a zero ``im`` (``re + 1j * im`` turns ``-0.0`` into ``+0.0``,
+    and ``numpy.angle`` of a negative real tells ``+pi`` from ``-pi`` by it)."""
+    z = np.empty(re.shape, dtype=np.complex128)
+    z.real, z.imag = re, im
+    return z
+
+
+def _fourth_power(n: np.ndarray) -> np.ndarray:
+    """``n ** 4`` by products of the components (exact under ``n -> i n`` and ``n -> conj(n)``)."""
+    x, y = n.real, n.imag
+    c2, s2 = x * x - y * y, 2.0 * x * y  # n^2
+    return _complex(c2 * c2 - s2 * s2, 2.0 * c2 * s2)
+
+
+def _reduced_angle(z: np.ndarray) -> np.ndarray:
+    """``arg(z) / 4`` in ``(-pi/4, pi/4]``: the two ends are the same cross, and ``numpy.angle``
+    picks ``+pi`` or ``-pi`` for a negative real by the sign of a zero imaginary part, which a
+    rotation by 90 degrees or a mirror can flip; ``pi/4`` is the one representative."""
+    t = np.angle(z) / 4.0
+    return np.where(t <= -np.pi / 4, t + np.pi / 2, t)
+
+
+def _constrained_angles(mesh: Mesh, topo: "_HalfEdges", ends: tuple, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed angles of boundary nodes: ``(boundary bool [N], angle float64 [N])``.
+
+    ``ends`` holds, per half-edge, the node it constrains (primal: both ends, so two arrays;
+    dual: its triangle). The angle is the 4-fold, length-weighted
+    average ``arg(sum l_e n_e^4) / 4`` of the edges' outward unit normals ``n_e`` (complex),
+    in ``(-pi/4, pi/4]``. ``n^4`` is a polynomial in the normal's components, so a rotation by a
+    multiple of 90 degrees or a mirror maps the angles exactly (``docs/conventions.md`` section 5).
+
+    Where the sum cancels or nearly does (``|z| <= CANCEL_RTOL * sum l_e``: two edges of
+    similar lengths whose normals differ by about 45 degrees, as at a regular octagon's corners
+    or a chamfer), ``arg(z)`` would be rounding noise, or decided by a small difference of the
+    two edges' lengths. The angle is then the corner's bisector, ``arg((sum n_e)^4) / 4``: the
+    direction of the mean normal, invariant under rigid motions, uniform scaling and mirrors.
+    A triangle whose three edges are all boundary (a one-triangle mesh) and cancel takes the
+    normal of the edge opposite its lowest-numbered vertex.
+    """
+    corners, length, normal = _edge_normals(mesh, topo)
+    z = np.zeros(n_nodes, dtype=np.complex128)
+    total = np.zeros(n_nodes)
+    mean = np.zeros(n_nodes, dtype=np.complex128)
+    count = np.zeros(n_nodes, dtype=np.int64)
+    w = length * _fourth_power(normal)
+    for end in ends:  # the nodes each boundary edge constrains (primal: both ends; dual: its triangle)
+        node = end[corners]
+        np.add.at(z, node, w)
+        np.add.at(total, node, length)
+        np.add.at(mean, node, normal)
+        np.add.at(count, node, 1)
+    boundary = count > 0
+    angle = np.where(boundary, _reduced_angle(z), 0.0)
+    cancelled = boundary & (np.abs(z) <= CANCEL_RTOL * total)
+    if cancelled.any():
+        bisector = _reduced_angle(_fourth_power(mean))
+        angle = np.where(cancelled, bisector, angle)
+        whole = cancelled & (count == 3)  # a one-triangle mesh (dual node with three boundary edges)
+        if whole.any():
+            f = mesh.faces
+            k = np.argmin(f, axis=1)  # the edge opposite corner k starts at corner k + 1
+            opposite = 3 * np.arange(len(f)) + (k + 1) % 3
+            sel = np.flatnonzero(whole)
+            pos = np.searchsorted(corners, opposite[sel])
+            angle[sel] = _reduced_angle(_fourth_power(normal[pos]))
+    return boundary, angle
 
 
 def _primal(mesh: Mesh, topo: _HalfEdges) -> dict:
@@ -275,12 +348,8 @@ def _primal(mesh: Mesh, topo: _HalfEdges) -> dict:
     a, b = np.minimum(topo.src, topo.dst), np.maximum(topo.src, topo.dst)
     keys = np.unique(a * nv + b)
     edge_index = np.stack([keys // nv, keys % nv])
-    corners, w = _outward_normal_terms(mesh, topo)
-    z = np.zeros(nv, dtype=np.complex128)
-    np.add.at(z, topo.src[corners], w)  # the boundary edge leaving the vertex
-    np.add.at(z, topo.dst[corners], w)  # the boundary edge entering it
-    boundary = topo.boundary_vertex.copy()
-    angle = np.where(boundary, _angle_from_sum(z), 0.0)
+    # a boundary vertex: the boundary edge leaving it and the one entering it
+    boundary, angle = _constrained_angles(mesh, topo, (topo.src, topo.dst), nv)
     cycles = f.copy()
     nc = f.shape[0]
     return dict(
@@ -306,12 +375,7 @@ def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
     edge_index = np.stack([topo.face[interior], topo.face[topo.twin[interior]]])  # f1 < f2
     order = np.lexsort((edge_index[1], edge_index[0]))
     edge_index = edge_index[:, order]
-    corners, w = _outward_normal_terms(mesh, topo)
-    z = np.zeros(nf, dtype=np.complex128)
-    np.add.at(z, topo.face[corners], w)
-    boundary = np.zeros(nf, dtype=bool)
-    boundary[topo.face[corners]] = True
-    angle = np.where(boundary, _angle_from_sum(z), 0.0)
+    boundary, angle = _constrained_angles(mesh, topo, (topo.face,), nf)
     cycles, cycle_len, centre = _vertex_rings(mesh, topo)
     valid = cycles >= 0
     nxt = np.roll(cycles, -1, axis=1)

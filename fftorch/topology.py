@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import torch
 
-from fftorch.energy import _check_theta
+from fftorch.energy import _check_theta, check_graph
 from fftorch.graph import Graph
 
-__all__ = ["wrap", "Singularities", "singularities", "twist", "opposite_distances", "site_edges"]
+__all__ = ["wrap", "TIE", "Singularities", "singularities", "twist", "opposite_distances", "site_edges"]
 
 QUARTER = math.pi / 2
 
@@ -25,6 +25,10 @@ QUARTER = math.pi / 2
 def wrap(x: torch.Tensor) -> torch.Tensor:
     """Map angles to the representative in ``[-pi/4, pi/4)`` modulo ``pi/2``."""
     return x - QUARTER * torch.floor((x + math.pi / 4) / QUARTER)
+
+
+#: A difference within TIE radians of the tie ``pi/4`` (mod ``pi/2``) is a tie (:func:`edge_step`).
+TIE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -53,29 +57,63 @@ class Singularities:
         return self.cycle_pos[sel], self.index[b][sel]
 
 
-def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-    """``wrap(theta[dst] - theta[src])`` per directed edge ``[B, M]``, exactly antisymmetric.
+def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+    """``wrap(theta[dst] - theta[src])`` per directed edge ``[B, M]``, exactly antisymmetric, with
+    a geometric rule at the tie.
 
     The step is computed on the edge's canonical direction (lower node index first) and negated
-    for the other one, so ``step(a -> b) == -step(b -> a)`` holds even at the tie ``+-pi/4``
-    (plain ``wrap`` gives ``-pi/4`` both ways there). Ties do occur: the zero initialisation next
-    to a boundary angle of exactly ``pi/4``. With this rule the index-sum identity of
-    ``docs/topology.md`` section 4 is exact for every field.
+    for the other one, so ``step(a -> b) == -step(b -> a)`` holds bit for bit; with it the
+    index-sum identity of ``docs/topology.md`` section 4 is exact for every field.
+
+    At the tie (a difference within :data:`TIE` of ``pi/4`` mod ``pi/2``) the cross turns by
+    ``+pi/4`` or ``-pi/4`` with equal right. Ties are made by symmetry, not by chance: on a regular
+    octagon with one edge per side the boundary angles of consecutive corners differ by exactly
+    45 degrees, and rounding puts the computed difference a few ulps on either side, so a shifted,
+    rotated or mirrored copy of a mesh got other singularities. Given the node positions ``pos``
+    ``[N, 2]``, the tie takes the turn whose halfway cross is nearer to the edge's direction (for
+    a boundary edge: the turn through the edge's own normal, as the boundary turns), a rule that
+    commutes with rotations, mirrors and scalings. Where both are equally near (the edge lies
+    along one end's cross), and without ``pos``, a tie gives ``-pi/4`` on the canonical direction.
     """
     sign = torch.where(src < dst, 1.0, -1.0).to(theta.dtype)  # [M]
-    return sign * wrap(sign * (theta[:, dst] - theta[:, src]))
+    x = sign * (theta[:, dst] - theta[:, src])  # the canonical direction, low -> high
+    step = wrap(x + TIE) - TIE  # [-pi/4 - TIE, pi/4 - TIE): every near tie at -pi/4
+    if pos is not None:
+        lo, hi = torch.minimum(src, dst), torch.maximum(src, dst)
+        d = pos[hi] - pos[lo]
+        psi = torch.atan2(d[:, 1], d[:, 0]).to(theta.dtype)  # [M], the edge's direction
+        base = theta[:, lo] - psi
+        up = wrap(base + math.pi / 8).abs()  # the halfway cross of +pi/4, from the edge's direction
+        down = wrap(base - math.pi / 8).abs()
+        turn = torch.where(up + TIE < down, math.pi / 4, torch.where(down + TIE < up, -math.pi / 4, step))
+        step = torch.where(wrap(x - math.pi / 4).abs() <= TIE, turn, step)
+    return sign * step
+
+
+def _finite_theta(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """``theta`` as ``[B, N]`` (:func:`fftorch.energy._check_theta`), refused with a ValueError when
+    it holds NaN or inf: wrapping such an angle gives no quarter turn, so a count would be noise."""
+    t, _ = _check_theta(theta, graph)
+    non_finite = ~torch.isfinite(t)
+    bad = int(non_finite.sum())  # one host sync
+    if bad:
+        rows = int(non_finite.any(dim=1).sum())
+        raise ValueError(f"theta has {bad} non-finite values (NaN or inf, in {rows} of {t.shape[0]} fields): its topology is undefined")
+    return t
 
 
 def cycle_rotation(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
-    """Rotation of the field around every cycle, float ``[B, C]`` (radians, a multiple of pi/2)."""
-    t, _ = _check_theta(theta, graph)
-    d = edge_step(t, graph.cycle_src, graph.cycle_dst)  # [B, M]
+    """Rotation of the field around every cycle, float ``[B, C]`` (radians, a multiple of pi/2).
+    A ``theta`` with NaN or inf values is refused (ValueError)."""
+    t = _finite_theta(theta, graph)
+    d = edge_step(t, graph.cycle_src, graph.cycle_dst, graph.pos)  # [B, M]
     out = torch.zeros(t.shape[0], graph.n_cycles, dtype=t.dtype, device=t.device)
     return out.index_add_(1, graph.cycle_of, d)
 
 
 def singularities(theta: torch.Tensor, graph: Graph) -> Singularities:
-    """Singularities of fields ``theta`` (``[N]`` or ``[B, N]``), vectorised over seeds and cycles."""
+    """Singularities of fields ``theta`` (``[N]`` or ``[B, N]``), vectorised over seeds and cycles.
+    A ``theta`` with NaN or inf values is refused (ValueError)."""
     with torch.no_grad():
         rot = cycle_rotation(theta, graph)  # [B, C]
         index = torch.round(rot / QUARTER).to(torch.int64)  # [B, C]
@@ -97,13 +135,14 @@ def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
     ``R = sum_t wrap(theta[n_{t+1}] - theta[n_t])`` and ``twist = (R - wrap(theta[n_k] - theta[n_0]))
     / (pi/2)``. Both ends are fixed nodes, so two fields with equal twists and equal singularities
     between the loops have the same global topology there; a different twist is a different topology.
+    A ``theta`` with NaN or inf values is refused (ValueError).
     """
-    t, _ = _check_theta(theta, graph)
+    t = _finite_theta(theta, graph)
     with torch.no_grad():
         cols = []
         for path in graph.twist_paths:  # loop over holes (a handful)
-            d = edge_step(t, path[:-1], path[1:]).sum(dim=1)  # [B]
-            ends = wrap(t[:, path[-1]] - t[:, path[0]])  # [B]
+            d = edge_step(t, path[:-1], path[1:], graph.pos).sum(dim=1)  # [B]
+            ends = edge_step(t, path[:1], path[-1:], graph.pos)[:, 0]  # [B]
             cols.append(torch.round((d - ends) / QUARTER).to(torch.int64))
         if not cols:
             return torch.zeros(t.shape[0], 0, dtype=torch.int64, device=t.device)
@@ -115,7 +154,7 @@ def site_edges(graph: Graph) -> torch.Tensor:
     the triangles (adjacent across a mesh edge), on the dual graph the mesh vertices (the mesh
     edges). Distances between singularities are counted in these edges (``docs/topology.md``
     section 6). The same as ``graph.site_edges()``, memoised on the graph."""
-    return graph.site_edges()
+    return check_graph(graph).site_edges()
 
 
 def opposite_distances(index: torch.Tensor, graph: Graph) -> list[torch.Tensor]:
@@ -131,6 +170,11 @@ def opposite_distances(index: torch.Tensor, graph: Graph) -> list[torch.Tensor]:
     at once: one sparse product over the site graph per layer, stopping when every singularity has
     found its nearest opposite or no frontier is left.
     """
+    check_graph(graph)
+    if not isinstance(index, torch.Tensor):
+        raise TypeError(f"index must be a torch.Tensor (Singularities.index), got {type(index).__name__}")
+    if index.dtype.is_floating_point or index.dtype.is_complex or index.dtype == torch.bool or index.dim() != 2 or index.shape[1] != graph.n_cycles:
+        raise ValueError(f"index must be an integer tensor [B, C] with C={graph.n_cycles} (Singularities.index), got {index.dtype} {list(index.shape)}")
     b, c = index.shape
     sites = graph.cycle_site.to(index.device)
     n_sites = graph.mesh.n_vertices if graph.kind == "dual" else graph.mesh.n_faces

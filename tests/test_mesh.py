@@ -300,7 +300,7 @@ def test_unreferenced_vertex(tmp_mesh, name, text, first):
 
 def test_non_planar(tmp_mesh):
     path = tmp_mesh("bent.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0.5\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
-    with pytest.raises(MeshError, match=mesh_error(path, r"not planar \(z spans 0\.5")):
+    with pytest.raises(MeshError, match=mesh_error(path, r"not planar \(a vertex lies 0\.131 from the best-fit plane")):
         load_mesh(path)
 
 
@@ -373,7 +373,7 @@ def test_globally_overlapping_strip():
         ([[0, 0], [1, 0], [0, 1]], [[0, 1, 3]], r"face indices out of range \(found 0\.\.3, 3 vertices\)"),
         ([[0, 0], [1, 0], [0, 1], [2, 2]], [[0, 1, 2]], r"1 unreferenced vertices \(first: 3\)"),
         ([[0, 0], [0, 0], [0, 0]], [[0, 1, 2]], r"all vertices coincide"),
-        ([[0, 0, 0], [1, 0, 0], [0, 1, 1]], [[0, 1, 2]], r"not planar"),
+        ([[0, 0, 0], [1, 0, 0], [1, 1, 1], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], r"not planar"),
         ([[0, 0], [1, 0], [2, 0]], [[0, 1, 2]], r"degenerate"),
         ([[0, 0], [1, 0], [0, 1]], [[0, 1, 2], [0, 1, 1]], r"degenerate \(zero-area\) triangles \(first: face 1\)"),
     ],

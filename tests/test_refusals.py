@@ -423,3 +423,19 @@ def test_cli_refuses_in_one_line(tmp_path, monkeypatch):
     lines = err.getvalue().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "needs about" in lines[0] and "1.0 MiB available" in lines[0], lines
     assert not out.exists()
+
+
+def test_an_address_space_limit_counts_as_a_memory_limit():
+    """``ulimit -v`` (RLIMIT_AS) caps what a process can allocate: the estimate sees it."""
+    import resource
+    import subprocess
+    import sys
+
+    cap = 3 * 2**30
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+    code = "from fftorch.solvers._common import available_memory; print(available_memory('cpu'))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=limit, check=True)
+    assert 0 < int(out.stdout) < cap

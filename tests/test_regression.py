@@ -1,4 +1,5 @@
-"""The restructured package gives the very rows and numbers of the code before it (commit 033b1d9).
+"""The restructured package gives the very rows and numbers of the code before it (commit 033b1d9,
+with the rule changes of ``tests/data/reference/boundary_rule.patch``).
 
 ``tests/data/reference/`` holds the output of the old code for the commands below (see its
 README): a sweep over three shipped models, both graphs and every method, once per L-BFGS
@@ -31,7 +32,7 @@ RUNS = (
 )
 SWEEP = ["sweep", "duck_coarse", "ring_coarse", "rocker_coarse", "--graphs", "primal,dual", "--runs", RUNS, "--seeds", "3", "--batch", "2", "--quiet"]
 #: Where the reference was made (tests/data/reference/README.md).
-MADE_ON = {"torch": "2.13.0+cpu", "cpu_capability": "AVX512", "machine": "x86_64"}
+MADE_ON = {"torch": "2.13.0+cpu", "cpu_capability": "AVX2", "machine": "x86_64"}
 
 
 def _here() -> dict:

@@ -11,7 +11,7 @@ from fftorch.mesh import mesh_from_arrays
 from fftorch.solvers.dedicated import solve_dedicated
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.torch_lbfgs import torch_lbfgs
-from fftorch.topology import wrap
+from fftorch.topology import TIE, wrap
 from _meshes import annulus, disk, fan, grid, mesh_files
 
 Q = math.pi / 2
@@ -21,16 +21,30 @@ def py_wrap(x):
     return x - Q * math.floor((x + math.pi / 4) / Q)
 
 
-def py_step(theta_row, a, b):
-    """wrap(theta[b] - theta[a]), taken on the lower-index direction and negated for the other."""
-    return py_wrap(theta_row[b] - theta_row[a]) if a < b else -py_wrap(theta_row[a] - theta_row[b])
+def py_step(theta_row, a, b, pos=None):
+    """wrap(theta[b] - theta[a]), taken on the lower-index direction and negated for the other.
+
+    A tie (within TIE of pi/4 mod pi/2) is -pi/4 on that direction, or, given the node positions,
+    the turn whose halfway cross is nearer the edge's direction (docs/topology.md section 1)."""
+    lo, hi = min(a, b), max(a, b)
+    x = theta_row[hi] - theta_row[lo]
+    step = py_wrap(x + TIE) - TIE
+    if pos is not None and abs(py_wrap(x - math.pi / 4)) <= TIE:
+        psi = math.atan2(pos[hi][1] - pos[lo][1], pos[hi][0] - pos[lo][0])
+        up = abs(py_wrap(theta_row[lo] - psi + math.pi / 8))
+        down = abs(py_wrap(theta_row[lo] - psi - math.pi / 8))
+        if up + TIE < down:
+            step = math.pi / 4
+        elif down + TIE < up:
+            step = -math.pi / 4
+    return step if a < b else -step
 
 
-def naive_indices(theta_row, cycles):
+def naive_indices(theta_row, cycles, pos=None):
     """Index (quarter turns) of each cycle, plain Python."""
     out = []
     for cyc in cycles:
-        tot = sum(py_step(theta_row, cyc[t], cyc[(t + 1) % len(cyc)]) for t in range(len(cyc)))
+        tot = sum(py_step(theta_row, cyc[t], cyc[(t + 1) % len(cyc)], pos) for t in range(len(cyc)))
         out.append(round(tot / Q))
     return out
 
@@ -61,6 +75,30 @@ def test_hand_checked_triangle():
     assert s.count.tolist() == [0]  # quarter turns are the same cross
 
 
+@pytest.mark.parametrize("turn", [0.0, 0.3, math.pi / 2, -2.1])
+@pytest.mark.parametrize("mirror", [False, True])
+def test_ties_on_a_regular_octagon_turn_with_the_boundary(turn, mirror):
+    """A regular octagon fanned around its centre: the corners' boundary angles (their bisectors)
+    differ by exactly 45 degrees along every boundary edge, a tie that rounding puts on either
+    side. The tie rule turns the cross with the boundary, so the total index is 4 quarter turns
+    (4 x Euler characteristic) for any centre value, rotated or mirrored; the lower-index rule
+    alone (no positions) gives 7 steps of -pi/4 and one of +pi/4."""
+    k = np.arange(8) * (math.pi / 4) + turn
+    xy = np.concatenate([[[0.0, 0.0]], np.stack([np.cos(k), np.sin(k)], axis=1)])
+    if mirror:
+        xy[:, 0] *= -1
+    faces = np.array([[0, 1 + i, 1 + (i + 1) % 8] for i in range(8)])
+    g = fftorch.build_graph(mesh_from_arrays(xy, faces), "primal")
+    assert g.boundary[1:].all() and not g.boundary[0]
+    theta = fftorch.initial_field(g, "random", range(16))
+    s = fftorch.singularities(theta, g)
+    assert (s.index_sum == 4).all()
+    cycles = cycle_lists(g)
+    for b in range(16):
+        assert s.index[b].tolist() == naive_indices(theta[b].tolist(), cycles, g.pos.tolist())
+    assert sum(naive_indices(theta[0].tolist(), cycles)) != 4  # without the geometric rule
+
+
 def test_hand_checked_dual_ring():
     """Six triangles around one vertex, angles k*pi/12: five steps of pi/12 and wrap(-5pi/12) = pi/12."""
     g = fftorch.build_graph(fan(6), "dual")
@@ -83,18 +121,18 @@ def test_vectorised_matches_naive_and_batch(make, kind):
     s = fftorch.singularities(theta, g)
     cycles = cycle_lists(g)
     for b in range(4):
-        assert s.index[b].tolist() == naive_indices(theta[b].tolist(), cycles)
+        assert s.index[b].tolist() == naive_indices(theta[b].tolist(), cycles, g.pos.tolist())
         alone = fftorch.singularities(theta[b], g)
         assert torch.equal(alone.index[0], s.index[b])
     assert torch.equal(s.count, (s.index != 0).sum(1))
     assert torch.equal(s.n_positive - s.n_negative, torch.sign(s.index).sum(1))
 
 
-def unpaired_flux(theta_row, cycles):
+def unpaired_flux(theta_row, cycles, pos=None):
     """Sum of wrap(d) over directed cycle edges whose reverse no cycle walks, in quarter turns."""
     directed = [(c[t], c[(t + 1) % len(c)]) for c in cycles for t in range(len(c))]
     present = set(directed)
-    tot = sum(py_step(theta_row, a, b) for a, b in directed if (b, a) not in present)
+    tot = sum(py_step(theta_row, a, b, pos) for a, b in directed if (b, a) not in present)
     return tot / Q
 
 
@@ -106,7 +144,7 @@ def test_index_sum_identity_synthetic(kind):
         s = fftorch.singularities(theta, g)
         cycles = cycle_lists(g)
         for b in range(8):
-            flux = unpaired_flux(theta[b].tolist(), cycles)
+            flux = unpaired_flux(theta[b].tolist(), cycles, g.pos.tolist())
             assert abs(flux - round(flux)) < 1e-9
             assert s.index_sum[b].item() == round(flux)
 
@@ -120,7 +158,7 @@ def test_index_sum_identity_real_meshes(path, kind):
     s = fftorch.singularities(theta, g)
     cycles = cycle_lists(g)
     for b in range(4):
-        assert s.index_sum[b].item() == round(unpaired_flux(theta[b].tolist(), cycles)), path.name
+        assert s.index_sum[b].item() == round(unpaired_flux(theta[b].tolist(), cycles, g.pos.tolist())), path.name
 
 
 @pytest.mark.parametrize("path", mesh_files())

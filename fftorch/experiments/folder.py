@@ -80,6 +80,12 @@ _HELD: set = set()  # folders (real paths) whose lock this process holds
 _HELD_GUARD = threading.Lock()
 
 
+def _program() -> str:
+    """The command's name for a message: ``fftorch`` for ``python -m fftorch`` too."""
+    name = os.path.basename(sys.argv[0] or "python")
+    return "fftorch" if name == "__main__.py" else name
+
+
 class FolderLock:
     """The exclusive lock of a sweep folder (see the module docstring): :meth:`acquire` creates
     the folder if needed and takes the lock or raises
@@ -103,7 +109,7 @@ class FolderLock:
             try:
                 if fcntl is not None:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                command = shlex.join([os.path.basename(sys.argv[0] or "python")] + sys.argv[1:])
+                command = shlex.join([_program()] + sys.argv[1:])
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, (json.dumps({"pid": os.getpid(), "command": command}) + "\n").encode(), 0)
             except BlockingIOError:

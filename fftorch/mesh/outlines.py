@@ -8,7 +8,12 @@ study, :data:`EXTRA_SHAPES`):
   tapered arm, a big hub hole and a smaller end hole, a rectangular tab, a rectangular notch and
   a pointed tooth (all with sharp corners).
 * ``duck``: a duck silhouette (body, tail, head, pointed beak; one cubic spline) with a small round
-  eye hole.
+  eye hole. The coarse edge length samples the eye as a regular octagon with one edge per side,
+  kept on purpose (the shipped ``duck_coarse`` is unchanged): its eight 135-degree corners are
+  where the 4-fold boundary average cancels exactly, and its eight edges are where consecutive
+  boundary angles tie at 45 degrees, so the model exercises the bisector rule of
+  ``docs/conventions.md`` section 5 and the tie rule of ``docs/topology.md`` section 2
+  (``tests/test_invariance.py`` moves it around).
 
 :func:`outline` returns the outline of a model as a list of closed loops (float64 ``[n, 2]``
 arrays, the last point not repeated): the first loop is the outer boundary, counter-clockwise;

@@ -32,6 +32,7 @@ __all__ = [
 # Tolerances relative to the mesh size (bounding-box diagonal L).
 PLANAR_RTOL = 1e-6  # |z - z_mean| <= PLANAR_RTOL * L
 AREA_RTOL = 1e-12  # a triangle is degenerate when |area| <= AREA_RTOL * L**2
+TOUCH_RTOL = 1e-9  # a boundary vertex within TOUCH_RTOL * L of another boundary edge touches it
 
 
 class MeshError(ValueError):
@@ -73,7 +74,21 @@ class Mesh:
 
 
 def _bbox_diagonal(xy: np.ndarray) -> float:
-    return float(np.linalg.norm(xy.max(axis=0) - xy.min(axis=0)))
+    """Bounding-box diagonal, without the underflow of ``norm`` at 1e-300 or overflow at 1e300."""
+    extent = xy.max(axis=0) - xy.min(axis=0)
+    top = float(np.abs(extent).max())
+    if top == 0.0 or not np.isfinite(top):
+        return top
+    return top * float(np.sqrt(np.sum((extent / top) ** 2)))
+
+
+def _normalised(xy: np.ndarray) -> np.ndarray:
+    """Coordinates moved to the bounding box's corner and divided by its diagonal: every
+    tolerance of the checks is then relative, and products of coordinates near 1e300 or 1e-300
+    neither overflow nor underflow."""
+    lo = xy.min(axis=0)
+    size = _bbox_diagonal(xy)
+    return (xy - lo) / size
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,7 +171,7 @@ def boundary_loops(faces: np.ndarray, n_vertices: int, vertices: np.ndarray | No
     if vertices is None:
         return edges, loop
     walks = _walk_loops(edges, loop)
-    p = np.asarray(vertices)
+    p = _normalised(np.asarray(vertices, dtype=np.float64))
     # shoelace area per loop: positive for the outer loop (CCW), negative for holes
     areas = [0.5 * float(np.sum(p[w, 0] * p[np.roll(w, -1), 1] - p[np.roll(w, -1), 0] * p[w, 1])) for w in walks]
     outer = int(np.argmax(areas))
@@ -202,17 +217,66 @@ def count_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
 # The validator
 
 
+def _to_plane(v: np.ndarray, f: np.ndarray, size: float, source: str) -> np.ndarray:
+    """``[V, 2]`` coordinates of a ``[V, 3]`` mesh in its own plane.
+
+    A mesh at constant z keeps its x and y (bitwise, as a ``[V, 2]`` mesh would). Any other planar
+    mesh is mapped to its best-fit plane (the smallest singular direction of the centred points):
+    the plane's normal is turned to the side of the mesh's summed area vector, so that most input
+    triangles are counter-clockwise in the plane, and the first in-plane axis is the projection of
+    the coordinate axis least aligned with the normal. A point farther than ``PLANAR_RTOL * L``
+    from that plane is refused (the message gives the distance).
+    """
+    z = v[:, 2]
+    span = float(z.max() - z.min())
+    if span <= PLANAR_RTOL * size:
+        return np.ascontiguousarray(v[:, :2])
+    u = _normalised(v)  # the bounding-box diagonal is 1 (no overflow in the products below)
+    centred = u - u.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][2]
+    off = float(np.abs(centred @ normal).max())
+    if off > PLANAR_RTOL:
+        raise MeshError(
+            f"{source}: mesh is not planar (a vertex lies {off * size:.3g} from the best-fit plane, tolerance {PLANAR_RTOL * size:.3g})"
+        )
+    a, b, c = (u[f[:, k]] for k in range(3))
+    if float(np.cross(b - a, c - a).sum(axis=0) @ normal) < 0:
+        normal = -normal
+    axis = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    e1 = axis - (axis @ normal) * normal
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    return np.ascontiguousarray(np.stack([v @ e1, v @ e2], axis=1))
+
+
+def _turning_numbers(u: np.ndarray, walks: list) -> np.ndarray:
+    """Turning number of each closed walk (vertex ids) of coordinates ``u [V, 2]``: the sum of
+    its signed exterior angles over ``2 pi`` (+1 for a simple counter-clockwise loop)."""
+    out = []
+    for w in walks:  # one vectorised sum per boundary loop
+        d = u[np.roll(w, -1)] - u[w]  # edge k leaves w[k]
+        e = np.roll(d, -1, axis=0)  # the next edge
+        turn = np.arctan2(d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0], (d * e).sum(axis=1))
+        out.append(float(turn.sum()) / (2 * np.pi))
+    return np.array(out)
+
+
 def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     """Validate vertex and face arrays and build a :class:`Mesh`.
 
     Args:
-        vertices: ``[V, 2]`` or ``[V, 3]`` coordinates (z must be constant).
+        vertices: ``[V, 2]`` or ``[V, 3]`` coordinates. A ``[V, 3]`` mesh at constant z keeps
+            its x and y; any other planar one is mapped to its own plane (:func:`_to_plane`).
         faces: ``[F, 3]`` integer vertex indices, any winding.
         source: label used in error messages (usually the file path).
 
     Checks, in order: shapes, finite coordinates, indices in range, unreferenced vertices,
-    planarity, degenerate triangles, non-manifold edges, folds (not an embedding), non-manifold
-    vertices, existence of a boundary, a single connected component.
+    a bounding box within the float64 range, planarity, degenerate triangles, non-manifold
+    edges, folds (not an embedding), non-manifold vertices, existence of a boundary, crossing
+    and touching boundary edges (T-junctions, collinear overlaps), boundary loops that wind more
+    than once (a double cover), a single connected component. The geometric checks run on
+    coordinates normalised to a unit bounding-box diagonal, so every tolerance is relative and a
+    mesh scaled by 1e-300 or 1e300 gets the same verdicts.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -233,18 +297,18 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     used[f.reshape(-1)] = True
     if not used.all():
         raise MeshError(f"{source}: {int((~used).sum())} unreferenced vertices (first: {int(np.flatnonzero(~used)[0])})")
-    size = _bbox_diagonal(v[:, :2]) if v.shape[1] == 2 else _bbox_diagonal(v)
+    size = _bbox_diagonal(v)
+    if not np.isfinite(size):
+        raise MeshError(
+            f"{source}: coordinates span more than the float64 range (largest magnitude {float(np.abs(v).max()):.3g}); scale the mesh down"
+        )
     if size == 0:
         raise MeshError(f"{source}: all vertices coincide")
     if v.shape[1] == 3:
-        z = v[:, 2]
-        span = float(z.max() - z.min())
-        if span > PLANAR_RTOL * size:
-            raise MeshError(f"{source}: mesh is not planar (z spans {span:.3g}, tolerance {PLANAR_RTOL * size:.3g})")
-        v = v[:, :2]
-    v = np.ascontiguousarray(v)
-    area = signed_areas(v, f)
-    degenerate = np.abs(area) <= AREA_RTOL * size * size
+        v = _to_plane(v, f, size, source)
+    u = _normalised(v)  # bounding-box diagonal 1: the tolerances below are relative
+    area = signed_areas(u, f)
+    degenerate = np.abs(area) <= AREA_RTOL
     if degenerate.any():
         raise MeshError(f"{source}: {int(degenerate.sum())} degenerate (zero-area) triangles (first: face {int(np.flatnonzero(degenerate)[0])})")
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
@@ -278,7 +342,7 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     starts = np.bincount(a[boundary], minlength=nv)
     if (starts > 1).any():
         raise MeshError(f"{source}: {int((starts > 1).sum())} non-manifold vertices (first: {int(np.argmax(starts > 1))}, where several boundary loops touch)")
-    angle_sum = np.bincount(f.reshape(-1), weights=corner_angles(v, f).reshape(-1), minlength=nv)
+    angle_sum = np.bincount(f.reshape(-1), weights=corner_angles(u, f).reshape(-1), minlength=nv)
     interior = starts == 0
     off = interior & (np.abs(angle_sum - 2 * np.pi) > 1e-6)
     if off.any():
@@ -286,19 +350,39 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
     over = ~interior & (angle_sum >= 2 * np.pi - 1e-9)
     if over.any():
         raise MeshError(f"{source}: folded mesh, triangles around {int(over.sum())} boundary vertices overlap (angles sum to 2*pi or more; first: {int(np.argmax(over))})")
-    crossings = boundary_crossings(v, a[boundary], b[boundary])
+    src, dst = a[boundary], b[boundary]
+    crossings = boundary_crossings(u, src, dst, tol=TOUCH_RTOL)
     if crossings:
         raise MeshError(f"{source}: folded mesh, boundary edges cross each other ({crossings} crossings; the mesh overlaps itself)")
+    touching = boundary_crossings(u, src, dst, touching=True, tol=TOUCH_RTOL)
+    if touching:
+        raise MeshError(
+            f"{source}: {touching} pairs of boundary edges touch without sharing a vertex (a boundary vertex on another "
+            "boundary edge, a T-junction, or collinear overlapping edges); the triangles must share the vertex"
+        )
     n_comp = count_components(nv, a, b)
     if n_comp > 1:
         raise MeshError(f"{source}: mesh has {n_comp} connected components, expected one")
+    _, _, walks = boundary_loops(f, nv, u)
+    turning = _turning_numbers(u, walks)
+    expected = np.r_[1.0, -np.ones(len(walks) - 1)]
+    wrong = np.abs(turning - expected) > 1e-6
+    if wrong.any():
+        k = int(np.argmax(wrong))
+        what = "outer boundary" if k == 0 else f"hole {k}"
+        raise MeshError(
+            f"{source}: folded mesh, the {what} (from vertex {int(walks[k][0])}) turns {turning[k]:+.3g} times, "
+            f"expected {expected[k]:+.0f} (the mesh covers part of the plane more than once)"
+        )
     return Mesh(vertices=v, faces=f, source=source, flipped=flipped)
 
 
-def boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray, touching: bool = False) -> int:
+def boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray, touching: bool = False, tol: float = 0.0) -> int:
     """Number of pairs of boundary edges ``src[k] -> dst[k]`` (vertex ids ``[nb]``, coordinates
     ``v [V, 2]``) that share no vertex and cut each other: cross at an interior point, or with
-    ``touching=True`` also touch (an end on the other segment, collinear overlap).
+    ``touching=True`` also touch (an end on the other segment, collinear overlap). With ``tol``,
+    an end within distance ``tol`` of the other segment's line counts as on it: it touches, and
+    does not cross (rounded coordinates of a T-junction are rarely exactly collinear).
 
     A locally valid mesh can still overlap itself (a strip winding more than once); its boundary
     then crosses itself. Candidate pairs come from a uniform grid over the edges' bounding boxes,
@@ -309,6 +393,8 @@ def boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray, touching
     if nb < 4:
         return 0
     lo, hi = np.minimum(p, q), np.maximum(p, q)
+    if tol > 0:
+        lo, hi = lo - tol, hi + tol
     origin = lo.min(axis=0)
     h = 2.0 * float(np.median(np.hypot(*(q - p).T)))
     while True:  # coarsen the grid until the boxes cover a bounded number of cells
@@ -346,9 +432,12 @@ def boundary_crossings(v: np.ndarray, src: np.ndarray, dst: np.ndarray, touching
     def orient(a, b, c):
         return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
 
-    s1, s2 = orient(p[i], q[i], p[j]) * orient(p[i], q[i], q[j]), orient(p[j], q[j], p[i]) * orient(p[j], q[j], q[i])
+    o = [orient(p[i], q[i], p[j]), orient(p[i], q[i], q[j]), orient(p[j], q[j], p[i]), orient(p[j], q[j], q[i])]
+    if tol > 0:  # orient(a, b, c) = |b - a| * (signed distance of c from the line a-b)
+        li, lj = np.hypot(*(q[i] - p[i]).T), np.hypot(*(q[j] - p[j]).T)
+        o = [np.where(np.abs(x) <= tol * l, 0.0, x) for x, l in zip(o, (li, li, lj, lj))]
     if not touching:
-        return int(((s1 < 0) & (s2 < 0)).sum())
+        return int(((o[0] * o[1] < 0) & (o[2] * o[3] < 0)).sum())
     # touching: signs may be 0, so the closed bounding boxes must meet too (collinear segments)
     boxes = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
-    return int((boxes & (s1 <= 0) & (s2 <= 0)).sum())
+    return int((boxes & (o[0] * o[1] <= 0) & (o[2] * o[3] <= 0)).sum())

@@ -227,11 +227,33 @@ def _cgroup_room() -> int | None:
     return None
 
 
+def _address_space_room() -> int | None:
+    """Bytes left under this process's address-space limit (``ulimit -v``, ``RLIMIT_AS``): the
+    limit minus ``VmSize``; ``None`` without a limit."""
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+    except (ImportError, OSError, ValueError):
+        return None
+    if limit == resource.RLIM_INFINITY or limit <= 0:
+        return None
+    size = 0
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmSize:"):
+                    size = int(line.split()[1]) * 1024  # "VmSize:   777388 kB"
+    except (OSError, ValueError, IndexError):
+        pass
+    return max(0, limit - size)
+
+
 def available_memory(device) -> int | None:
     """Bytes a solve on ``device`` can allocate now, or ``None`` when unknown (no check is made).
 
     CPU: ``MemAvailable`` (``/proc/meminfo``, or ``os.sysconf``), or the room left under the
-    cgroup limit where that is lower. CUDA: ``torch.cuda.mem_get_info`` plus what torch's caching
+    cgroup limit or the address-space limit (``ulimit -v``) where that is lower. CUDA: ``torch.cuda.mem_get_info`` plus what torch's caching
     allocator holds unused.
     """
     device = torch.device(device)
@@ -240,7 +262,7 @@ def available_memory(device) -> int | None:
         return int(free + torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device))
     if device.type != "cpu":
         return None
-    values = [v for v in (_meminfo_available(), _cgroup_room()) if v is not None]
+    values = [v for v in (_meminfo_available(), _cgroup_room(), _address_space_room()) if v is not None]
     return min(values) if values else None
 
 
