@@ -45,6 +45,7 @@ _PUBLIC = {
     "OptimizeResult": "fftorch.solvers.base",
     "singularities": "fftorch.topology",
     "twist": "fftorch.topology",
+    "hole_turning": "fftorch.topology",
 }
 
 #: names that left the top level -> their module (still reachable here, with a DeprecationWarning)

@@ -35,9 +35,25 @@ loops             list of long ``[n]`` boundary nodes of each boundary loop (out
                                       along them, each once)
 twist_paths       list of long ``[k]`` one node path per hole, from a node on the hole to a node
                                       on the outer boundary (see :func:`fftorch.twist`)
+cycle_loop        long ``[C]``        the boundary loop each cycle is assigned to (an index into
+                                      ``loops``: 0 the outer loop, ``h + 1`` hole ``h``): the
+                                      nearest by distance along mesh edges (see below)
+hole_src/dst      long ``[L]``        the directed edges of the canonical loops around the holes,
+                                      flattened (see :func:`fftorch.hole_turning`)
+hole_of           long ``[L]``        the hole (``0 .. H - 1``) each of those edges goes around
 ================  ==================  =========================================================
 
 Tensors live on one device; float tensors share one dtype (``graph.to(device, dtype)``).
+
+**Cycles around holes.** Every cycle is assigned to one boundary loop (``cycle_loop``): its site
+(``cycle_site``: the interior vertex on the dual graph, the triangle on the primal graph) is
+measured by shortest-path distance along the mesh edges (Euclidean edge lengths, SciPy's
+Dijkstra from all vertices of the loop at once), a triangle by the sum of its three vertices'
+distances; the nearest loop wins, the lowest loop index among exact ties. The canonical loop
+around hole ``h`` is the boundary of the union of the cycles assigned to it, without the part that
+lies along the mesh boundary: the directed edges of those cycles whose reverse is walked by a
+cycle assigned to another loop. Cycles run counter-clockwise, so the loop runs counter-clockwise
+around the hole, the hole on its left (``docs/topology.md`` section 7).
 
 Derived data, computed from the fields above on first use and memoised on the graph (by
 :func:`functools.cached_property`; the code is in :mod:`fftorch.graph_derived`). Nothing else
@@ -96,6 +112,10 @@ class Graph:
     twist_paths: tuple
     cycle_site: torch.Tensor
     mesh: Mesh | None = None
+    cycle_loop: torch.Tensor | None = None
+    hole_src: torch.Tensor | None = None
+    hole_dst: torch.Tensor | None = None
+    hole_of: torch.Tensor | None = None
 
     @property
     def n_edges(self) -> int:
@@ -208,7 +228,9 @@ def build_graph(mesh: Mesh, kind: str, *, dtype: torch.dtype = torch.float64, de
         raise TypeError(f"mesh must be a fftorch.Mesh (use fftorch.load_mesh), got {type(mesh).__name__}")
     topo = _HalfEdges(mesh)
     parts = _primal(mesh, topo) if kind == "primal" else _dual(mesh, topo)
-    parts["loops"], parts["twist_paths"] = _loops_and_paths(mesh, topo, kind, parts)
+    _, _, vloops = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)  # outer first
+    parts["loops"], parts["twist_paths"] = _loops_and_paths(mesh, topo, kind, parts, vloops)
+    parts.update(_hole_loops(mesh, topo, kind, parts, vloops))
     g = Graph(mesh=mesh, **_tensors(parts))
     return g.to(device=device, dtype=dtype)
 
@@ -446,8 +468,7 @@ def shortest_distances(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, src:
     return dist, pred
 
 
-def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
-    _, _, vloops = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)  # outer first
+def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict, vloops: list):
     if kind == "primal":
         loops = vloops
     else:
@@ -465,6 +486,46 @@ def _loops_and_paths(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict):
             loops.append(faces[np.sort(first)])
     paths = [_shortest_path(parts, src=loops[h], dst=loops[0]) for h in range(1, len(loops))]
     return loops, paths
+
+
+def _hole_loops(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict, vloops: list) -> dict:
+    """``cycle_loop`` and the canonical loops around the holes (``hole_src``, ``hole_dst``,
+    ``hole_of``) for the boundary loops ``vloops`` (vertices, outer first); see the module
+    docstring. Vectorised over cycles and edges; one Dijkstra per boundary loop."""
+    src, dst, of = parts["cycle_src"], parts["cycle_dst"], parts["cycle_of"]
+    n_cycles = parts["cycles"].shape[0]
+    empty = np.zeros(0, dtype=np.int64)
+    if len(vloops) < 2 or n_cycles == 0:
+        return dict(cycle_loop=np.zeros(n_cycles, dtype=np.int64), hole_src=empty, hole_dst=empty.copy(), hole_of=empty.copy())
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    once = topo.is_boundary | (topo.src < topo.dst)  # each mesh edge once
+    i, j = topo.src[once], topo.dst[once]
+    w = np.hypot(*(mesh.vertices[i] - mesh.vertices[j]).T)
+    adj = coo_matrix((np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(topo.nv, topo.nv)).tocsr()
+    dist = np.stack([dijkstra(adj, directed=True, indices=np.unique(loop), min_only=True) for loop in vloops])  # [n_loops, V]
+    site = parts["cycle_site"]
+    d = dist[:, site] if kind == "dual" else dist[:, mesh.faces[site]].sum(axis=2)  # [n_loops, C]
+    cycle_loop = np.argmin(d, axis=0).astype(np.int64)  # the first loop among exact ties
+    # the cycle edges of holes' cycles whose reverse a cycle of another loop walks
+    own = cycle_loop[of]
+    edges = np.flatnonzero(own > 0)
+    if kind == "primal":  # cycle edge k is half-edge k: its reverse is its twin
+        rev = topo.twin[edges]
+        has_rev = rev >= 0
+    else:
+        n = parts["n_nodes"]
+        key = src * n + dst
+        order = np.argsort(key)
+        sorted_key = key[order]
+        rkey = dst[edges] * n + src[edges]
+        at = np.minimum(np.searchsorted(sorted_key, rkey), sorted_key.size - 1)
+        has_rev = sorted_key[at] == rkey
+        rev = order[at]
+    edges = edges[has_rev & (cycle_loop[of[np.where(has_rev, rev, 0)]] != own[edges])]
+    edges = edges[np.argsort(own[edges], kind="stable")]  # grouped by hole, in cycle-edge order
+    return dict(cycle_loop=cycle_loop, hole_src=src[edges].astype(np.int64), hole_dst=dst[edges].astype(np.int64), hole_of=(own[edges] - 1).astype(np.int64))
 
 
 def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:

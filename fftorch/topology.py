@@ -1,6 +1,7 @@
-"""Field topology: singularities (with their indices) and the twist of the field around holes.
+"""Field topology: singularities (with their indices), the twist of the field around holes and its
+turning around each hole.
 
-Conventions (``docs/topology.md`` sections 1 to 5): ``wrap`` maps an angle difference into
+Conventions (``docs/topology.md`` sections 1 to 5 and 7): ``wrap`` maps an angle difference into
 ``[-pi/4, pi/4)``; the index of an oriented cycle ``n_0 .. n_{k-1}`` is
 ``sum_t step(n_t -> n_{t+1}) / (2 pi)``, a multiple of 1/4, reported here as an integer number of
 quarter turns. ``step`` is ``wrap`` of the angle difference made exactly antisymmetric at the tie
@@ -17,7 +18,7 @@ import torch
 from fftorch.energy import _check_theta, check_graph
 from fftorch.graph import Graph
 
-__all__ = ["wrap", "TIE", "Singularities", "singularities", "twist", "opposite_distances", "site_edges"]
+__all__ = ["wrap", "TIE", "Singularities", "singularities", "twist", "hole_turning", "opposite_distances", "site_edges"]
 
 QUARTER = math.pi / 2
 
@@ -147,6 +148,28 @@ def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
         if not cols:
             return torch.zeros(t.shape[0], 0, dtype=torch.int64, device=t.device)
         return torch.stack(cols, dim=1)
+
+
+def hole_turning(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """Per-hole turning, long ``[B, H]`` in quarter turns (``H = graph.n_holes``, possibly 0).
+
+    The field's turning along the canonical closed loop around hole ``h``, walked
+    counter-clockwise (the hole on the left): ``round(sum step / (pi/2))`` over the directed edges
+    ``graph.hole_src -> graph.hole_dst`` with ``graph.hole_of == h``, the boundary of the union of
+    the cycles assigned to hole ``h`` (``graph.cycle_loop``) apart from its part along the mesh
+    boundary (``docs/topology.md`` section 7). It is the hole's own turning (the rest of that
+    boundary, walked around the hole) plus the indices of the singularities assigned to it: +4
+    for a field that turns with a round hole, 0 for one that does not turn along the loop.
+    Vectorised over seeds and holes. A ``theta`` with NaN or inf values is refused (ValueError).
+    """
+    t = _finite_theta(theta, graph)
+    if graph.hole_of is None:
+        raise ValueError("graph has no canonical loops around its holes (hole_src, hole_dst, hole_of): build it with fftorch.build_graph")
+    with torch.no_grad():
+        d = edge_step(t, graph.hole_src, graph.hole_dst, graph.pos)  # [B, L]
+        out = torch.zeros(t.shape[0], graph.n_holes, dtype=t.dtype, device=t.device)
+        out.index_add_(1, graph.hole_of, d)
+        return torch.round(out / QUARTER).to(torch.int64)
 
 
 def site_edges(graph: Graph) -> torch.Tensor:

@@ -24,7 +24,7 @@ PUBLIC = {
         "fftorch.solvers.dispatch": "solve SolveResult",
         "fftorch.solvers.lbfgs": "lbfgs",
         "fftorch.solvers.base": "LBFGSOptions OptimizeResult",
-        "fftorch.topology": "singularities twist",
+        "fftorch.topology": "singularities twist hole_turning",
     }.items()
     for name in names.split()
 }

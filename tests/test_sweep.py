@@ -468,7 +468,7 @@ def test_runs_csv_reads_cleanly_with_pandas_defaults(meshes, tmp_path):
     kinds, groups = _column_types(tmp_path / "o" / "runs.csv")
     assert "missing" not in kinds.values()
     want = {c: "int" for c in ("seed", "iterations", "evaluations", "n_singularities", "n_positive", "n_negative", "index_sum", "n_nodes", "n_free")}
-    want.update({c: "str" for c in ("mesh", "graph", "method", "init", "status", "twist", "backend")}, energy="float", seconds="float", converged="bool")
+    want.update({c: "str" for c in ("mesh", "graph", "method", "init", "status", "twist", "hole_turning", "backend")}, energy="float", seconds="float", converged="bool")
     assert kinds == want
     # every (mesh, graph, method, init) group is there, the dedicated one included
     assert len(set(groups)) == 2 * 2 * len(runs) and len(groups) == 2 * 2 * (1 + 2 + 1 + 2)

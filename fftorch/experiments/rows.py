@@ -28,6 +28,10 @@ index_sum          integer    sum of the indices, in quarter turns
 twist              text       per-hole twists (integers) joined by ``;``; ``none`` for a mesh without
                               holes. When every mesh of the file has one hole the cells are plain
                               integers, and pandas reads the column as integers
+hole_turning       text       per-hole turning around each hole, in quarter turns
+                              (:func:`fftorch.topology.hole_turning`), joined by ``;``; ``none`` for a
+                              mesh without holes, ``missing`` on rows upgraded from a file written
+                              before rows recorded it
 n_nodes            integer    nodes of the graph
 n_free             integer    free (non-boundary) nodes
 backend            text       the backend the row was solved with: ``native`` (the C backend) or
@@ -39,9 +43,10 @@ seconds            float      wall time of the solve call, shared equally by its
 
 :func:`read_rows` gives typed dicts and keeps the in-memory conventions of the statistics:
 ``seed`` is an int or ``None`` (seedless), ``init`` and ``backend`` are ``""`` where the file says
-``none``, ``twist`` is a tuple of ints, ``converged`` a bool. It also reads the files of older
-versions (an empty ``seed``, ``init`` and ``twist`` for "none", and no ``backend`` column: the
-backend of their ``lbfgs`` rows is the ``lbfgs_backend`` their folder's ``config.json`` recorded).
+``none``, ``twist`` and ``hole_turning`` are tuples of ints, ``converged`` a bool. It also reads
+the files of older versions: an empty ``seed``, ``init`` and ``twist`` for "none"; no ``backend``
+column (the backend of their ``lbfgs`` rows is the ``lbfgs_backend`` their folder's
+``config.json`` recorded); no ``hole_turning`` column (read as missing: ``None``).
 
 Files are UTF-8. A row that does not read (a cell that is not a number where one is expected, a
 missing or extra cell, a byte that is not UTF-8, a NUL byte) is a :class:`SweepError` that names
@@ -79,15 +84,22 @@ COLUMNS = (
     "n_negative",
     "index_sum",
     "twist",
+    "hole_turning",
     "n_nodes",
     "n_free",
     "backend",
     "seconds",
 )
+#: Columns that files of older versions lack (rows read without them: see the module docstring).
+LATER_COLUMNS = ("backend", "hole_turning")
 #: Columns of the files written before rows recorded their backend.
-LEGACY_COLUMNS = tuple(c for c in COLUMNS if c != "backend")
+LEGACY_COLUMNS = tuple(c for c in COLUMNS if c not in LATER_COLUMNS)
+#: Headers a rows file may have: :data:`COLUMNS`, less any of :data:`LATER_COLUMNS`.
+_HEADERS = tuple(tuple(c for c in COLUMNS if c not in drop) for drop in ((), ("hole_turning",), ("backend",), LATER_COLUMNS))
 #: The cell text of "no value" (no start, no seed dependence, no hole, no backend choice).
 NONE = "none"
+#: The ``hole_turning`` cell of a row upgraded from a file that did not record it.
+MISSING = "missing"
 #: The seed cell of a seedless row.
 NO_SEED = -1
 #: Row files of a sweep folder: ``runs.csv`` and the parts ``runs.part-*.csv`` (one per rank of a
@@ -99,7 +111,8 @@ _INTS = ("iterations", "evaluations", "n_singularities", "n_positive", "n_negati
 def result_rows(result, mesh: str, graph, run, seeds: list, seconds: float, backend: str = "") -> list[dict]:
     """The rows of one solve call (a :class:`fftorch.solvers.dispatch.SolveResult` for ``seeds``,
     ``None`` for a seedless run), as :func:`fftorch.experiments.sweep.sweep` yields them:
-    ``seed`` ``""`` when seedless, ``twist`` as its text, ``backend`` ``""`` without a choice."""
+    ``seed`` ``""`` when seedless, ``twist`` and ``hole_turning`` as their text, ``backend`` ``""``
+    without a choice."""
     sing = result.singularities
     cols = {
         "energy": result.energy.double().cpu().tolist(),
@@ -111,6 +124,7 @@ def result_rows(result, mesh: str, graph, run, seeds: list, seconds: float, back
         "n_negative": sing.n_negative.cpu().tolist(),
         "index_sum": sing.index_sum.cpu().tolist(),
         "twist": [";".join(str(t) for t in row) for row in result.twist.cpu().tolist()],
+        "hole_turning": [";".join(str(t) for t in row) for row in result.hole_turning.cpu().tolist()],
     }
     per_row = seconds / len(seeds)
     rows = []
@@ -132,6 +146,7 @@ def result_rows(result, mesh: str, graph, run, seeds: list, seconds: float, back
                 "n_negative": cols["n_negative"][k],
                 "index_sum": cols["index_sum"][k],
                 "twist": cols["twist"][k],
+                "hole_turning": cols["hole_turning"][k],
                 "n_nodes": graph.n_nodes,
                 "n_free": graph.n_free,
                 "backend": backend,
@@ -148,6 +163,11 @@ def format_row(row: dict) -> dict:
     out["init"] = row["init"] or NONE
     out["seed"] = str(NO_SEED if row["seed"] is None or row["seed"] == "" else row["seed"])
     out["twist"] = twist or NONE
+    turning = row.get("hole_turning")
+    if turning is None:
+        out["hole_turning"] = MISSING
+    else:
+        out["hole_turning"] = (turning if isinstance(turning, str) else ";".join(str(t) for t in turning)) or NONE
     out["backend"] = row.get("backend") or NONE
     out["energy"] = repr(float(row["energy"]))
     out["seconds"] = f"{float(row['seconds']):.6f}"
@@ -171,6 +191,8 @@ def parse_row(raw: dict, source: str, legacy_backend: str = "") -> dict:
             row[key] = int(raw[key])
         twist = "" if raw["twist"] == NONE else raw["twist"]
         row["twist"] = tuple(int(t) for t in twist.split(";")) if twist else ()
+        turning = raw.get("hole_turning", MISSING)
+        row["hole_turning"] = None if turning == MISSING else tuple(int(t) for t in turning.split(";")) if turning != NONE else ()
         if "backend" in raw:
             row["backend"] = "" if raw["backend"] == NONE else raw["backend"]
         else:
@@ -220,9 +242,9 @@ def numbered_rows(path, *, legacy_backend: str | None = None) -> list[tuple[int,
     reader = csv.DictReader(lines())
     try:
         header = tuple(reader.fieldnames or ())
-        if text and header not in (COLUMNS, LEGACY_COLUMNS):
+        if text and header not in _HEADERS:
             raise SweepError(f"{path}: unexpected header {reader.fieldnames}, expected {','.join(COLUMNS)}")
-        if header == LEGACY_COLUMNS and legacy_backend is None:
+        if "backend" not in header and legacy_backend is None:
             legacy_backend = _legacy_backend(path.parent)
         out = []
         for raw in reader:
@@ -238,7 +260,8 @@ def numbered_rows(path, *, legacy_backend: str | None = None) -> list[tuple[int,
 def read_rows(path, *, legacy_backend: str | None = None) -> list[dict]:
     """Rows of a ``runs.csv`` (or of the ``runs.csv`` in a folder), typed: ``seed`` int or None,
     ``energy`` and ``seconds`` float, ``converged`` bool, counts int, ``twist`` a tuple of ints,
-    ``init`` and ``backend`` text (``""`` for none).
+    ``hole_turning`` a tuple of ints (``None`` where the file did not record it), ``init`` and
+    ``backend`` text (``""`` for none).
 
     A last line cut off by a crash is ignored. Files of older versions are read too (see the module
     docstring; ``legacy_backend`` overrides the backend their folder's ``config.json`` recorded).
@@ -263,11 +286,12 @@ def write_rows(path: Path, rows) -> None:
 
 def upgrade_rows_file(path: Path, legacy_backend: str | None = None) -> bool:
     """Rewrite a rows file of an older version in the current encoding (atomically); returns
-    whether it was one. Its values are kept; its ``lbfgs`` rows get the recorded backend."""
+    whether it was one. Its values are kept; its ``lbfgs`` rows get the recorded backend, and a
+    missing ``hole_turning`` is written as ``missing``."""
     path = Path(path)
     with open(path, newline="", encoding="utf-8", errors="replace") as fh:
         header = tuple(next(csv.reader(fh), ()))
-    if header != LEGACY_COLUMNS:
+    if header == COLUMNS or header not in _HEADERS:
         return False
     write_rows(path, read_rows(path, legacy_backend=legacy_backend))
     return True

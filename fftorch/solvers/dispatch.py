@@ -25,7 +25,7 @@ from fftorch.solvers._common import (
 from fftorch.solvers.base import LBFGSOptions
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
-from fftorch.topology import Singularities, singularities, twist
+from fftorch.topology import Singularities, hole_turning, singularities, twist
 
 __all__ = ["METHODS", "BACKENDS", "SolveResult", "solve"]
 
@@ -58,7 +58,9 @@ class SolveResult:
             dedicated).
         converged: bool ``[B]``.
         singularities: the :class:`~fftorch.topology.Singularities` of the final fields.
-        twist: long ``[B, H]`` per-hole twists.
+        twist: long ``[B, H]`` per-hole twists (:func:`~fftorch.topology.twist`).
+        hole_turning: long ``[B, H]`` per-hole turning around each hole, in quarter turns
+            (:func:`~fftorch.topology.hole_turning`).
         backend: the backend that ran, ``"native"`` or ``"torch"``, for a method with a backend
             choice (``lbfgs``); ``None`` for the others.
     """
@@ -75,6 +77,7 @@ class SolveResult:
     singularities: Singularities
     twist: torch.Tensor
     backend: str | None = None
+    hole_turning: torch.Tensor | None = None
 
 
 def solve(
@@ -200,6 +203,7 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
         singularities=singularities(theta, graph),
         twist=twist(theta, graph),
         backend=used,
+        hole_turning=hole_turning(theta, graph),
     )
 
 
