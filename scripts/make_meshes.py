@@ -1,8 +1,10 @@
 #!/usr/bin/env python
-"""Regenerate the shipped model meshes ``meshes/{ring,rocker,duck}_{coarse,fine}.obj``.
+"""Regenerate the shipped model meshes ``meshes/{name}_{coarse,fine}.obj`` (models and domains).
 
 Thin wrapper around :mod:`fftorch.mesh`: each mesh is :func:`fftorch.mesh.default_mesh`
-(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``), written with :func:`fftorch.mesh.write_obj`.
+(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``), or for a domain of
+:data:`fftorch.mesh.outlines.DOMAIN_SHAPES` ``generate_mesh`` with ``DOMAIN_EDGE_LENGTHS``, written
+with :func:`fftorch.mesh.write_obj`.
 Prints, per file, the vertex and face counts, the minimum angle, the number of boundary loops
 and the generation time. The output is deterministic, so rerunning it leaves the files unchanged.
 
@@ -19,6 +21,7 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir))
 
 from fftorch import mesh  # noqa: E402
+from fftorch.mesh.outlines import DOMAIN_EDGE_LENGTHS, DOMAIN_SHAPES  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "meshes")
 
@@ -26,19 +29,24 @@ DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=DEFAULT_OUT, help="output directory (default: the repo's meshes/)")
-    parser.add_argument("--only", nargs="+", choices=mesh.SHAPES, help="regenerate only these shapes")
+    parser.add_argument("--only", nargs="+", choices=mesh.SHAPES + DOMAIN_SHAPES, help="regenerate only these shapes")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     print(f"{'file':<22}{'h':>8}{'V':>7}{'F':>7}{'min angle':>11}{'loops':>7}{'time s':>8}{'KB':>7}")
-    for name in args.only or mesh.SHAPES:
+    for name in args.only or mesh.SHAPES + DOMAIN_SHAPES:
         for resolution in mesh.RESOLUTIONS:
             start = time.perf_counter()
-            vertices, faces = mesh.default_mesh(name, resolution)
+            if name in DOMAIN_SHAPES:
+                h = DOMAIN_EDGE_LENGTHS[name][resolution]
+                vertices, faces = mesh.generate_mesh(name, h)
+            else:
+                h = mesh.DEFAULT_EDGE_LENGTHS[name][resolution]
+                vertices, faces = mesh.default_mesh(name, resolution)
             elapsed = time.perf_counter() - start
             stats = mesh.mesh_stats(vertices, faces)
             path = os.path.join(args.out, f"{name}_{resolution}.obj")
             mesh.write_obj(path, vertices, faces)
-            print(f"{os.path.basename(path):<22}{mesh.DEFAULT_EDGE_LENGTHS[name][resolution]:>8.4g}"
+            print(f"{os.path.basename(path):<22}{h:>8.4g}"
                   f"{stats['n_vertices']:>7}{stats['n_faces']:>7}{stats['min_angle_deg']:>11.2f}"
                   f"{stats['n_boundary_loops']:>7}{elapsed:>8.2f}{os.path.getsize(path) / 1024:>7.0f}")
     return 0

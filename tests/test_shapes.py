@@ -15,11 +15,13 @@ from scipy.sparse.csgraph import connected_components
 
 from fftorch import mesh as shapes
 from fftorch.mesh import generate
+from fftorch.mesh.outlines import DOMAIN_EDGE_LENGTHS, DOMAIN_SHAPES
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MESH_DIR = os.path.join(REPO, "meshes")  # the checkout's folder: the one source of the shipped models
 TEST_EDGE_LENGTH = 0.07  # coarse enough to keep the tests fast (~600 vertices)
-N_CORNERS = {"ring": 0, "rocker": 11, "duck": 1}
+N_CORNERS = {"ring": 0, "rocker": 11, "duck": 1, "gear": 56, "plate": 0, "annulus030": 0, "annulus070": 0}
+N_LOOPS = {"ring": 2, "rocker": 3, "duck": 2, "gear": 2, "plate": 5, "annulus030": 2, "annulus070": 2}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -97,12 +99,21 @@ def assert_valid_mesh(v, f, loops):
 
 def test_shapes_tuple():
     assert shapes.SHAPES == ("ring", "rocker", "duck")
+    assert DOMAIN_SHAPES == ("gear", "plate", "annulus030", "annulus070")
+    assert not set(DOMAIN_SHAPES) & set(shapes.SHAPES + shapes.EXTRA_SHAPES)
 
 
-@pytest.mark.parametrize("name", shapes.SHAPES)
+def _default_mesh(name, res):
+    """The mesh shipped as meshes/{name}_{res}.obj (the domains' edge lengths are in outlines)."""
+    if name in DOMAIN_SHAPES:
+        return shapes.generate_mesh(name, DOMAIN_EDGE_LENGTHS[name][res])
+    return shapes.default_mesh(name, res)
+
+
+@pytest.mark.parametrize("name", shapes.SHAPES + DOMAIN_SHAPES)
 def test_outline_loops(name):
     loops = shapes.outline(name)
-    assert len(loops) == {"ring": 2, "rocker": 3, "duck": 2}[name]
+    assert len(loops) == N_LOOPS[name]
     for k, lp in enumerate(loops):
         assert lp.dtype == np.float64 and lp.ndim == 2 and lp.shape[1] == 2 and len(lp) >= 3
         area = 0.5 * np.sum(lp[:, 0] * np.roll(lp[:, 1], -1) - np.roll(lp[:, 0], -1) * lp[:, 1])
@@ -116,6 +127,26 @@ def test_ring_geometry():
     outer, inner = shapes.outline("ring")
     np.testing.assert_allclose(np.linalg.norm(outer, axis=1), 1.0)
     np.testing.assert_allclose(np.linalg.norm(inner, axis=1), 0.5)
+
+
+def test_domain_geometry():
+    for name, r_in in (("annulus030", 0.3), ("annulus070", 0.7)):
+        outer, inner = shapes.outline(name)
+        np.testing.assert_allclose(np.linalg.norm(outer, axis=1), 1.0)
+        np.testing.assert_allclose(np.linalg.norm(inner, axis=1), r_in)
+    outer, hole = shapes.outline("gear")
+    r = np.linalg.norm(outer, axis=1)
+    corners = shapes.sharp_corners(outer)
+    assert np.isclose(r.max(), 1.0) and np.isclose(r.min(), 0.8)
+    assert np.isclose(r[corners], 1.0).sum() == 28 and np.isclose(r[corners], 0.8).sum() == 28  # 14 teeth
+    np.testing.assert_allclose(np.linalg.norm(hole, axis=1), 0.3)
+    loops = shapes.outline("plate")
+    radii = [float(np.ptp(lp[:, 0]) / 2) for lp in loops[1:]]
+    assert len(set(np.round(radii, 6))) == 4  # four holes, all different
+    for i in range(len(loops)):  # no two loops within 0.25 of each other (nor touching)
+        for j in range(i + 1, len(loops)):
+            d = np.linalg.norm(loops[i][:, None] - loops[j][None], axis=-1).min()
+            assert d > 0.25, (i, j, d)
 
 
 def test_rocker_size():
@@ -230,7 +261,7 @@ def test_write_obj_roundtrip(tmp_path):
     assert np.array_equal(v2, v + 0.0) and np.array_equal(f2, f)
 
 
-@pytest.mark.parametrize("name", shapes.SHAPES)
+@pytest.mark.parametrize("name", shapes.SHAPES + DOMAIN_SHAPES)
 def test_shipped_files(name):
     counts = {}
     for res in shapes.RESOLUTIONS:
@@ -243,11 +274,11 @@ def test_shipped_files(name):
     assert 3.8 <= counts["fine"] / counts["coarse"] <= 5.2
 
 
-@pytest.mark.parametrize("name", shapes.SHAPES)
+@pytest.mark.parametrize("name", shapes.SHAPES + DOMAIN_SHAPES)
 def test_shipped_files_match_regeneration(name, tmp_path):
     for res in shapes.RESOLUTIONS:
         path = os.path.join(MESH_DIR, f"{name}_{res}.obj")
-        v, f = shapes.default_mesh(name, res)
+        v, f = _default_mesh(name, res)
         shapes.write_obj(tmp_path / "x.obj", v, f)
         with open(path, "rb") as fh:
             assert fh.read() == (tmp_path / "x.obj").read_bytes(), f"{path} differs from a regeneration"

@@ -4,6 +4,11 @@
 of truth; building a wheel copies the files it points to into ``fftorch/data/meshes/`` as package
 data (``setup.cfg``). Models are looked up with :mod:`importlib.resources`, so they resolve the same
 way from a checkout, an editable install and a wheel. ``scripts/make_meshes.py`` regenerates them.
+
+The folder holds two listings: :func:`shipped_models`, the ring, rocker and duck models that the
+test suite runs over, and :func:`domain_models`, the domains with holes of :data:`DOMAIN_SHAPES`
+(gear, plate, two annuli), kept apart so those tests do not grow with them. :func:`model_path`,
+:func:`resolve_mesh_path` (so :func:`fftorch.load_mesh`) and the name hints take either.
 """
 
 from __future__ import annotations
@@ -12,26 +17,43 @@ import difflib
 import os
 from importlib import resources
 
-__all__ = ["shipped_models", "model_path", "close_models", "resolve_mesh_path"]
+__all__ = ["DOMAIN_SHAPES", "shipped_models", "domain_models", "model_path", "close_models", "resolve_mesh_path"]
+
+
+#: Shapes of the domain models (``gear_coarse``, ...): :data:`fftorch.mesh.outlines.DOMAIN_SHAPES`.
+DOMAIN_SHAPES = ("gear", "plate", "annulus030", "annulus070")
 
 
 def _folder():
     return resources.files(__name__) / "meshes"
 
 
-def shipped_models() -> list[str]:
-    """Names of the shipped models (``duck_coarse``, ``ring_fine``, ...), sorted."""
+def _all_models() -> list[str]:
     folder = _folder()
     if not folder.is_dir():
         return []
     return sorted(p.name[:-4] for p in folder.iterdir() if p.name.endswith(".obj"))
 
 
+def _is_domain(model: str) -> bool:
+    return model.rsplit("_", 1)[0] in DOMAIN_SHAPES
+
+
+def shipped_models() -> list[str]:
+    """Names of the shipped models other than the domains (``duck_coarse``, ``ring_fine``, ...), sorted."""
+    return [m for m in _all_models() if not _is_domain(m)]
+
+
+def domain_models() -> list[str]:
+    """Names of the shipped domain models (``annulus030_coarse``, ..., ``plate_fine``), sorted."""
+    return [m for m in _all_models() if _is_domain(m)]
+
+
 def close_models(name: str) -> list[str]:
-    """Shipped model names close to ``name``, sorted: those it starts (``duck`` gives ``duck_coarse``
+    """Shipped model names (domains included) close to ``name``, sorted: those it starts (``duck`` gives ``duck_coarse``
     and ``duck_fine``) or whose shape it names (``duck_medium`` gives the ducks); failing that,
     :func:`difflib.get_close_matches`, best first; else none."""
-    models = shipped_models()
+    models = _all_models()
     stem = name.split("_")[0]
     related = [m for m in models if m.startswith(name + "_") or m.split("_")[0] == stem]
     return related or difflib.get_close_matches(name, models, n=4, cutoff=0.6)
@@ -41,11 +63,11 @@ def _hint(name: str) -> str:
     close = close_models(name)
     if close:
         return f"did you mean {' or '.join(close)}?"
-    return f"shipped models: {', '.join(shipped_models()) or 'none'}"
+    return f"shipped models: {', '.join(_all_models()) or 'none'}"
 
 
 def model_path(name: str) -> str:
-    """The file of shipped model ``name``; a ValueError suggests close names when it is not one."""
+    """The file of shipped model ``name`` (a domain model too); a ValueError suggests close names when it is not one."""
     path = _folder() / f"{name}.obj"
     if not path.is_file():
         raise ValueError(f"{name}: not a shipped model ({_hint(name)})")

@@ -15,6 +15,17 @@ study, :data:`EXTRA_SHAPES`):
   ``docs/conventions.md`` section 5 and the tie rule of ``docs/topology.md`` section 2
   (``tests/test_invariance.py`` moves it around).
 
+The domains (:data:`DOMAIN_SHAPES`; shipped as ``meshes/{name}_{coarse,fine}.obj`` too, listed by
+:func:`fftorch.data.domain_models` apart from the models above, meshed with
+:data:`DOMAIN_EDGE_LENGTHS`):
+
+* ``gear``: a 14-tooth spur gear, tip radius 1, root radius 0.8: straight flanks, flat (straight)
+  tops, root arcs between the teeth, 56 sharp corners; one central round hole of radius 0.3.
+* ``plate``: a 3 x 2 rectangle with corners rounded at radius 0.3 (a smooth outline) and four
+  round holes of radii 0.35, 0.25, 0.2 and 0.15, apart from each other and from the edge.
+* ``annulus030`` and ``annulus070``: annuli of outer radius 1 and inner radius 0.3 and 0.7 (the
+  ring's ratio is 0.5).
+
 :func:`outline` returns the outline of a model as a list of closed loops (float64 ``[n, 2]``
 arrays, the last point not repeated): the first loop is the outer boundary, counter-clockwise;
 the others are holes, clockwise. Arcs are sampled finely (1 degree steps), so the polylines are
@@ -27,11 +38,24 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SHAPES", "EXTRA_SHAPES", "CORNER_ANGLE_DEG", "outline", "sharp_corners", "check_shape", "join_loop"]
+from fftorch.data import DOMAIN_SHAPES as _DOMAIN_SHAPES
+
+__all__ = ["SHAPES", "EXTRA_SHAPES", "DOMAIN_SHAPES", "DOMAIN_EDGE_LENGTHS", "CORNER_ANGLE_DEG", "outline", "sharp_corners", "check_shape", "join_loop"]
 
 SHAPES = ("ring", "rocker", "duck")
 #: Shapes that are not shipped in ``meshes/`` but can be generated (the resolution study's disk).
 EXTRA_SHAPES = ("disk",)
+#: The domains with holes (issue 14), shipped in ``meshes/`` but listed apart from :data:`SHAPES`
+#: (:func:`fftorch.data.domain_models`), so the tests that run over every shipped model keep to those.
+DOMAIN_SHAPES = _DOMAIN_SHAPES
+#: Edge lengths of the shipped domain meshes ``meshes/{name}_{resolution}.obj`` (``generate_mesh``
+#: with default options): "coarse" about 1800 triangles, "fine" about 4.5 times as many.
+DOMAIN_EDGE_LENGTHS = {
+    "gear": {"coarse": 0.052, "fine": 0.0245},
+    "plate": {"coarse": 0.08, "fine": 0.037},
+    "annulus030": {"coarse": 0.06, "fine": 0.028},
+    "annulus070": {"coarse": 0.045, "fine": 0.021},
+}
 
 #: An outline vertex whose polyline turns by more than this (degrees) is a sharp corner.
 CORNER_ANGLE_DEG = 20.0
@@ -109,6 +133,36 @@ def _rocker() -> list[np.ndarray]:
     return [outer, _circle(hub, 0.3, ccw=False), _circle(end, 0.14, ccw=False)]
 
 
+def _annulus(r_in: float) -> list[np.ndarray]:
+    return [_circle((0.0, 0.0), 1.0, ccw=True), _circle((0.0, 0.0), r_in, ccw=False)]
+
+
+def _gear(teeth: int = 14, r_tip: float = 1.0, r_root: float = 0.8, r_hole: float = 0.3) -> list[np.ndarray]:
+    """Teeth centred at angles 2 pi k / teeth: a tooth spans 0.5 pitch at the root circle and 0.3
+    pitch at the tip circle (straight flanks, a straight top), a root arc fills the 0.5 pitch gap."""
+    pitch = 2 * np.pi / teeth
+    pieces = []
+    for k in range(teeth):  # a loop over the teeth of the outline
+        c = k * pitch
+        tip = c + np.array([-0.15, 0.15]) * pitch
+        pieces += [np.stack([r_tip * np.cos(tip), r_tip * np.sin(tip)], axis=1),
+                   _arc((0.0, 0.0), r_root, c + 0.25 * pitch, c + 0.75 * pitch)]
+    return [join_loop(pieces), _circle((0.0, 0.0), r_hole, ccw=False)]
+
+
+#: Plate holes: centre x, centre y, radius.
+_PLATE_HOLES = ((-0.85, 0.35, 0.35), (0.75, 0.45, 0.25), (0.0, -0.45, 0.2), (1.0, -0.4, 0.15))
+
+
+def _plate(half_w: float = 1.5, half_h: float = 1.0, r_corner: float = 0.3) -> list[np.ndarray]:
+    cx, cy = half_w - r_corner, half_h - r_corner
+    outer = join_loop([
+        _arc((cx, -cy), r_corner, -np.pi / 2, 0.0), _arc((cx, cy), r_corner, 0.0, np.pi / 2),
+        _arc((-cx, cy), r_corner, np.pi / 2, np.pi), _arc((-cx, -cy), r_corner, np.pi, 1.5 * np.pi),
+    ])
+    return [outer] + [_circle((x, y), r, ccw=False) for x, y, r in _PLATE_HOLES]
+
+
 # Duck control points, counter-clockwise from the beak tip (the only sharp corner).
 _DUCK_POINTS = np.array([
     [1.62, 0.93],  # beak tip
@@ -132,13 +186,14 @@ def _duck() -> list[np.ndarray]:
     return [np.ascontiguousarray(outer), _circle((1.0, 1.1), 0.065, ccw=False)]
 
 
-_BUILDERS = {"ring": _ring, "rocker": _rocker, "duck": _duck, "disk": _disk}
+_BUILDERS = {"ring": _ring, "rocker": _rocker, "duck": _duck, "disk": _disk, "gear": _gear, "plate": _plate,
+             "annulus030": lambda: _annulus(0.3), "annulus070": lambda: _annulus(0.7)}
 
 
 def check_shape(name: str) -> str:
     """``name`` when it is a shape of :func:`outline`, else a ValueError listing the valid names."""
     if name not in _BUILDERS:
-        raise ValueError(f"unknown shape {name!r}; valid names: {', '.join(SHAPES + EXTRA_SHAPES)}")
+        raise ValueError(f"unknown shape {name!r}; valid names: {', '.join(SHAPES + EXTRA_SHAPES + DOMAIN_SHAPES)}")
     return name
 
 
@@ -146,7 +201,7 @@ def outline(name: str) -> list[np.ndarray]:
     """Outline of a model.
 
     Args:
-        name: one of :data:`SHAPES` or :data:`EXTRA_SHAPES`.
+        name: one of :data:`SHAPES`, :data:`EXTRA_SHAPES` or :data:`DOMAIN_SHAPES`.
 
     Returns:
         Closed loops, each a float64 ``[n, 2]`` array (last point not repeated): the outer
