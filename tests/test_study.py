@@ -40,11 +40,30 @@ def test_history_study(small, tmp_path):
     # the table's numbers are the rows' means
     g = [r["n_singularities"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs[m=5]"]
     assert f"{np.mean(g):.2f} [" in text
+    _check_paired_wording(text, 4)  # m=100 vs m=1 and GD vs m=10, per graph
+
+
+def _check_paired_wording(text: str, family: int):
+    """Paired, Holm-corrected comparisons; "no difference" only with an equivalence test."""
+    assert "paired by seed" in text and f"The {family} tests of this report are one family, Holm-corrected" in text
+    for phrase in ("not change significantly", "no significant difference", "the distributions agree", "the graph and the start decide"):
+        assert phrase not in text
+    findings = text.split("## Findings", 1)[1]
+    # with 2 or 3 seeds of integer counts neither equivalence within the margin nor a difference can be shown
+    assert "no difference beyond" not in findings and "(equivalence shown)" not in findings
+    assert "differs (Holm" not in findings  # n pairs never give p below 2^(1-n)
+    assert "neither a difference nor equivalence" in findings
 
 
 def test_optimizers_study(small, tmp_path):
     ST.run_study("optimizers", tmp_path / "o", seeds=2, meshes=(small,), log=lambda *a: None)
-    _check_report(tmp_path / "o", "optimizers", 7)  # three findings per graph, one overall
+    text = _check_report(tmp_path / "o", "optimizers", 7)  # three findings per graph, one overall
+    _check_paired_wording(text, 10)  # five optimisers against L-BFGS, per graph
+    assert "Of 10 paired comparisons with L-BFGS" in text
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert len(summary["paired_comparisons"]) == 2 * 15  # every two seeded runs, per graph
+    fam = summary["report_comparisons"]  # the report's own family: each optimiser against L-BFGS
+    assert len(fam) == 10 and {c["run_b"] for c in fam} == {"lbfgs:random"} and {c["family"] for c in fam} == {10}
     rows = S.read_rows(tmp_path / "o" / "sweep")
     assert {r["method"] for r in rows} == {r.split(":")[0] for r in ST.OPTIMIZER_RUNS}
 

@@ -15,6 +15,11 @@ statistics, plots and ``OUT/report.md`` with one paragraph per finding, written 
 * ``resolution``: the disk, the duck and the rocker at four resolutions (about 1k to 25k vertices,
   2k to 50k triangles), both graphs: how the count from random starts grows with resolution, and
   the distances between nearest opposite-sign singularities at the end.
+
+The history and optimizers reports compare runs seed by seed (:func:`fftorch.experiments.stats.compare_paired`),
+Holm-correct the family of tests each report makes, and say "no difference" only where an
+equivalence test shows it within :data:`fftorch.experiments.stats.MARGIN`; the family is also in
+``summary.json`` as ``report_comparisons`` (docs/statistics.md, section 6).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import numpy as np
 
 from fftorch._io import atomic_json, atomic_text
 from fftorch.experiments.figures import new_figure
+from fftorch.experiments.stats import paired_verdict
 
 __all__ = ["STUDIES", "run_study"]
 
@@ -127,7 +133,7 @@ def _spearman(x, y) -> float:
 
 def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
     from fftorch.data import resolve_mesh_path
-    from fftorch.experiments.stats import compare, group_rows, summarize
+    from fftorch.experiments.stats import adjust_family, compare_paired, group_rows, summarize
     from fftorch.experiments.config import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse")
@@ -141,7 +147,7 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backe
 
     fig, axes = new_figure(1, 2, figsize=(10, 3.8))
     table = ["| mesh | graph | dedicated | " + " | ".join(f"m={m}" if m else "GD (m=0)" for m in ms) + " |", "|---|---|---|" + "---|" * len(ms)]
-    findings = []
+    findings, family, names = [], [], []
     for ax, kind in zip(axes, config.graphs):
         for mesh in config.mesh_names:
             gs = [by[(mesh, kind, lab)] for lab in labels]
@@ -154,10 +160,11 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backe
             table.append(f"| {mesh} | {kind} | {ded:g} | " + " | ".join(_ci(g) for g in gs) + " |")
             lo_m = groups[(mesh, kind, "lbfgs[m=1]", "random")]
             hi_m = groups[(mesh, kind, "lbfgs[m=100]", "random")]
-            c = compare(hi_m, lo_m, key=("history", mesh, kind))
-            gd = compare(groups[(mesh, kind, "gd", "random")], groups[(mesh, kind, "lbfgs[m=10]", "random")], key=("gd", mesh, kind))
+            family.append(compare_paired(hi_m, lo_m, key=("history", mesh, kind)))
+            family.append(compare_paired(groups[(mesh, kind, "gd", "random")], groups[(mesh, kind, "lbfgs[m=10]", "random")], key=("gd", mesh, kind)))
+            names += [(mesh, kind, "lbfgs[m=100]:random", "lbfgs[m=1]:random"), (mesh, kind, "gd:random", "lbfgs[m=10]:random")]
             rho = _spearman(ms[1:], mean[1:])
-            findings.append((mesh, kind, c, gd, rho, mean, ded))
+            findings.append((mesh, kind, rho, ded))
         ax.set_xticks(np.arange(len(ms)), ["GD"] + [str(m) for m in HISTORY_SIZES])
         ax.set_xlabel("L-BFGS history size m")
         ax.set_ylabel("singularities (mean, 95% CI)")
@@ -165,27 +172,50 @@ def _history(out, seeds, batch, device, dtype, progress, log, meshes=None, backe
         ax.legend(fontsize=8, frameon=False)
     fig.tight_layout()
     plot = _save(fig, out, "history.png")
+    family = adjust_family(family)
+    summary["report_comparisons"] = _named(names, family)
 
     paras = []
-    for mesh, kind, c, gd, rho, mean, ded in findings:
-        trend = "grows" if c["ci_diff"][0] > 0 else ("falls" if c["ci_diff"][1] < 0 else "does not change significantly")
-        if c["ci_diff"][0] > 0:
-            verdict = "as the explanation predicts (the cruder curvature model of a short history escapes more)"
-        elif c["ci_diff"][1] < 0:
-            verdict = "which contradicts the explanation (the longer history, closer to the real Hessian, escapes more)"
+    for k, (mesh, kind, rho, ded) in enumerate(findings):
+        c, gd = family[2 * k], family[2 * k + 1]
+        if c["significant"] and c["diff"] > 0:
+            trend, verdict = "grows", "as the explanation predicts (the cruder curvature model of a short history escapes more)"
+        elif c["significant"]:
+            trend, verdict = "falls", "which contradicts the explanation (the longer history, closer to the real Hessian, escapes more)"
+        elif c["equivalent"]:
+            trend = f"does not change by more than +-{c['margin']:g}"
+            verdict = "so a cruder curvature model does not escape more here: no support for the explanation"
         else:
-            verdict = "so the history size gives no support to the explanation here (a cruder curvature model does not escape more)"
-        gd_text = (
-            f"gradient descent with the same line search ends with {gd['mean_a']:.2f} against {gd['mean_b']:.2f} for m = 10 "
-            f"(difference {gd['diff']:+.2f} [{gd['ci_diff'][0]:+.2f}, {gd['ci_diff'][1]:+.2f}])"
-        )
+            trend = "shows neither a change nor equivalence"
+            verdict = "so this sample neither supports nor rules out the explanation here"
         paras.append(
             f"- **{mesh}, {kind} graph.** From m = 1 to m = 100 the mean count {trend} "
-            f"({c['mean_b']:.2f} to {c['mean_a']:.2f}, difference {c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]; "
-            f"Spearman correlation of m and the mean {'n/a' if not np.isfinite(rho) else f'{rho:+.2f}'}), {verdict}; {gd_text}; dedicated: {ded:g}."
+            f"({c['mean_b']:.2f} to {c['mean_a']:.2f}, paired difference {paired_verdict(c)}; "
+            f"Spearman correlation of m and the mean {'n/a' if not np.isfinite(rho) else f'{rho:+.2f}'}), {verdict}; "
+            f"gradient descent with the same line search ends with {gd['mean_a']:.2f} against {gd['mean_b']:.2f} for m = 10 "
+            f"(paired difference {paired_verdict(gd)}); dedicated: {ded:g}."
         )
-    body = _section("Singularity count against the history size", plot, out, [table], paras)
+    body = _section("Singularity count against the history size", plot, out, [table, _method_note(family)], paras)
     return summary, body
+
+
+def _named(names, family) -> list:
+    """The report's family for ``summary.json``: ``{mesh, graph, run_a, run_b, ...}`` per test."""
+    return [{"mesh": m, "graph": k, "run_a": a, "run_b": b, **c} for (m, k, a, b), c in zip(names, family)]
+
+
+def _method_note(family: list) -> list:
+    """The lines saying how a report's comparisons were tested (docs/statistics.md, section 6)."""
+    n_pairs = sorted({c["n"] for c in family})
+    unmatched = sum(c["n_unmatched"] for c in family)
+    return [
+        f"Comparisons are paired by seed (the runs start from the same fields; {'/'.join(map(str, n_pairs))} pairs"
+        + (f", {unmatched} unmatched rows left out" if unmatched else "")
+        + f"): the mean paired difference with a {int(round(100 * family[0]['level']))}% BCa bootstrap interval (not adjusted). "
+        f"The {len(family)} tests of this report are one family, Holm-corrected; a difference is claimed where its Holm p is "
+        f"below {1 - family[0]['level']:.2g}, and no difference only where two one-sided t tests (Holm-corrected) show the mean "
+        f"difference within +-{family[0]['margin']:g} singularities. Otherwise the interval is what the data say."
+    ]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -200,7 +230,7 @@ def _median_text(group: dict) -> str:
 
 def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
     from fftorch.data import resolve_mesh_path
-    from fftorch.experiments.stats import compare, group_rows, summarize
+    from fftorch.experiments.stats import MARGIN, adjust_family, compare_paired, group_rows, summarize
     from fftorch.experiments.config import SweepConfig
 
     meshes = meshes or ("rocker_coarse", "duck_coarse", "ring_coarse")
@@ -228,64 +258,73 @@ def _optimizers(out, seeds, batch, device, dtype, progress, log, meshes=None, ba
     fig.tight_layout()
     plot = _save(fig, out, "optimizers.png")
 
-    def cmp(mesh, kind, a, b):
-        ga, gb = groups[(mesh, kind) + tuple(a.split(":"))], groups[(mesh, kind) + tuple(b.split(":"))]
-        c = compare(ga, gb, key=("opt", mesh, kind, a, b))
-        return c, f"{c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]"
+    others = [r for r in runs if r != "lbfgs:random"]
+    cells = [(mesh, kind, r) for kind in config.graphs for mesh in config.mesh_names for r in others]
+    family = adjust_family(
+        [
+            compare_paired(groups[(mesh, kind) + tuple(r.split(":"))], groups[(mesh, kind, "lbfgs", "random")], key=("opt", mesh, kind, r, "lbfgs:random"))
+            for mesh, kind, r in cells
+        ]
+    )
+    res = dict(zip(cells, family))
+    summary["report_comparisons"] = _named([(m, k, r, "lbfgs:random") for m, k, r in cells], family)
+
+    def listing(kind, run):
+        return "; ".join(f"{m} {paired_verdict(res[(m, kind, run)])}" for m in config.mesh_names)
 
     paras = []
     for kind in config.graphs:
-        newton, scipy, smooth = [], [], []
-        for mesh in config.mesh_names:
-            c, t = cmp(mesh, kind, "newton:random", "lbfgs:random")
-            newton.append((mesh, c, t))
-            c2, t2 = cmp(mesh, kind, "scipy-lbfgsb:random", "lbfgs:random")
-            scipy.append((mesh, c2, t2))
-            c3, t3 = cmp(mesh, kind, "smooth:random", "lbfgs:random")
-            smooth.append((mesh, c3, t3))
-        more = [m for m, c, _ in newton if c["ci_diff"][0] > 0]
-        fewer = [m for m, c, _ in newton if c["ci_diff"][1] < 0]
-        plain = [m for m, c, _ in newton if m not in more and m not in fewer]
+        newton = [(m, res[(m, kind, "newton:random")]) for m in config.mesh_names]
+        more = [m for m, c in newton if c["significant"] and c["diff"] > 0]
+        fewer = [m for m, c in newton if c["significant"] and c["diff"] < 0]
+        same = [m for m, c in newton if not c["significant"] and c["equivalent"]]
+        open_ = [m for m, c in newton if not c["significant"] and not c["equivalent"]]
         parts = []
         if more:
             parts.append("more singularities with the exact Hessian, as the explanation predicts, on " + ", ".join(more))
         if fewer:
             parts.append("fewer, against the explanation, on " + ", ".join(fewer))
-        if plain:
-            parts.append("no significant difference, where the explanation predicts more, on " + ", ".join(plain))
-        paras.append(
-            f"- **Exact Hessian ({kind} graph).** Truncated Newton minus L-BFGS, mean singularities: "
-            + "; ".join(f"{m} {t}" for m, _, t in newton)
-            + ": "
-            + "; ".join(parts)
-            + "."
-        )
-        paras.append(
-            f"- **Local smoothing ({kind} graph).** Gauss-Seidel smoothing minus L-BFGS: " + "; ".join(f"{m} {t}" for m, _, t in smooth) + "."
-        )
-        same = all(c["ci_diff"][0] <= 0 <= c["ci_diff"][1] for _, c, _ in scipy)
-        paras.append(
-            f"- **An independent L-BFGS ({kind} graph).** SciPy's L-BFGS-B minus ours: "
-            + "; ".join(f"{m} {t}" for m, _, t in scipy)
-            + (". The intervals contain 0: the distributions agree." if same else ". Some intervals exclude 0: the two implementations' distributions differ there (different line searches).")
-        )
-    diffs = [
-        (mesh, kind, r, cmp(mesh, kind, r, "lbfgs:random")[0]) for kind in config.graphs for mesh in config.mesh_names for r in runs if r != "lbfgs:random"
+        if same:
+            parts.append(f"no difference beyond +-{MARGIN:g} (equivalence shown), where the explanation predicts more, on " + ", ".join(same))
+        if open_:
+            parts.append("neither a difference nor equivalence shown on " + ", ".join(open_))
+        paras.append(f"- **Exact Hessian ({kind} graph).** Truncated Newton minus L-BFGS, mean singularities: {listing(kind, 'newton:random')}. So: " + "; ".join(parts) + ".")
+        paras.append(f"- **Local smoothing ({kind} graph).** Gauss-Seidel smoothing minus L-BFGS: {listing(kind, 'smooth:random')}.")
+        scipy = [res[(m, kind, "scipy-lbfgsb:random")] for m in config.mesh_names]
+        if all(c["equivalent"] and not c["significant"] for c in scipy):
+            tail = f" Equivalence within +-{MARGIN:g} is shown on every mesh: the two implementations agree."
+        elif any(c["significant"] for c in scipy):
+            tail = " Some differences are significant after the correction: the two implementations' distributions differ there (different line searches)."
+        else:
+            tail = (
+                " No difference is shown, but equivalence within "
+                f"+-{MARGIN:g} is not shown on every mesh either: the intervals bound how far the implementations may differ."
+            )
+        paras.append(f"- **An independent L-BFGS ({kind} graph).** SciPy's L-BFGS-B minus ours: {listing(kind, 'scipy-lbfgsb:random')}." + tail)
+    sig = [(m, k, r, c) for (m, k, r), c in res.items() if c["significant"]]
+    eq = [c for c in family if c["equivalent"] and not c["significant"]]
+    widest = max(max(abs(c["ci_diff"][0]), abs(c["ci_diff"][1])) for c in family)
+    gap = [
+        by[(m, "dual", r)]["mean"] - by[(m, "primal", r)]["mean"] for m in config.mesh_names for r in runs if "dual" in config.graphs and "primal" in config.graphs
     ]
-    sig = [(m, k, r, c) for m, k, r, c in diffs if c["significant"]]
-    paras.append(
-        f"- **Overall.** Of {len(diffs)} comparisons with L-BFGS (each optimiser, mesh and graph), "
-        + (
-            f"{len(sig)} differ significantly: " + "; ".join(f"{r} on {m} {k} {c['diff']:+.2f}" for m, k, r, c in sig) + ". "
-            if sig
-            else "none differs significantly. "
-        )
-        + "Gradient descent, Adam, local smoothing and the exact-Hessian Newton method reach "
-        + ("about the same" if len(sig) <= len(diffs) // 10 else "different")
-        + " singularity distributions as L-BFGS from the same starts, while every optimiser does far worse on the dual graph: "
-        "the graph and the start decide the topology, not the quality of the curvature model."
+    if sig:
+        verdict = f"{len(sig)} differ after the Holm correction: " + "; ".join(f"{r} on {m} {k} {c['diff']:+.2f} [{c['ci_diff'][0]:+.2f}, {c['ci_diff'][1]:+.2f}]" for m, k, r, c in sig) + ". "
+    else:
+        verdict = "none differs after the Holm correction. "
+    verdict += (
+        f"{len(eq)} of {len(family)} are shown equivalent within +-{MARGIN:g} singularities; "
+        + ("so the optimisers reach the same counts as L-BFGS from the same starts. " if len(eq) == len(family) else "the rest are open: their intervals are what the data say. ")
+        + f"The largest interval bound is {widest:.2f} singularities."
     )
-    body = _section("Singularity count per optimiser", plot, out, [table, ["Median energy (share converged):", "", *energy]], paras)
+    if gap and min(gap) > widest:
+        verdict += (
+            f" The graph matters more than any bound on the optimiser's effect: every optimiser's mean count on the dual graph exceeds "
+            f"its primal one on every mesh, by {min(gap):.1f} to {max(gap):.1f} singularities (differences of means)."
+        )
+    elif gap:
+        verdict += f" Dual minus primal mean counts per optimiser and mesh range from {min(gap):+.1f} to {max(gap):+.1f} (differences of means)."
+    paras.append(f"- **Overall.** Of {len(family)} paired comparisons with L-BFGS (each optimiser, mesh and graph; one Holm family), " + verdict)
+    body = _section("Singularity count per optimiser", plot, out, [table, ["Median energy (share converged):", "", *energy], _method_note(family)], paras)
     return summary, body
 
 
