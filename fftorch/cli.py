@@ -25,7 +25,7 @@ __all__ = ["main", "run"]
 # argument errors) imports neither torch nor the numerical modules. tests/test_cli.py checks each
 # against the library's own constant (fftorch.graph.GRAPH_KINDS, fftorch.init.INITS, ...).
 GRAPH_KINDS = ("primal", "dual")  # fftorch.graph.GRAPH_KINDS
-INITS = ("random", "front", "zero", "dedicated")  # fftorch.init.INITS
+INITS = ("random", "front", "front-seq", "zero", "dedicated")  # fftorch.init.INITS
 METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb")  # = fftorch.solvers.dispatch.METHODS (tested)
 UNSEEDED = ("dedicated",)  # the methods that take no start: SOLVERS[name].seeded is False (tested)
 BACKENDS = ("auto", "torch", "native")  # fftorch.solvers.dispatch.BACKENDS
@@ -34,6 +34,9 @@ FORMATS = ("png", "pdf", "svg")  # fftorch.experiments.figures.FORMATS
 MAX_CROSSES = 700  # fftorch.experiments.figures.MAX_CROSSES
 DEFAULT_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")  # fftorch.experiments.reproduce.RUNS
 STUDIES = ("history", "optimizers", "resolution")  # fftorch.experiments.study.STUDIES
+#: the pairs study (fftorch.experiments.pairs), run by ``fftorch study pairs`` beside STUDIES
+PAIRS_DISTANCES = "1,2,3,4,6,8,12,16,24"  # fftorch.experiments.pairs.DISTANCES
+PAIRS_PLACEMENTS = 48  # fftorch.experiments.pairs.PLACEMENTS
 MODELS = ("ring", "rocker", "duck", "disk")  # fftorch.mesh.SHAPES + fftorch.mesh.EXTRA_SHAPES
 #: the defaults of fftorch.solvers.base.LBFGSOptions, by attribute name
 LBFGS_DEFAULTS = argparse.Namespace(history_size=10, max_iter=2000, max_eval=None, tolerance_grad=1e-7, tolerance_change=1e-9, line_search="strong_wolfe")
@@ -117,9 +120,12 @@ def _build_parser() -> argparse.ArgumentParser:
     fg.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
     fg.add_argument("--max-crosses", type=_pos_int, default=MAX_CROSSES, help=f"thin crosses to about this many per panel (default {MAX_CROSSES})")
 
-    sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution) and write its report")
-    sy.add_argument("name", choices=STUDIES, metavar="{" + ",".join(STUDIES) + "}", help="the study to run")
-    sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution)")
+    names = STUDIES + ("pairs",)
+    sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution) or the planted-pair test (pairs) and write its report")
+    sy.add_argument("name", choices=names, metavar="{" + ",".join(names) + "}", help="the study to run")
+    sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution; not for pairs)")
+    sy.add_argument("--placements", type=_pos_int, default=None, help=f"pairs: placements per distance (default {PAIRS_PLACEMENTS})")
+    sy.add_argument("--distances", default=None, help=f"pairs: comma-separated pair distances in mean edge lengths (default {PAIRS_DISTANCES})")
     sy.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
     _add_backend_arg(sy)
     _add_device_args(sy)
@@ -556,8 +562,35 @@ def _cmd_figure(args) -> None:
         print(f"wrote {path}")
 
 
+def _pair_distances(text: str) -> tuple:
+    """``--distances`` as positive numbers, checked before torch loads."""
+    try:
+        values = tuple(float(t) for t in _split(text, "distances"))
+    except ValueError:
+        raise CLIError(f"--distances {text!r}: expected comma-separated positive numbers") from None
+    if any(not 0 < v < float("inf") for v in values):
+        raise CLIError(f"--distances {text!r}: expected comma-separated positive numbers")
+    return values
+
+
 def _cmd_study(args) -> None:
     _check_device_text(args.device)
+    if args.name == "pairs":
+        if args.seeds is not None:
+            raise CLIError("study pairs: --seeds is not an option of this study; use --placements")
+        if (args.device or "cpu") != "cpu" or args.dtype != "float64":
+            raise CLIError("study pairs runs in float64 on the CPU: drop --device and --dtype")
+        distances = _pair_distances(args.distances or PAIRS_DISTANCES)
+        if args.out is None:
+            os.makedirs("results", exist_ok=True)
+        out = _check_dir(args.out or os.path.join("results", "study_pairs"))
+
+        from fftorch.experiments.pairs import run_pairs
+
+        run_pairs(out, distances=distances, placements=args.placements or PAIRS_PLACEMENTS, log=(lambda *a: None) if args.quiet else print)
+        return
+    if args.placements is not None or args.distances is not None:
+        raise CLIError(f"study {args.name}: --placements and --distances are options of study pairs only")
 
     from fftorch.experiments.study import run_study
 
@@ -601,8 +634,15 @@ def _cmd_reproduce(args) -> None:
     )
 
 
+def _line(text: str) -> None:
+    """One line on stderr in one write, so lines of processes sharing it (torchrun ranks) never
+    interleave (a write of less than PIPE_BUF bytes is atomic)."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
 def _warning_line(message, category, filename, lineno, file=None, line=None):
-    print(f"warning: {message}", file=sys.stderr)
+    _line(f"warning: {message}")
 
 
 def main(argv=None) -> int:
@@ -637,16 +677,16 @@ def main(argv=None) -> int:
         commands[command](args)
         return 0
     except (CLIError, ValueError, TypeError, OSError) as exc:  # fftorch.mesh.MeshError is a ValueError
-        print(f"error: {exc}", file=sys.stderr)
+        _line(f"error: {exc}")
         return 2
     except MemoryError as exc:  # a MemoryLimitError says what was needed; a bare one says nothing
-        print(f"error: {exc or 'out of memory'} (ask for fewer seeds at once or a shorter history)", file=sys.stderr)
+        _line(f"error: {exc or 'out of memory'} (ask for fewer seeds at once or a shorter history)")
         return 2
     except KeyboardInterrupt:
         if command in RESUMABLE:
-            print("error: interrupted (finished rows are kept; rerun the same command to resume)", file=sys.stderr)
+            _line("error: interrupted (finished rows are kept; rerun the same command to resume)")
         else:
-            print("error: interrupted", file=sys.stderr)
+            _line("error: interrupted")
         return 130
 
 

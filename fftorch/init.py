@@ -1,11 +1,21 @@
-"""Initial fields ``[B, N]`` with the boundary fixed: ``random``, ``front``, ``zero``, ``dedicated``.
+"""Initial fields ``[B, N]`` with the boundary fixed: ``random``, ``front``, ``front-seq``, ``zero``,
+``dedicated``.
 
 * ``random``: free nodes uniform in ``[0, pi/2)``; seed ``s`` draws from its own
   ``torch.Generator`` seeded with ``s`` (float64, on the CPU), so seed ``s`` gives the same field
   whatever batch it is in and whatever device the field goes to.
-* ``front``: an advancing front, by breadth-first layers from the boundary: every node of a new
-  layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its neighbours set in earlier
-  layers (the 4-fold average of ``docs/conventions.md`` section 5, unweighted).
+* ``front``: a layer-synchronous advancing front, by breadth-first layers from the boundary: every
+  node of a new layer gets the 4-fold average ``arg(sum exp(4i theta_j)) / 4`` of its neighbours
+  set in earlier layers (the 4-fold average of ``docs/conventions.md`` section 5, unweighted); its
+  neighbours in its own layer are not used.
+* ``front-seq``: a sequential advancing front: the free nodes are set one at a time and each gets
+  the 4-fold average of *all* its neighbours set before it (earlier layers and earlier nodes of its
+  own layer). The order is deterministic: by breadth-first layer ``L`` (distance in edges from the
+  boundary), then by colour ``c``, then by node index, where ``c`` is the greedy colouring of the
+  edges inside each layer in node-index order (each node takes the smallest colour that none of
+  its lower-index neighbours in its layer has). Nodes of one layer and colour are not adjacent, so
+  each such class is set in one vectorised pass, exactly as if its nodes were set one by one: a
+  node averages its neighbours with a smaller ``(L, c)``, which are precisely those set before it.
 * ``zero``: free nodes at 0.
 * ``dedicated``: the dedicated solver's field (:func:`fftorch.solvers.dedicated.solve_dedicated`, ``docs/dedicated.md``).
 
@@ -23,9 +33,9 @@ import torch
 from fftorch.energy import check_graph
 from fftorch.graph import Graph
 
-__all__ = ["INITS", "initial_field", "front_field"]
+__all__ = ["INITS", "initial_field", "front_field", "front_seq_field", "front_order"]
 
-INITS = ("random", "front", "zero", "dedicated")
+INITS = ("random", "front", "front-seq", "zero", "dedicated")
 
 
 #: Largest seed: seeds are stored as int64 (``OptimizeResult`` rows, ``.npz`` files, ``runs.csv``).
@@ -85,6 +95,8 @@ def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> to
         base = torch.where(graph.boundary, graph.boundary_angle, torch.zeros_like(graph.boundary_angle))
     elif init == "front":
         base = front_field(graph)
+    elif init == "front-seq":
+        base = front_seq_field(graph)
     else:
         # imported here: fftorch.solvers imports this module (solve builds its starts with it)
         from fftorch.solvers.dedicated import solve_dedicated
@@ -110,4 +122,69 @@ def front_field(graph: Graph) -> torch.Tensor:
         layer[dst[use]] = True
         theta = torch.where(layer, torch.atan2(s, c) / 4, theta)
         done = done | layer
+    return theta
+
+
+def front_order(graph: Graph) -> tuple[torch.Tensor, torch.Tensor]:
+    """The order of the ``front-seq`` start: long ``[N]`` breadth-first layers (0 on the boundary)
+    and long ``[N]`` colours (the greedy colouring of each layer's edges in node-index order; -1 on
+    the boundary), both on the CPU. A node is set after every node with a smaller ``(layer,
+    colour)``; ValueError if some free node is not connected to the boundary."""
+    import numpy as np
+
+    i, j = (t.cpu().numpy() for t in check_graph(graph).edge_index)
+    n = graph.n_nodes
+    src, dst = np.concatenate([i, j]), np.concatenate([j, i])
+    boundary = graph.boundary.cpu().numpy()
+    layer = np.where(boundary, 0, -1)
+    k = 0
+    while (layer < 0).any():  # one vectorised pass per breadth-first layer
+        reach = dst[(layer[src] == k) & (layer[dst] < 0)]
+        if reach.size == 0:
+            raise ValueError(f"{graph.kind} graph: {int((layer < 0).sum())} free nodes are not connected to the boundary")
+        k += 1
+        layer[reach] = k
+    # greedy colouring in index order of the edges inside a layer, in parallel rounds: a node is
+    # coloured once all its lower-index neighbours in its layer are (the sequential greedy result)
+    same = (layer[src] == layer[dst]) & (layer[src] > 0)
+    s, d = src[same], dst[same]
+    lower = s < d  # s precedes d
+    colour = np.where(boundary, -2, -1)
+    width = int(np.bincount(d, minlength=n).max(initial=0)) + 1
+    while (colour == -1).any():  # rounds: the longest index-increasing path inside a layer
+        unc = colour == -1
+        waiting = np.zeros(n, dtype=bool)
+        waiting[d[lower & unc[s]]] = True
+        pick = unc & ~waiting
+        used = np.zeros((n, width), dtype=bool)
+        e = pick[d] & lower
+        used[d[e], colour[s[e]]] = True
+        colour[pick] = np.argmin(used[pick], axis=1)  # the first colour no lower neighbour has
+    colour[boundary] = -1
+    return torch.from_numpy(layer), torch.from_numpy(colour)
+
+
+def front_seq_field(graph: Graph) -> torch.Tensor:
+    """Sequential advancing-front field ``[N]`` (the ``front-seq`` start; order: :func:`front_order`),
+    in the graph's dtype and device, one vectorised pass per (layer, colour) class."""
+    layer, colour = front_order(graph)
+    i, j = graph.edge_index
+    src = torch.cat([i, j])  # both directions: [2E]
+    dst = torch.cat([j, i])
+    key = torch.where(layer > 0, layer * (int(colour.max()) + 1) + colour, -1).to(graph.device)  # [N]
+    theta = torch.where(graph.boundary, graph.boundary_angle, torch.zeros_like(graph.boundary_angle))
+    ks = key[dst]
+    into = (key[src] < ks) & (ks >= 0)  # directed edges from a node set earlier into a free node
+    src, dst, ks = src[into], dst[into], ks[into]
+    order = torch.argsort(ks, stable=True)
+    src, dst, ks = src[order], dst[order], ks[order]
+    classes, counts = torch.unique_consecutive(ks, return_counts=True)
+    start = 0
+    for n_in in counts.tolist():  # one pass per (layer, colour) class, in increasing order
+        s, d = src[start : start + n_in], dst[start : start + n_in]
+        start += n_in
+        c = torch.zeros_like(theta).index_add_(0, d, torch.cos(4 * theta[s]))
+        sn = torch.zeros_like(theta).index_add_(0, d, torch.sin(4 * theta[s]))
+        nodes = torch.unique(d)
+        theta[nodes] = torch.atan2(sn[nodes], c[nodes]) / 4
     return theta

@@ -11,7 +11,7 @@ import re
 
 __all__ = ["split_run"]
 
-_RUN_RE = re.compile(r"^(?P<method>[a-z][a-z0-9-]*)(?:\[(?P<params>[^\]]*)\])?(?::(?P<init>[a-z]+))?$")
+_RUN_RE = re.compile(r"^(?P<method>[a-z][a-z0-9-]*)(?:\[(?P<params>[^\]]*)\])?(?::(?P<init>[a-z][a-z0-9-]*))?$")
 
 
 def split_run(text: str, methods, unseeded, inits, error=ValueError) -> re.Match:
