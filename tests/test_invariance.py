@@ -23,7 +23,7 @@ import fftorch
 from fftorch.data import shipped_models
 from fftorch.mesh import mesh_from_arrays
 from fftorch.solvers.base import LBFGSOptions
-from fftorch.solvers.objective import field_objective
+from fftorch.solvers.dispatch import lbfgs_from
 
 MODELS = shipped_models()
 SEEDS = range(4)
@@ -79,17 +79,8 @@ def _topology(res, sign: int = 1) -> tuple:
 
 def _lbfgs_from(graph, theta0):
     """L-BFGS (native backend where available) from the given full fields ``[B, N]``."""
-    from fftorch.solvers import native
-    from fftorch.solvers.registry import SOLVERS
-
-    x0 = theta0[:, graph.free_index]
-    solver = SOLVERS["lbfgs"]
-    if native.auto_backend(graph, x0.dtype) == "native":
-        res = solver.native(graph, x0, LBFGSOptions())
-    else:
-        res = solver.fn(graph, x0, LBFGSOptions())
-    _, to_full = field_objective(graph)
-    return to_full(res.x), res.nit
+    theta, res = lbfgs_from(graph, theta0, LBFGSOptions())
+    return theta, res.nit
 
 
 def _angle_gap(a: torch.Tensor, b: torch.Tensor) -> float:

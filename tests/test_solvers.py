@@ -177,3 +177,18 @@ def test_solve_records():
     assert d.init is None and d.status == ["solved", "solved"] and d.iterations.tolist() == [0, 0]
     with pytest.raises(ValueError, match=r"unknown method 'sgd'; valid: dedicated, lbfgs, gd, torch-lbfgs, "):
         fftorch.solve(g, "sgd")
+
+
+@pytest.mark.parametrize("backend", ["torch", "auto"])
+def test_lbfgs_from_a_given_start_is_solve_from_that_init(backend):
+    """lbfgs_from(graph, initial_field(...)) gives the rows solve() gives from that init."""
+    from fftorch.solvers import lbfgs_from
+
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual")
+    ref = fftorch.solve(g, "lbfgs", "random", seeds=range(3), options=fftorch.LBFGSOptions(max_iter=40), backend=backend)
+    start = fftorch.initial_field(g, "random", range(3))
+    start[:, g.boundary] = 7.0  # replaced by the graph's boundary angles
+    theta, res = lbfgs_from(g, start, fftorch.LBFGSOptions(max_iter=40), backend=backend)
+    assert torch.equal(theta, ref.theta) and torch.equal(res.nit, ref.iterations)
+    with pytest.raises(ValueError, match="backend"):
+        lbfgs_from(g, start, backend="gpu")

@@ -165,19 +165,9 @@ def near(sing, points, radius: float, sign: int = 0):
 
 def _lbfgs(graph, theta0):
     """L-BFGS from the full fields ``theta0 [B, N]``: (final fields, OptimizeResult)."""
-    from fftorch.solvers import native
-    from fftorch.solvers.base import LBFGSOptions
-    from fftorch.solvers.objective import field_objective
-    from fftorch.solvers.registry import SOLVERS
+    from fftorch.solvers.dispatch import lbfgs_from
 
-    x0 = theta0[:, graph.free_index]
-    solver = SOLVERS["lbfgs"]
-    if native.auto_backend(graph, x0.dtype) == "native":
-        res = solver.native(graph, x0, LBFGSOptions())
-    else:
-        res = solver.fn(graph, x0, LBFGSOptions())
-    _, to_full = field_objective(graph)
-    return to_full(res.x), res
+    return lbfgs_from(graph, theta0)
 
 
 def fit_d50(d, k, n, d_range):

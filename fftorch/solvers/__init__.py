@@ -21,10 +21,11 @@ from fftorch.solvers.base import STATUS, LBFGSOptions, OptimizeResult
 from fftorch.solvers.dedicated import DedicatedResult, solve_dedicated
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import SOLVERS, Solver, get_solver
-from fftorch.solvers.dispatch import BACKENDS, METHODS, SolveResult, solve
+from fftorch.solvers.dispatch import BACKENDS, METHODS, SolveResult, lbfgs_from, solve
 
 __all__ = [
     "solve",
+    "lbfgs_from",
     "SolveResult",
     "SOLVERS",
     "Solver",

@@ -27,7 +27,7 @@ from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
 from fftorch.topology import Singularities, hole_turning, singularities, twist
 
-__all__ = ["METHODS", "BACKENDS", "SolveResult", "solve"]
+__all__ = ["METHODS", "BACKENDS", "SolveResult", "solve", "lbfgs_from"]
 
 #: Every method :func:`solve` runs: the names of :data:`fftorch.solvers.registry.SOLVERS`.
 #: ``lbfgs``: batched L-BFGS with per-seed state (:func:`fftorch.lbfgs`); ``torch-lbfgs``: ONE
@@ -239,3 +239,22 @@ def _use_native(backend: str, graph: Graph, dtype: torch.dtype) -> bool:
     except RuntimeError as exc:
         raise ValueError(f'backend "native" is not available: {exc}') from None
     return True
+
+
+def lbfgs_from(graph: Graph, theta0: torch.Tensor, options: LBFGSOptions | None = None, *, backend: str = "auto"):
+    """L-BFGS from given full fields ``theta0 [B, N]`` (their boundary values are replaced by
+    the graph's): ``(theta [B, N], OptimizeResult)``. For starts that no init of
+    :func:`solve` makes (a planted singularity pair, a mapped field); ``backend`` as in
+    :func:`solve`."""
+    check_graph(graph)
+    if backend not in BACKENDS:
+        raise ValueError(f'Invalid backend "{backend}". Must be one of {set(BACKENDS)}')
+    solver = SOLVERS["lbfgs"]
+    x0 = theta0[:, graph.free_index]
+    options = options or LBFGSOptions()
+    if _use_native(backend, graph, x0.dtype):
+        res = solver.native(graph, x0, options)
+    else:
+        res = solver.fn(graph, x0, options)
+    _, to_full = field_objective(graph)
+    return to_full(res.x), res
