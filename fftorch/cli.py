@@ -37,7 +37,7 @@ STUDIES = ("history", "optimizers", "resolution")  # fftorch.experiments.study.S
 #: the pairs study (fftorch.experiments.pairs), run by ``fftorch study pairs`` beside STUDIES
 PAIRS_DISTANCES = "1,2,3,4,6,8,12,16,24"  # fftorch.experiments.pairs.DISTANCES
 PAIRS_PLACEMENTS = 48  # fftorch.experiments.pairs.PLACEMENTS
-MODELS = ("ring", "rocker", "duck", "disk")  # fftorch.mesh.SHAPES + fftorch.mesh.EXTRA_SHAPES
+MODELS = ("ring", "rocker", "duck", "disk", "gear", "plate", "annulus030", "annulus070")  # fftorch.mesh SHAPES + EXTRA_SHAPES + DOMAIN_SHAPES
 #: the defaults of fftorch.solvers.base.LBFGSOptions, by attribute name
 LBFGS_DEFAULTS = argparse.Namespace(history_size=10, max_iter=2000, max_eval=None, tolerance_grad=1e-7, tolerance_change=1e-9, line_search="strong_wolfe")
 #: commands whose interrupted runs keep their finished rows and resume when rerun

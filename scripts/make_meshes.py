@@ -2,8 +2,7 @@
 """Regenerate the shipped model meshes ``meshes/{name}_{coarse,fine}.obj`` (models and domains).
 
 Thin wrapper around :mod:`fftorch.mesh`: each mesh is :func:`fftorch.mesh.default_mesh`
-(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``), or for a domain of
-:data:`fftorch.mesh.outlines.DOMAIN_SHAPES` ``generate_mesh`` with ``DOMAIN_EDGE_LENGTHS``, written
+(``generate_mesh`` with ``DEFAULT_EDGE_LENGTHS``, which holds the domains' too), written
 with :func:`fftorch.mesh.write_obj`.
 Prints, per file, the vertex and face counts, the minimum angle, the number of boundary loops
 and the generation time. The output is deterministic, so rerunning it leaves the files unchanged.
@@ -21,7 +20,7 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir))
 
 from fftorch import mesh  # noqa: E402
-from fftorch.mesh.outlines import DOMAIN_EDGE_LENGTHS, DOMAIN_SHAPES  # noqa: E402
+from fftorch.mesh.outlines import DOMAIN_SHAPES  # noqa: E402
 
 DEFAULT_OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "meshes")
 
@@ -36,12 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.only or mesh.SHAPES + DOMAIN_SHAPES:
         for resolution in mesh.RESOLUTIONS:
             start = time.perf_counter()
-            if name in DOMAIN_SHAPES:
-                h = DOMAIN_EDGE_LENGTHS[name][resolution]
-                vertices, faces = mesh.generate_mesh(name, h)
-            else:
-                h = mesh.DEFAULT_EDGE_LENGTHS[name][resolution]
-                vertices, faces = mesh.default_mesh(name, resolution)
+            h = mesh.DEFAULT_EDGE_LENGTHS[name][resolution]  # the domains' too
+            vertices, faces = mesh.default_mesh(name, resolution)
             elapsed = time.perf_counter() - start
             stats = mesh.mesh_stats(vertices, faces)
             path = os.path.join(args.out, f"{name}_{resolution}.obj")

@@ -553,7 +553,7 @@ def test_cli_constants_equal_the_librarys():
     from fftorch.experiments import figures, reproduce, study
     from fftorch.graph import GRAPH_KINDS
     from fftorch.init import INITS
-    from fftorch.mesh import EXTRA_SHAPES, SHAPES
+    from fftorch.mesh import DOMAIN_SHAPES, EXTRA_SHAPES, SHAPES
     from fftorch.solvers.base import LBFGSOptions
 
     solve_module = importlib.import_module("fftorch.solvers.dispatch")
@@ -569,7 +569,7 @@ def test_cli_constants_equal_the_librarys():
     assert cli.MAX_CROSSES == figures.MAX_CROSSES
     assert cli.DEFAULT_RUNS == tuple(reproduce.RUNS)
     assert cli.STUDIES == tuple(study.STUDIES)
-    assert cli.MODELS == tuple(SHAPES) + tuple(EXTRA_SHAPES)
+    assert cli.MODELS == tuple(SHAPES) + tuple(EXTRA_SHAPES) + tuple(DOMAIN_SHAPES)
     defaults = {f.name: f.default for f in dataclasses.fields(LBFGSOptions)}
     for name, value in vars(cli.LBFGS_DEFAULTS).items():
         assert defaults[name] == value, name

@@ -95,3 +95,13 @@ def test_corner_turns():
     assert sum(len(sharp_corners(lp)) for lp in outline("gear")) == 56
     assert all(_corner_quarter_turns(s) == 0 and not any(len(sharp_corners(lp)) for lp in outline(s))
                for s in ("plate", "annulus030", "annulus070"))
+
+
+def test_fftorch_mesh_generates_a_domain(tmp_path):
+    """`fftorch mesh gear` (any domain name) writes a valid mesh with its hole."""
+    from fftorch.cli import main
+
+    out = tmp_path / "gear.obj"
+    assert main(["mesh", "gear", "--edge-length", "0.1", "--out", str(out)]) == 0
+    g = fftorch.build_graph(fftorch.load_mesh(str(out)), "primal")
+    assert g.n_holes == 1

@@ -104,9 +104,9 @@ def test_shapes_tuple():
 
 
 def _default_mesh(name, res):
-    """The mesh shipped as meshes/{name}_{res}.obj (the domains' edge lengths are in outlines)."""
-    if name in DOMAIN_SHAPES:
-        return shapes.generate_mesh(name, DOMAIN_EDGE_LENGTHS[name][res])
+    """The mesh shipped as meshes/{name}_{res}.obj (default_mesh; the domains' edge lengths are
+    DOMAIN_EDGE_LENGTHS, part of DEFAULT_EDGE_LENGTHS)."""
+    assert shapes.DEFAULT_EDGE_LENGTHS[name] == (DOMAIN_EDGE_LENGTHS[name] if name in DOMAIN_SHAPES else shapes.DEFAULT_EDGE_LENGTHS[name])
     return shapes.default_mesh(name, res)
 
 

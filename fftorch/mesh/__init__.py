@@ -19,7 +19,7 @@ from fftorch.mesh.generate import (
     subdivide,
 )
 from fftorch.mesh.io import load_mesh, read_obj, write_obj
-from fftorch.mesh.outlines import EXTRA_SHAPES, SHAPES, outline, sharp_corners
+from fftorch.mesh.outlines import DOMAIN_SHAPES, EXTRA_SHAPES, SHAPES, outline, sharp_corners
 from fftorch.mesh.validate import (
     Mesh,
     MeshError,
@@ -42,6 +42,7 @@ __all__ = [
     "subdivide",
     "SHAPES",
     "EXTRA_SHAPES",
+    "DOMAIN_SHAPES",
     "RESOLUTIONS",
     "DEFAULT_EDGE_LENGTHS",
     "outline",

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fftorch.mesh.outlines import check_shape, join_loop, outline, sharp_corners
+from fftorch.mesh.outlines import DOMAIN_EDGE_LENGTHS, check_shape, join_loop, outline, sharp_corners
 from fftorch.mesh.validate import (
     Mesh,
     MeshError,
@@ -58,6 +58,7 @@ DEFAULT_EDGE_LENGTHS = {
     "ring": {"coarse": 0.055, "fine": 0.025},
     "rocker": {"coarse": 0.057, "fine": 0.0265},
     "duck": {"coarse": 0.058, "fine": 0.0265},
+    **DOMAIN_EDGE_LENGTHS,  # gear, plate, annulus030, annulus070 (fftorch.mesh.outlines)
 }
 
 #: Default lower bound on every triangle angle of a generated mesh (degrees).
