@@ -58,21 +58,16 @@ def one_error_line(rc: int, out: str, *needles: str) -> bool:
     return rc == 2 and len(lines) >= 1 and lines[-1].startswith("error: ") and "Traceback" not in out and all(n in out for n in needles)
 
 
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def rows_without_seconds(folder: Path) -> list[str]:
     lines = (folder / "runs.csv").read_text().splitlines()
     return [line.rsplit(",", 1)[0] for line in lines]
 
 
-def solve_result(env, out: Path) -> tuple[int, str, bytes | None]:
+def solve_result(env, out: Path) -> tuple[int, str, str | None]:
+    """A native solve of 4 seeds: (exit status, output, digest of its fields or None)."""
+    out.unlink(missing_ok=True)
     rc, text = run(["solve", MESH, "--method", "lbfgs", "--backend", "native", "--batch", "4", "--out", str(out), "--quiet"], env)
-    if rc != 0 or not out.exists():
-        return rc, text, None
-    with np.load(out) as z:
-        return rc, text, np.ascontiguousarray(z["theta"]).tobytes()
+    return rc, text, digest_theta(out) if rc == 0 else None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -90,7 +85,7 @@ def concurrency(tmp: Path, env) -> list[tuple]:
     rc, text = run(SWEEP + ["--max-iter", "50", "--out", str(folder)], env)
     refused = one_error_line(rc, text, "in use by another sweep", f"pid {first.pid}")
     untouched = config_before is not None and (folder / "config.json").read_bytes() == config_before
-    first_out, _ = first.communicate(timeout=600)
+    first.communicate(timeout=600)
     out.append(("concurrency", "second sweep (other settings) while one runs", "exit 2, one line naming the holder's pid, config.json untouched", f"exit {rc}: {text.splitlines()[-1] if text else ''}", refused and untouched))
     ref = tmp / "reference"
     run(SWEEP + ["--out", str(ref)], env)

@@ -104,17 +104,18 @@ def test_turning_numbers_of_closed_walks():
         assert _turning_numbers(xy, [walk])[0] == pytest.approx(expected, abs=1e-9)
 
 
-def test_a_hole_walked_the_wrong_way_is_refused():
-    """Two nested squares each walked counter-clockwise (a strip that covers the inner square's
-    surroundings twice would do this); assembled here as the boundary of a mesh whose inner
-    loop has positive area: refused as a hole turning +1 times."""
+def test_a_nested_loop_walked_counter_clockwise_turns_plus_one():
+    """What the validator's hole check sees when a hole is walked the wrong way (a second outer
+    boundary inside the first, as a strip that covers the inside twice makes): two nested
+    squares, both counter-clockwise, both turn +1, where a hole must turn -1."""
     from fftorch.mesh import validate
 
     inner = np.array([[1, 1], [2, 1], [2, 2], [1, 2]], dtype=float)
     outer = np.array([[0, 0], [3, 0], [3, 3], [0, 3]], dtype=float)
     walks = [np.arange(4), np.arange(4, 8)]
     turning = validate._turning_numbers(np.concatenate([outer, inner]), walks)
-    assert turning.tolist() == pytest.approx([1.0, 1.0])  # a hole must turn -1
+    assert turning.tolist() == pytest.approx([1.0, 1.0])
+    assert validate._turning_numbers(np.concatenate([outer, inner[::-1]]), walks).tolist() == pytest.approx([1.0, -1.0])
 
 
 def _c_shape(extra_vertices, extra_faces, angle: float = 0.0):
