@@ -26,13 +26,13 @@ __all__ = ["main", "run"]
 # against the library's own constant (fftorch.graph.GRAPH_KINDS, fftorch.init.INITS, ...).
 GRAPH_KINDS = ("primal", "dual")  # fftorch.graph.GRAPH_KINDS
 INITS = ("random", "front", "front-seq", "zero", "dedicated")  # fftorch.init.INITS
-METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb")  # = fftorch.solvers.dispatch.METHODS (tested)
+METHODS = ("dedicated", "lbfgs", "gd", "torch-lbfgs", "torch-lbfgs-seedwise", "adam", "smooth", "newton", "scipy-lbfgsb", "start")  # = fftorch.solvers.dispatch.METHODS (tested)
 UNSEEDED = ("dedicated",)  # the methods that take no start: SOLVERS[name].seeded is False (tested)
 BACKENDS = ("auto", "torch", "native")  # fftorch.solvers.dispatch.BACKENDS
 LINE_SEARCHES = ("strong_wolfe", "none")  # values of LBFGSOptions.line_search
 FORMATS = ("png", "pdf", "svg")  # fftorch.experiments.figures.FORMATS
 MAX_CROSSES = 700  # fftorch.experiments.figures.MAX_CROSSES
-DEFAULT_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")  # fftorch.experiments.reproduce.RUNS
+DEFAULT_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")  # fftorch sweep --runs: the study's own runs, a subset of fftorch.experiments.reproduce.RUNS
 STUDIES = ("history", "optimizers", "resolution")  # fftorch.experiments.study.STUDIES
 #: the pairs study (fftorch.experiments.pairs), run by ``fftorch study pairs`` beside STUDIES
 PAIRS_DISTANCES = "1,2,3,4,6,8,12,16,24"  # fftorch.experiments.pairs.DISTANCES
@@ -133,6 +133,14 @@ def _build_parser() -> argparse.ArgumentParser:
     sy.add_argument("--quiet", action="store_true", help="no progress bar and no log lines")
 
     r = sub.add_parser("reproduce", help="run the study on the shipped models: sweep, statistics, figures, report.md")
+    r.add_argument(
+        "--meshes",
+        nargs="+",
+        default=None,
+        metavar="MESH",
+        help="judge the observations on these mesh files or shipped model names instead of the defaults "
+        "(the study's models and the domains with holes)",
+    )
     r.add_argument("--seeds", type=_pos_int, default=64, help="random seeds per graph and mesh (default 64)")
     r.add_argument("--seed-offset", type=_nonneg_int, default=0, help="first seed (default 0)")
     r.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
@@ -619,8 +627,10 @@ def _cmd_reproduce(args) -> None:
 
     device = _device(args.device)
     command = "fftorch " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "fftorch reproduce"
+    kwargs = {} if args.meshes is None else {"meshes": args.meshes}
     reproduce(
         out,
+        **kwargs,
         seeds=args.seeds,
         seed_offset=args.seed_offset,
         batch=args.batch,

@@ -567,7 +567,7 @@ def test_cli_constants_equal_the_librarys():
     assert cli.BACKENDS == tuple(solve_module.BACKENDS)
     assert cli.FORMATS == tuple(figures.FORMATS)
     assert cli.MAX_CROSSES == figures.MAX_CROSSES
-    assert cli.DEFAULT_RUNS == tuple(reproduce.RUNS)
+    assert set(cli.DEFAULT_RUNS) < set(reproduce.RUNS)  # the sweep's default: the study's runs, no yardstick or start rows
     assert cli.STUDIES == tuple(study.STUDIES)
     assert cli.MODELS == tuple(SHAPES) + tuple(EXTRA_SHAPES) + tuple(DOMAIN_SHAPES)
     defaults = {f.name: f.default for f in dataclasses.fields(LBFGSOptions)}

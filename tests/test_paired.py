@@ -193,3 +193,22 @@ def test_wording_of_a_difference_inside_the_margin():
     c = {"diff": 0.2, "ci_diff": [0.1, 0.3], "level": 0.95, "margin": 0.5, "p_holm": 0.01, "p_equivalence_holm": 0.001, "significant": True, "equivalent": True}
     assert stats.paired_verdict(c) == "+0.20 [+0.10, +0.30]: differs (Holm p = 0.01), by less than the margin +-0.5"
     assert stats.paired_verdict({**c, "equivalent": False}) == "+0.20 [+0.10, +0.30]: differs (Holm p = 0.01)"
+
+
+def test_one_sided_tests_against_scipy():
+    """mean_test and welch_test give scipy's one-sided t tests, and the sign-test convention where
+    the t statistic is undefined."""
+    rng = np.random.default_rng(5)
+    x, y = rng.poisson(9.0, size=40).astype(float), rng.poisson(7.0, size=31).astype(float)
+    for alt in ("greater", "less"):
+        assert stats.mean_test(x, 8.5, alternative=alt) == pytest.approx(sps.ttest_1samp(x, 8.5, alternative=alt).pvalue, rel=1e-12)
+        assert stats.welch_test(x, y, alternative=alt) == pytest.approx(sps.ttest_ind(x, y, equal_var=False, alternative=alt).pvalue, rel=1e-12)
+    assert stats.mean_test(np.full(6, 3.0), 2.0, alternative="greater") == 0.5**6
+    assert stats.mean_test(np.full(6, 3.0), 3.0, alternative="greater") == 1.0  # on the boundary: nothing shown
+    assert stats.mean_test(np.full(6, 3.0), 2.0, alternative="less") == 1.0
+    assert stats.mean_test(np.array([4.0]), 0.0, alternative="greater") == 1.0
+    assert stats.welch_test(np.full(5, 3.0), np.full(8, 1.0)) == 0.5**5
+    assert stats.welch_test(np.full(5, 1.0), np.full(8, 3.0)) == 1.0
+    assert stats.welch_test(np.array([9.0]), y) == 1.0
+    with pytest.raises(ValueError, match="alternative"):
+        stats.mean_test(x, 0.0, alternative="two-sided")

@@ -226,3 +226,27 @@ def test_losses_only_objective_errors():
         fftorch.lbfgs(lambda x: (x * x).sum(), x0)
     with pytest.raises(ValueError, match="do not depend on x through autograd"):
         fftorch.lbfgs(lambda x: torch.ones(x.shape[0], dtype=x.dtype), x0)
+
+
+def test_start_is_the_start_evaluated():
+    """``start`` returns the start as it is, with the energy and max |grad| there (checked against
+    the energy module and autograd), no iteration, ``converged_grad`` only where the start is
+    already stationary."""
+    g = fftorch.build_graph(annulus(4), "primal")
+    theta = fftorch.initial_field(g, "random", [3, 1])
+    r = solve(g, "start", "random", [3, 1])
+    assert torch.equal(r.theta, theta) and r.status == ["max_iter"] * 2
+    assert torch.equal(r.iterations, torch.zeros(2, dtype=torch.int64)) and torch.equal(r.evaluations, torch.ones(2, dtype=torch.int64))
+    assert torch.allclose(r.energy, energy(theta, g), rtol=1e-14, atol=0)
+    x = theta[:, g.free_index].clone().requires_grad_(True)
+    _, to_full = field_objective(g)
+    energy(to_full(x), g).sum().backward()
+    direct = SOLVERS["start"].fn(g, theta[:, g.free_index])
+    assert torch.allclose(direct.grad_norm, x.grad.abs().amax(1).double(), rtol=1e-12, atol=1e-14)
+    dedicated = solve(g, "lbfgs", "dedicated", backend="torch")  # a minimum: the start solver calls it stationary
+    loose = LBFGSOptions(tolerance_grad=1e-3)
+    polished = SOLVERS["start"].fn(g, dedicated.theta[:, g.free_index], loose)
+    assert polished.grad_norm.item() <= 1e-3 and polished.status_names() == ["converged_grad"]
+    assert SOLVERS["start"].fn(g, theta[:, g.free_index], loose).status_names() == ["max_iter"] * 2
+    with pytest.raises(ValueError, match=r"^start: unknown parameter\(s\) 'iters'; allowed: none$"):
+        solve(g, "start", "front", iters=3)

@@ -108,24 +108,28 @@ def test_dedicated_rows_match_the_reference_anywhere(tmp_path):
         assert g == w
 
 
+#: The meshes and runs ``fftorch reproduce`` had when the reference was made (its defaults since
+#: grew: the yardsticks, the fronts' own fields, the domains).
+REFERENCE_MESHES = ("rocker_coarse", "duck_coarse", "duck_fine", "ring_coarse")
+REFERENCE_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")
+
+
 @exact_environment
 def test_reproduce_numbers_match_the_reference(tmp_path):
+    """``reproduce`` on the reference's meshes and runs gives its rows, statistics, comparisons and
+    ``summary.md``. The observations are not compared: issue 14 redefined them (yardsticks, per-hole
+    turning, one Holm family), and ``tests/test_reproduce.py`` checks the new ones."""
     _native_or_skip()
+    from fftorch.experiments.reproduce import reproduce
+
     ref = json.loads((REFERENCE / "reproduce_seeds8.json").read_text())
     out = tmp_path / "r"
-    assert main(["reproduce", "--seeds", "8", "--out", str(out), "--quiet"]) == 0
+    reproduce(out, seeds=8, meshes=REFERENCE_MESHES, runs=REFERENCE_RUNS, log=lambda *a: None)
     summary = json.loads((out / "summary.json").read_text())
     groups = [{k: v for k, v in g.items() if k != "seconds_total"} for g in summary["groups"]]
     want = [{k: v for k, v in g.items() if k != "init" or v != ""} for g in ref["groups"]]
     got = [{k: v for k, v in g.items() if k != "init" or v not in ("", "none")} for g in groups]
     assert got == want
     assert summary["comparisons"] == ref["comparisons"]
-    # the one intended change: the citation of the project's own docs instead of a file outside it
-    cited = json.dumps(summary["observations"]).replace("docs/topology.md section 5", "MATH.md section 5")
-    assert json.loads(cited) == ref["observations"]
     assert (out / "summary.md").read_text() == ref["summary_md"]
     _compare_rows(_read(out / "runs.csv"), _read(REFERENCE / "reproduce_seeds8_runs.csv"))
-    report = (out / "report.md").read_text().replace("docs/topology.md section 5", "MATH.md section 5").splitlines()
-    table = ref["report_observations_table"]
-    start = report.index(table[0])
-    assert report[start : start + len(table)] == table

@@ -272,8 +272,14 @@ def _column_title(run: str) -> str:
     if run == "dedicated":
         return "dedicated solver"
     method, _, init = run.partition(":")
-    name = {"lbfgs": "L-BFGS", "torch-lbfgs": "torch L-BFGS (stacked)"}.get(method.split("[")[0], method)
-    start = {"random": "random start", "front": "advancing front", "zero": "zero start", "dedicated": "dedicated start"}.get(init, init)
+    name = {"lbfgs": "L-BFGS", "torch-lbfgs": "torch L-BFGS (stacked)", "start": "no solve"}.get(method.split("[")[0], method)
+    start = {
+        "random": "random start",
+        "front": "advancing front",
+        "front-seq": "sequential front",
+        "zero": "zero start",
+        "dedicated": "dedicated start",
+    }.get(init, init)
     params = method[len(method.split("[")[0]) :].strip("[]")
     return f"{name}, {start}" + (f" ({params})" if params else "")
 

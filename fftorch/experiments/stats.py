@@ -18,6 +18,8 @@ Runs on the same seeds start from the same fields, so they are compared by paire
 * :func:`paired_diff_ci`: the mean of the paired differences with a BCa bootstrap interval and a
   two-sided bootstrap p-value for a zero mean (the p-value the BCa interval implies);
 * :func:`tost`: a paired equivalence test (two one-sided t tests) with a stated margin;
+* :func:`mean_test` (one sample against a value) and :func:`welch_test` (two independent
+  samples): one-sided t tests, for the verdicts of ``fftorch reproduce``;
 * :func:`holm`: Holm-Bonferroni adjusted p-values, for the family of tests one report makes;
 * :func:`compare_paired` pairs two groups' rows by seed and runs both tests, and
   :func:`adjust_family` Holm-corrects a list of its results; :func:`paired_verdict` words one.
@@ -47,6 +49,8 @@ __all__ = [
     "paired_diff_ci",
     "holm",
     "tost",
+    "mean_test",
+    "welch_test",
     "compare_paired",
     "adjust_family",
     "paired_verdict",
@@ -180,32 +184,67 @@ def holm(pvalues) -> np.ndarray:
     return out
 
 
+def mean_test(d, value: float = 0.0, *, alternative: str) -> float:
+    """One-sided p-value of a one-sample t test on ``d``: ``alternative="greater"`` tests
+    H1 ``mean(d) > value``, ``"less"`` H1 ``mean(d) < value`` (Student's t, ``n - 1`` degrees of
+    freedom). With one value nothing is shown (``p = 1``); when all values are equal (``t``
+    undefined) it is the one-sided sign test: ``2^-n`` if every value lies strictly on the
+    alternative's side of ``value``, else 1.
+    """
+    from scipy.stats import t as student
+
+    if alternative not in ("greater", "less"):
+        raise ValueError(f'mean_test() alternative must be "greater" or "less", got {alternative!r}')
+    d = np.asarray(d, dtype=np.float64)
+    if d.ndim != 1 or d.size == 0:
+        raise ValueError("mean_test() needs a non-empty 1-D sample")
+    n = d.size
+    if n == 1:
+        return 1.0
+    sign = 1.0 if alternative == "greater" else -1.0
+    mean, se = float(d.mean()), float(d.std(ddof=1) / np.sqrt(n))
+    if se == 0:
+        return 0.5**n if sign * (mean - value) > 0 else 1.0
+    return float(student.sf(sign * (mean - value) / se, n - 1))
+
+
+def welch_test(x, y, *, alternative: str = "greater") -> float:
+    """One-sided p-value of Welch's t test between two independent samples: ``"greater"`` tests
+    H1 ``mean(x) > mean(y)``, ``"less"`` the reverse. For samples that do not share their draws
+    (two graphs, two meshes); samples on the same seeds go to :func:`paired_diff_ci`. When both
+    samples are constant it is the sign test of the smaller one, ``2^-min(n_x, n_y)`` on the
+    alternative's side, else 1; fewer than two values in either shows nothing (``p = 1``).
+    """
+    from scipy.stats import ttest_ind
+
+    if alternative not in ("greater", "less"):
+        raise ValueError(f'welch_test() alternative must be "greater" or "less", got {alternative!r}')
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.ndim != 1 or y.ndim != 1 or min(x.size, y.size) < 2:
+        return 1.0
+    sign = 1.0 if alternative == "greater" else -1.0
+    if x.std() == 0 and y.std() == 0:
+        return 0.5 ** min(x.size, y.size) if sign * (x.mean() - y.mean()) > 0 else 1.0
+    return float(ttest_ind(x, y, equal_var=False, alternative=alternative).pvalue)
+
+
 def tost(x, y, margin: float = MARGIN, *, level: float = LEVEL) -> dict:
     """Paired equivalence test of ``x - y`` within ``(-margin, margin)``: two one-sided t tests.
 
     H0: the mean difference is at most ``-margin`` or at least ``+margin``. ``p`` is the larger of
-    the two one-sided p-values (Student's t with ``n - 1`` degrees of freedom on the paired
-    differences); ``equivalent`` is ``p < 1 - level``, the same as the ``1 - 2 (1 - level)``
-    t interval lying inside the margin. With one pair nothing is shown (``p = 1``); with all
-    differences equal, ``p`` is ``2^-n`` (sign tests) inside the margin and 1 outside.
+    the two one-sided p-values (:func:`mean_test` on the paired differences); ``equivalent`` is
+    ``p < 1 - level``, the same as the ``1 - 2 (1 - level)`` t interval lying inside the margin.
+    With one pair nothing is shown (``p = 1``); with all differences equal, ``p`` is ``2^-n``
+    (sign tests) inside the margin and 1 outside.
     """
-    from scipy.stats import t as student
-
     if not margin > 0:
         raise ValueError(f"tost() needs a positive margin, got {margin}")
     d = np.asarray(x, dtype=np.float64) - np.asarray(y, dtype=np.float64)
     if d.ndim != 1 or d.size == 0:
         raise ValueError("tost() needs two non-empty paired 1-D samples")
-    mean = float(d.mean())
-    n = d.size
-    se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    if n == 1:
-        p_lower = p_upper = 1.0
-    elif se == 0:  # t undefined: the one-sided sign tests (all n differences on the inside)
-        p_lower = p_upper = 0.5**n if abs(mean) < margin else 1.0
-    else:
-        p_lower = float(student.sf((mean + margin) / se, n - 1))  # H0: mean <= -margin
-        p_upper = float(student.cdf((mean - margin) / se, n - 1))  # H0: mean >= +margin
+    p_lower = mean_test(d, -margin, alternative="greater")  # H0: mean <= -margin
+    p_upper = mean_test(d, margin, alternative="less")  # H0: mean >= +margin
     p = max(p_lower, p_upper)
     return {"margin": float(margin), "p": p, "p_lower": p_lower, "p_upper": p_upper, "equivalent": bool(p < 1 - level)}
 

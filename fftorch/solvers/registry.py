@@ -33,6 +33,8 @@ name                     method                                      params (def
                          Steihaug-style CG, Armijo backtracking)     ``cg_iter=50``                ``tolerance_change``
 ``scipy-lbfgsb``         SciPy L-BFGS-B seed by seed, NumPy float64  ``ftol=2.2e-9``,              ``history_size`` (maxcor),
                                                                      ``gtol=1e-5``, ``maxls=20``   ``max_iter``
+``start``                the start itself, evaluated (no iteration:  none                          ``tolerance_grad`` (status)
+                         ``start:front`` is the front's own field)
 ======================== ==========================================  ============================  ==========================
 
 Per-seed independence: every solver but ``torch-lbfgs`` keeps its state per seed and no row's
@@ -64,6 +66,7 @@ from fftorch.solvers.lbfgs import GD_PARAMS, LBFGS_PARAMS, gd, lbfgs_field
 from fftorch.solvers.newton import NEWTON_PARAMS, newton
 from fftorch.solvers.scipy_lbfgsb import SCIPY_PARAMS, scipy_lbfgsb
 from fftorch.solvers.smooth import SMOOTH_PARAMS, smooth
+from fftorch.solvers.start import START_PARAMS, start
 from fftorch.solvers.torch_lbfgs import SEEDWISE_PARAMS, TORCH_LBFGS_PARAMS, torch_lbfgs_field, torch_lbfgs_seedwise_field
 
 __all__ = ["Solver", "SOLVERS", "RUNTIME", "get_solver"]
@@ -110,6 +113,7 @@ SOLVERS: dict[str, Solver] = {
     "smooth": Solver(smooth, SMOOTH_PARAMS, "local nonlinear smoothing, Gauss-Seidel or Jacobi"),
     "newton": Solver(newton, NEWTON_PARAMS, "truncated Newton-CG with the exact sparse Hessian"),
     "scipy-lbfgsb": Solver(scipy_lbfgsb, SCIPY_PARAMS, "SciPy L-BFGS-B seed by seed, NumPy float64"),
+    "start": Solver(start, START_PARAMS, "the start itself, evaluated: no iteration (start:front is the front's field)"),
 }
 
 
