@@ -75,6 +75,9 @@ def test_default_columns():
     assert figures.default_columns("duck_fine", runs) == runs[:3]
     assert figures.default_columns("ring_coarse", runs) == runs
     assert figures.default_columns("ring", runs[:2]) == runs[:2]
+    assert figures.default_columns("duck_fine", runs, holes=1) == runs and figures.default_columns("ring", runs, holes=0) == runs[:3]
+    every = ["lbfgs:zero", "lbfgs:front-seq", "start:front", "lbfgs:front", "lbfgs:random", "lbfgs:dedicated", "dedicated"]
+    assert figures.default_columns("gear", every, holes=1) == ["dedicated", "lbfgs:dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:front-seq", "lbfgs:zero"]
 
 
 def test_thin_one_node_per_cell():

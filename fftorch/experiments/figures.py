@@ -52,11 +52,14 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True)
     return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
 
 
-def default_columns(mesh: str, runs: list[str]) -> list[str]:
-    """The study's columns present in ``runs``: dedicated, lbfgs:random, lbfgs:front, and for a
-    ring or annulus (the study's third figure) also lbfgs:zero."""
-    wanted = ["dedicated", "lbfgs:random", "lbfgs:front"]
-    if "ring" in mesh.lower() or "annulus" in mesh.lower():
+def default_columns(mesh: str, runs: list[str], holes: int | None = None) -> list[str]:
+    """The study's columns present in ``runs``: dedicated, the polished dedicated field
+    (``lbfgs:dedicated``), lbfgs:random, both fronts, and on a mesh with a hole (the study's third
+    figure) also lbfgs:zero. ``holes``: the mesh's number of holes; ``None`` judges by the name
+    (a ring or an annulus)."""
+    wanted = ["dedicated", "lbfgs:dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:front-seq"]
+    has_hole = ("ring" in mesh.lower() or "annulus" in mesh.lower()) if holes is None else holes > 0
+    if has_hole:
         wanted.append("lbfgs:zero")
     return [c for c in wanted if c in runs]
 
@@ -205,11 +208,17 @@ def fields_figure(out_dir, mesh: str, *, columns: list[str] | None = None, seed:
     config = config_from_folder(out_dir)
     _check_mesh(out_dir, config, mesh)
     runs = [r.text for r in config.runs]
-    columns = [parse_run(c).text for c in columns] if columns else default_columns(mesh, runs)
+    m = load_mesh_copy(out_dir, mesh)
+    if columns:
+        columns = [parse_run(c).text for c in columns]
+    else:
+        from fftorch.mesh.validate import boundary_loops
+
+        _, loop = boundary_loops(np.asarray(m.faces), len(m.vertices))
+        columns = default_columns(mesh, runs, holes=int(loop.max()) if loop.size else 0)
     missing = [c for c in columns if c not in runs]
     if missing or not columns:
         raise SweepError(f"{out_dir}: runs {', '.join(missing) or '(none)'} not in this sweep (runs: {', '.join(runs)})")
-    m = load_mesh_copy(out_dir, mesh)
     rows = list(config.graphs)
     extent = m.vertices[:, :2].max(0) - m.vertices[:, :2].min(0)
     aspect = float(np.clip(extent[1] / max(extent[0], 1e-12), 0.3, 2.0))

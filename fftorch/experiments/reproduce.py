@@ -86,15 +86,6 @@ def report_markdown(summary: dict, entries: list[dict], figures: dict, meta: dic
     return "\n".join(lines)
 
 
-def _columns(rows, mesh: str, runs) -> list[str]:
-    """The field figure's columns: the yardsticks, random, both fronts, and the zero start on a mesh
-    with a hole (the study's third figure)."""
-    wanted = ["dedicated", "lbfgs:dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:front-seq"]
-    if any(r["mesh"] == mesh and r.get("hole_turning") for r in rows):
-        wanted.append("lbfgs:zero")
-    return [c for c in wanted if c in runs]
-
-
 def reproduce(
     out="results",
     *,
@@ -140,10 +131,9 @@ def reproduce(
     entries = observations(rows)
     atomic_json(out / "observations.json", entries)
     hists = {p.stem[len("hist_") :]: p for p in draw_histograms(summary, out, fmt=fmt)}
-    texts = [r.text for r in config.runs]
     figures = {}
     for mesh in config.mesh_names:
-        figures[mesh] = [draw_fields(out, mesh, columns=_columns(rows, mesh, texts), fmt=fmt), hists[mesh]]
+        figures[mesh] = [draw_fields(out, mesh, fmt=fmt), hists[mesh]]
     seconds = time.perf_counter() - t0
     meta = {
         "meshes": list(config.mesh_names),
