@@ -2,6 +2,7 @@
 its own numbers, and the optimisers are reachable as sweep runs."""
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +74,25 @@ def test_resolution_study(tmp_path):
     text = _check_report(tmp_path / "r", "resolution", 2)  # one per shape, one overall
     assert sorted(p.name for p in (tmp_path / "r" / "meshes").glob("*.obj")) == ["disk_L1.obj", "disk_L2.obj"]
     assert "| disk | L2 | dual |" in text
+    # the growth tests: one Welch test per shape and graph (finest vs coarsest), Holm over them
+    from scipy import stats as sps
+
+    rows = S.read_rows(tmp_path / "r" / "sweep")
+
+    def excess(mesh, kind):
+        ded = next(r["n_singularities"] for r in rows if (r["mesh"], r["graph"], r["method"]) == (mesh, kind, "dedicated"))
+        return [r["n_singularities"] - ded for r in rows if (r["mesh"], r["graph"], r["method"]) == (mesh, kind, "lbfgs")]
+
+    for kind in ("primal", "dual"):
+        hi, lo = excess("disk_L2", kind), excess("disk_L1", kind)
+        line = next(l for l in text.splitlines() if l.startswith(f"| disk | {kind} | "))
+        p, p_holm = (float(v) for v in line.strip("| ").split(" | ")[2:4])
+        if np.std(hi) + np.std(lo) > 0:
+            with warnings.catch_warnings():  # one constant sample: scipy's "precision loss" warning
+                warnings.simplefilter("ignore", RuntimeWarning)
+                want = sps.ttest_ind(hi, lo, equal_var=False, alternative="greater").pvalue
+            assert p == pytest.approx(want, rel=0.05, abs=0.005)
+        assert p <= p_holm <= min(1.0, 2 * p + 1e-9)
 
 
 def test_unknown_study(tmp_path):

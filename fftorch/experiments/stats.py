@@ -226,7 +226,11 @@ def welch_test(x, y, *, alternative: str = "greater") -> float:
     sign = 1.0 if alternative == "greater" else -1.0
     if x.std() == 0 and y.std() == 0:
         return 0.5 ** min(x.size, y.size) if sign * (x.mean() - y.mean()) > 0 else 1.0
-    return float(ttest_ind(x, y, equal_var=False, alternative=alternative).pvalue)
+    import warnings
+
+    with warnings.catch_warnings():  # scipy warns of "precision loss" when one sample is constant: exact here
+        warnings.filterwarnings("ignore", "Precision loss occurred", RuntimeWarning)
+        return float(ttest_ind(x, y, equal_var=False, alternative=alternative).pvalue)
 
 
 def tost(x, y, margin: float = MARGIN, *, level: float = LEVEL) -> dict:

@@ -443,16 +443,33 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             f"Nearest opposite-sign singularities end {_num(d_med[0])} -> {_num(d_med[-1])} mesh edges apart on the dual graph "
             f"({_pow(d_d)}) and {_num(p_med[0])} -> {_num(p_med[-1])} triangle steps apart on the primal graph ({_pow(p_d)})."
         )
-    dual_grows = all(slopes[(s, "dual")][0] > 0.3 for s in shapes)
+    # does the excess grow from the coarsest to the finest level? one-sided Welch tests (the levels
+    # are different meshes: nothing to pair), one Holm family over shapes and graphs
+    from fftorch.experiments.stats import group_rows, holm, welch_test
+
+    groups = group_rows(rows)
+    growth = []
+    for shape in shapes:
+        names = [n for n in config.mesh_names if n.startswith(f"{shape}_L")]
+        for kind in config.graphs:
+            lo, hi = names[0], names[-1]
+            x_lo = np.array([r["n_singularities"] for r in groups[(lo, kind, "lbfgs", "random")]], float) - by[(lo, kind, "dedicated")]["mean"]
+            x_hi = np.array([r["n_singularities"] for r in groups[(hi, kind, "lbfgs", "random")]], float) - by[(hi, kind, "dedicated")]["mean"]
+            growth.append((shape, kind, welch_test(x_hi, x_lo, alternative="greater")))
+    adjusted = dict(zip([(s, k) for s, k, _ in growth], holm([p for *_, p in growth])))
+    table_growth = ["| shape | graph | excess grows, finest vs coarsest: Welch p | Holm p |", "|---|---|---|---|"]
+    table_growth += [f"| {s} | {k} | {p:.2g} | {adjusted[(s, k)]:.2g} |" for s, k, p in growth]
+    dual_grows = all(adjusted[(s, "dual")] < 0.05 for s in shapes)
     close_pairs = all(
         np.isfinite(slopes[(s, "primal")][5]).any() and np.nanmax(slopes[(s, "dual")][5]) * 2 <= np.nanmin(slopes[(s, "primal")][5]) for s in shapes
     )
     paras.append(
         "- **What this says about the explanation.** "
         + (
-            "On every shape the dual graph's excess singularities grow with the resolution, as the study observed on the duck. "
+            "On every shape the dual graph's excess singularities grow with the resolution, as the study observed on the duck "
+            f"(finest vs coarsest level, one-sided Welch tests, Holm over the {len(growth)} shape/graph tests: all dual ones p < 0.05). "
             if dual_grows
-            else "The dual graph's excess does not grow clearly with resolution on every shape. "
+            else f"The dual graph's excess is not shown to grow with resolution on every shape (Holm over {len(growth)} tests; see the table). "
         )
         + (
             "But the opposite-sign singularities left on the dual graph are *closer* than those the primal runs keep, by more than "
@@ -463,7 +480,7 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
             else "The distances do not separate the graphs cleanly; see the table."
         )
     )
-    body = _section("Singularities and distances against resolution", plot, out, [table], paras)
+    body = _section("Singularities and distances against resolution", plot, out, [table, table_growth], paras)
     return summary, body
 
 
