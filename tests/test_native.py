@@ -29,6 +29,7 @@ from fftorch.solvers import native as _native
 from fftorch.solvers.base import STATUS, LBFGSOptions
 from fftorch.solvers.native import library
 from fftorch.solvers.objective import field_objective
+from fftorch.solvers.lbfgs import LBFGS_FORM
 from fftorch.solvers.dispatch import solve
 from _meshes import SHARED_MESHES, shared_files
 
@@ -356,7 +357,7 @@ def test_solve_backends():
     assert nat.status == tor.status and torch.equal(nat.evaluations, tor.evaluations)
     assert (nat.theta - tor.theta).abs().max() < 1e-10
     x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
-    objective, _ = field_objective(g)
+    objective, _ = field_objective(g, LBFGS_FORM)
     assert torch.equal(tor.theta[:, g.free_index], fftorch.lbfgs(objective, x0, options).x)  # torch is fftorch.lbfgs
     assert torch.equal(solve(g, "lbfgs", "random", range(3), options, backend="native", threads=1).theta, nat.theta)
     with pytest.raises(ValueError, match='Invalid backend "gpu"'):

@@ -15,6 +15,7 @@ from fftorch.energy import energy_and_grad, hessian_operator, hessian_vector_pro
 from fftorch.solvers.base import STATUS, LBFGSOptions
 from fftorch.solvers.newton import _steihaug_cg
 from fftorch.solvers.objective import field_objective
+from fftorch.solvers.lbfgs import LBFGS_FORM
 from fftorch.solvers.registry import SOLVERS
 from fftorch.solvers.scipy_lbfgsb import numpy_objective, scipy_status
 from fftorch.solvers.torch_lbfgs import torch_lbfgs
@@ -191,7 +192,8 @@ def test_gd_hand_computation_on_a_quadratic():
 
 @pytest.mark.parametrize("kind", ["primal", "dual"])
 def test_gd_first_iteration_is_a_wolfe_step_along_minus_g(kind):
-    g, objective, _, x0 = problem(annulus(4), kind, seeds=range(4))
+    g, _, _, x0 = problem(annulus(4), kind, seeds=range(4))
+    objective, _ = field_objective(g, LBFGS_FORM)  # the form of gd's torch path
     options = LBFGSOptions(max_iter=1, max_eval=50)  # the line search is not cut short by max_eval
     one = OPTIMIZERS["gd"](g, x0, options)
     f0, g0 = objective(x0)
@@ -210,7 +212,8 @@ def test_gd_first_iteration_is_a_wolfe_step_along_minus_g(kind):
 
 
 def test_gd_is_lbfgs_with_history_zero():
-    g, objective, _, x0 = problem(disk(5), "dual", seeds=range(5))
+    g, _, _, x0 = problem(disk(5), "dual", seeds=range(5))
+    objective, _ = field_objective(g, LBFGS_FORM)  # the form of gd's torch path
     gd = OPTIMIZERS["gd"](g, x0, LBFGSOptions(history_size=7))  # the history is forced to 0
     ref = fftorch.lbfgs(objective, x0, LBFGSOptions(history_size=0))
     assert_same_rows(gd, ref, slice(None), slice(None))

@@ -7,6 +7,9 @@ backend, and the statistics and observations of ``fftorch reproduce --seeds 8``.
 commands are run here and compared value for value: a refactor that changes an energy's last bit,
 an iteration count, a status or a verdict fails.
 
+The torch path's L-BFGS rows (``lbfgs`` with the torch backend, and ``gd``) are compared within
+rounding: their objective became the per-node form in issue 13, the same function to rounding.
+
 The reference is exact for the software and CPU it was made on (torch's kernels and the native
 ``-march=native`` build depend on the instruction set); elsewhere the comparison is skipped and
 says why, since a difference there is not by itself a refactoring bug.
@@ -73,10 +76,32 @@ def _read(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
-def _compare_rows(got: list[dict], want: list[dict]) -> None:
+#: Columns that may move on the torch path's L-BFGS rows (``lbfgs`` and ``gd``, backend torch),
+#: whose objective is the per-node form since issue 13 (``fftorch.solvers.lbfgs.LBFGS_FORM``): the
+#: same function up to rounding, so the runs end in the same topology and status with energies a
+#: few ulps of the sum apart (measured: 6e-10 relative at most) and iteration counts a few apart.
+ROUNDING_COLUMNS = ("energy", "iterations", "evaluations")
+
+
+def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False) -> None:
+    """Rows equal value for value; where ``rounding(row)``, the ROUNDING_COLUMNS within rounding."""
     assert len(got) == len(want)
     for g, w in zip(got, want):
-        assert _normalise(g) == w, (g, w)
+        g = _normalise(g)
+        if rounding(g):
+            assert float(g["energy"]) == pytest.approx(float(w["energy"]), rel=1e-9, abs=0), (g, w)
+            for k in ("iterations", "evaluations"):
+                assert abs(int(g[k]) - int(w[k])) <= max(3, 0.1 * int(w[k])), (k, g, w)
+            g = {k: v for k, v in g.items() if k not in ROUNDING_COLUMNS}
+            w = {k: v for k, v in w.items() if k not in ROUNDING_COLUMNS}
+        assert g == w, (g, w)
+
+
+def _on_the_free_form(backend: str):
+    """Which rows ran on the torch path's L-BFGS: ``gd`` always (it has no native version), and
+    ``lbfgs`` with the torch backend."""
+    methods = ("lbfgs", "gd") if backend == "torch" else ("gd",)
+    return lambda row: row["method"].split("[")[0] in methods
 
 
 @exact_environment
@@ -88,7 +113,7 @@ def test_sweep_rows_match_the_reference(backend, tmp_path, monkeypatch):
         monkeypatch.setenv("FFTORCH_NATIVE", "0")
     assert main(SWEEP + ["--backend", backend, "--out", str(tmp_path / "s")]) == 0
     rows = _read(tmp_path / "s" / "runs.csv")
-    _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"))
+    _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"), _on_the_free_form(backend))
     lbfgs = [r for r in rows if r["method"].split("[")[0] == "lbfgs"]  # each row records the backend it used
     assert lbfgs and {r["backend"] for r in lbfgs} == {backend}
     assert {r["backend"] for r in rows if r["method"].split("[")[0] != "lbfgs"} == {"none"}

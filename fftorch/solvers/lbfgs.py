@@ -447,6 +447,11 @@ class _Run:
 
 
 # -- the registry's entries: the frame-field energy of the free angles --------------------------------
+#: The objective form of the torch path (:func:`fftorch.solvers.objective.field_objective`): the
+#: per-node form, 1.6 times faster per L-BFGS iteration than the per-edge one on the primal graph
+#: and as fast on the dual (``scripts/bench_objective.py``); its energy rounds about as finely as the
+#: default tolerance_change (1e-9) needs, not as finely as a Newton solve to max |grad| 1e-9 does.
+LBFGS_FORM = "free"
 #: Parameters of :func:`lbfgs_field` and :func:`gd` (neither changes a result).
 LBFGS_PARAMS = dict(chunk_size="auto", progress=False)
 GD_PARAMS = dict(chunk_size="auto", progress=False)
@@ -464,7 +469,7 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     """
     options = check_inputs(graph, x0, options)
     p = check_params("lbfgs", LBFGS_PARAMS, params)
-    objective, _ = field_objective(graph)
+    objective, _ = field_objective(graph, LBFGS_FORM)
     return _minimise(objective, x0, options, p["chunk_size"], p["progress"], "lbfgs", field_eval_bytes(graph, x0.element_size()))
 
 
@@ -490,5 +495,5 @@ def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -
     """
     options = check_inputs(graph, x0, options)
     p = check_params("gd", GD_PARAMS, params)
-    objective, _ = field_objective(graph)
+    objective, _ = field_objective(graph, LBFGS_FORM)
     return _minimise(objective, x0, replace(options, history_size=0), p["chunk_size"], p["progress"], "gd", field_eval_bytes(graph, x0.element_size()))

@@ -2,24 +2,57 @@
 
 An *objective* maps free variables ``x [B, n]`` to ``(fun [B], grad [B, n])``, one row per seed,
 with no coupling between rows; every solver of :mod:`fftorch.solvers` takes one.
+
+Two forms compute the same function (up to rounding):
+
+* ``"gather"``: the full field ``theta [B, N]`` (boundary inserted), the energy and gradient of
+  :func:`fftorch.energy.energy_and_grad` over the edges (two trigonometric calls per edge, two
+  scatters), then the free columns of the gradient.
+* ``"free"``: on the free angles directly, with the trigonometric functions per *node*:
+  ``c = cos 4x``, ``s = sin 4x``, the neighbour sums ``A c``, ``A s`` over the free-free adjacency
+  ``A`` (one sparse CSR product for both), and the fixed neighbours' constant sums ``b_c, b_s``::
+
+      E    = sum_i [k_i - c_i (Ac + 2 b_c)_i - s_i (As + 2 b_s)_i] + 2 sum_{fixed-fixed} (1 - cos 4(phi_i - phi_j))
+      dE_i = 8 [s_i (Ac + b_c)_i - c_i (As + b_s)_i]
+
+  with ``k_i`` = free neighbours + 2 fixed neighbours, since ``cos 4(x_i - x_j) = c_i c_j + s_i s_j``
+  and ``sin 4(x_i - x_j) = s_i c_j - c_i s_j``. About three times fewer transcendental evaluations
+  than edges on the primal graph, no scatter, no full-field copy (``scripts/bench_objective.py``
+  measures both). Each node's term is a small difference of numbers of size ``k_i``, formed before
+  the sum: the energy's rounding stays near the gather form's (summing ``2 |edges|`` first and
+  subtracting once would lose a hundred times more: about ``|edges| * eps``, 3e-12 on 13k edges,
+  enough to stop a Newton line search near ``max |grad|`` 1e-9).
+
+Rows are independent in both (the sparse product and :func:`fftorch._rows.rowsum` compute each
+row alone: a seed gives bitwise the same values alone as inside a batch, tested).
 """
 
 from __future__ import annotations
 
+import torch
+
+from fftorch._rows import rowsum
 from fftorch.energy import check_graph, energy_and_grad
 from fftorch.graph import Graph
 
-__all__ = ["field_objective"]
+__all__ = ["field_objective", "OBJECTIVE_FORMS"]
+
+OBJECTIVE_FORMS = ("gather", "free")
 
 
 def field_objective(graph: Graph, form: str = "gather"):
     """The energy as a function of the free angles, with the boundary at ``graph.boundary_angle``.
+
+    Args:
+        form: ``"gather"`` or ``"free"`` (module docstring); the same function up to rounding.
 
     Returns:
         ``(objective, to_full)``: ``objective(x [B, n_free]) -> (energy [B], grad [B, n_free])``
         and ``to_full(x [B, n_free]) -> theta [B, N]``. Rows are independent: any subset of seeds
         may be evaluated.
     """
+    if form not in OBJECTIVE_FORMS:
+        raise ValueError(f'Invalid objective form "{form}". Must be one of {set(OBJECTIVE_FORMS)}')
     free = check_graph(graph).free_index
     base = graph.boundary_angle.detach()  # [N], free entries overwritten
 
@@ -28,8 +61,58 @@ def field_objective(graph: Graph, form: str = "gather"):
         full[:, free] = x
         return full
 
+    if form == "free":
+        return _FreeObjective(graph), to_full
+
     def objective(x: torch.Tensor):
         e, g = energy_and_grad(to_full(x), graph, form)
         return e, g[:, free]
 
     return objective, to_full
+
+
+class _FreeObjective:
+    """The ``"free"`` form: its constants are built once per dtype, on the graph's device."""
+
+    def __init__(self, graph: Graph):
+        self.graph = graph
+        self._parts = {}
+
+    def _build(self, dtype: torch.dtype):
+        from fftorch.graph_derived import adjacency_csr
+
+        g = self.graph
+        i, j = g.edge_index
+        free = g.free_index
+        n = free.numel()
+        phi = g.boundary_angle.detach().to(torch.float64)
+        local = torch.full((g.n_nodes,), -1, dtype=torch.int64, device=i.device)
+        local[free] = torch.arange(n, device=i.device)
+        fi, fj = local[i] >= 0, local[j] >= 0
+        ff, fb, bf, bb = fi & fj, fi & ~fj, ~fi & fj, ~fi & ~fj
+        adjacency = adjacency_csr(torch.stack([local[i[ff]], local[j[ff]]]), n, dtype)
+        # sums over each free node's fixed neighbours, in float64, then in the field's dtype
+        bc = torch.zeros(n, dtype=torch.float64, device=i.device)
+        bs = torch.zeros(n, dtype=torch.float64, device=i.device)
+        for a, b in ((i[fb], j[fb]), (j[bf], i[bf])):  # (free end, fixed end): two edge sets
+            bc.index_add_(0, local[a], torch.cos(4.0 * phi[b]))
+            bs.index_add_(0, local[a], torch.sin(4.0 * phi[b]))
+        const = float(2.0 * (1.0 - torch.cos(4.0 * (phi[i[bb]] - phi[j[bb]]))).sum()) if bool(bb.any()) else 0.0
+        k = torch.zeros(n, dtype=torch.float64, device=i.device)  # free neighbours + 2 fixed ones
+        for ends, weight in ((local[i[ff]], 1.0), (local[j[ff]], 1.0), (local[i[fb]], 2.0), (local[j[bf]], 2.0)):
+            k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
+        return adjacency, bc.to(dtype), bs.to(dtype), k.to(dtype), const
+
+    def __call__(self, x: torch.Tensor):
+        parts = self._parts.get(x.dtype)
+        if parts is None:
+            parts = self._parts[x.dtype] = self._build(x.dtype)
+        adjacency, bc, bs, k, const = parts
+        w = x.shape[0]
+        x4 = 4.0 * x
+        c, s = torch.cos(x4), torch.sin(x4)
+        sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T  # [2W, n]: A c and A s per row
+        ac, as_ = sums[:w], sums[w:]
+        e = rowsum(k - c * (ac + 2.0 * bc) - s * (as_ + 2.0 * bs)) + const
+        grad = 8.0 * (s * (ac + bc) - c * (as_ + bs))
+        return e.to(torch.float64) if x.dtype != torch.float64 else e, grad

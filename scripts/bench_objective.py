@@ -1,0 +1,78 @@
+"""The two forms of the free-angle objective (fftorch.solvers.objective), side by side in one run.
+
+    python scripts/bench_objective.py [--mesh duck_fine] [--seeds 128] [--max-iter 40] [--repeats 3]
+
+For each graph: the time of one evaluation (energy and gradient) at 16, 45 and 128 rows, and the
+torch path's batched L-BFGS (default options but --max-iter, the default working set) from the
+same random starts, in microseconds per seed-iteration. Runs alternate between the forms and
+the best of --repeats is shown, so that a busy moment of a shared machine does not pick the
+winner. Float64, the CPU's threads as torch sets them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+import fftorch
+from fftorch.solvers._common import field_eval_bytes
+from fftorch.solvers.base import LBFGSOptions
+from fftorch.solvers.lbfgs import _minimise
+from fftorch.solvers.objective import OBJECTIVE_FORMS, field_objective
+
+
+def best_ms(fn, repeats: int, inner: int = 20) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        best = min(best, (time.perf_counter() - t) / inner)
+    return 1e3 * best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mesh", default="duck_fine")
+    ap.add_argument("--seeds", type=int, default=128)
+    ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    mesh = fftorch.load_mesh(args.mesh)
+    print(f"{args.mesh}, float64, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print("| graph | free nodes | edges | rows | gather ms | free ms | gather / free |")
+    print("|---|---|---|---|---|---|---|")
+    loops = []
+    for kind in ("primal", "dual"):
+        g = fftorch.build_graph(mesh, kind)
+        objectives = {form: field_objective(g, form)[0] for form in OBJECTIVE_FORMS}
+        for rows in (16, 45, 128):
+            x = fftorch.initial_field(g, "random", range(rows))[:, g.free_index]
+            t = {}
+            for _ in range(args.repeats):  # alternate the forms
+                for form, obj in objectives.items():
+                    t[form] = min(t.get(form, float("inf")), best_ms(lambda: obj(x), 1))
+            print(f"| {kind} | {g.n_free} | {g.n_edges} | {rows} | {t['gather']:.2f} | {t['free']:.2f} | {t['gather'] / t['free']:.2f} |")
+        x0 = fftorch.initial_field(g, "random", range(args.seeds))[:, g.free_index]
+        options = LBFGSOptions(max_iter=args.max_iter)
+        per = {}
+        for _ in range(args.repeats):
+            for form, obj in objectives.items():
+                t0 = time.perf_counter()
+                r = _minimise(obj, x0, options, "auto", False, "bench", field_eval_bytes(g, 8))
+                dt = time.perf_counter() - t0
+                per[form] = min(per.get(form, float("inf")), 1e6 * dt / int(r.nit.sum()))
+        loops.append((kind, g.n_free, per))
+    print()
+    print(f"Batched L-BFGS, torch path, {args.seeds} seeds, max_iter {args.max_iter}, default working set:")
+    print("| graph | free nodes | gather us/seed-iteration | free us/seed-iteration | gather / free |")
+    print("|---|---|---|---|---|")
+    for kind, n, per in loops:
+        print(f"| {kind} | {n} | {per['gather']:.0f} | {per['free']:.0f} | {per['gather'] / per['free']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

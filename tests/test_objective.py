@@ -1,0 +1,85 @@
+"""The objective of the free angles in both forms: against the naive loop, against each other on
+the shipped models (near minima too, where the per-node form's rounding matters), rows
+independent, dtypes and devices, and graphs without free or without fixed nodes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import fftorch
+from fftorch.mesh import mesh_from_arrays
+from fftorch.solvers.objective import OBJECTIVE_FORMS, field_objective
+from _meshes import annulus, disk, grid
+from test_energy import naive_energy, naive_full, naive_grad
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+@pytest.mark.parametrize("form", OBJECTIVE_FORMS)
+def test_both_forms_match_the_naive_loop(kind, form):
+    g = fftorch.build_graph(annulus(3), kind)
+    x = torch.rand(3, g.n_free, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 4 - 2
+    theta = naive_full(x, g)
+    e, grad = field_objective(g, form)[0](x)
+    assert torch.allclose(e, naive_energy(theta, g), rtol=1e-12, atol=1e-10)
+    assert torch.allclose(grad, naive_grad(theta, g)[:, g.free_index], rtol=1e-12, atol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+@pytest.mark.parametrize("name", fftorch.data.shipped_models())
+def test_the_forms_agree_on_the_shipped_models_near_minima_too(name, kind):
+    """Random starts and L-BFGS minima: energies within 4e-16 per edge (the per-node terms are
+    formed before the sum), gradients within 1e-13."""
+    g = fftorch.build_graph(fftorch.load_mesh(name), kind)
+    start = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    end = fftorch.solve(g, "lbfgs", "random", seeds=range(3), options=fftorch.LBFGSOptions(max_iter=300)).theta[:, g.free_index]
+    gather, free = field_objective(g, "gather")[0], field_objective(g, "free")[0]
+    for x in (start, end):
+        (e1, g1), (e2, g2) = gather(x), free(x)
+        assert (e1 - e2).abs().max() <= 4e-16 * g.n_edges
+        assert (g1 - g2).abs().max() <= 1e-13
+
+
+def test_free_form_rows_are_independent_bitwise():
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "primal")
+    objective = field_objective(g, "free")[0]
+    x = fftorch.initial_field(g, "random", range(9))[:, g.free_index]
+    e, grad = objective(x)
+    for k in (0, 4, 8):
+        ek, gk = objective(x[k : k + 1])
+        assert torch.equal(ek, e[k : k + 1]) and torch.equal(gk, grad[k : k + 1])
+    perm = torch.tensor([5, 2, 8, 0, 1, 3, 7, 4, 6])
+    ep, gp = objective(x[perm])
+    assert torch.equal(ep, e[perm]) and torch.equal(gp, grad[perm])
+
+
+def test_free_form_dtypes_and_devices(device, dtype):
+    g = fftorch.build_graph(disk(4), "dual").to(device=device)
+    x = fftorch.initial_field(g, "random", range(2))[:, g.free_index].to(device=device, dtype=dtype)
+    e, grad = field_objective(g, "free")[0](x)
+    assert e.dtype == torch.float64 and grad.dtype == dtype and e.device.type == grad.device.type == torch.device(device).type
+    e64, g64 = field_objective(g, "gather")[0](x.double())
+    tol = 1e-9 if dtype == torch.float64 else 2e-3
+    assert torch.allclose(e.cpu(), e64.cpu(), rtol=tol, atol=tol) and torch.allclose(grad.double().cpu(), g64.cpu(), rtol=tol, atol=tol * 10)
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_graphs_without_free_or_fixed_nodes(kind):
+    tri = mesh_from_arrays(np.array([[0, 0], [1, 0], [0, 1.0]]), np.array([[0, 1, 2]]))
+    g = fftorch.build_graph(tri, kind)  # every node fixed
+    x = torch.zeros(2, 0, dtype=torch.float64)
+    assert torch.equal(field_objective(g, "free")[0](x)[0], field_objective(g, "gather")[0](x)[0])
+    g = fftorch.build_graph(grid(3, 3), kind)
+    g_free = dataclasses.replace(g, boundary=torch.zeros_like(g.boundary))  # no fixed node: no boundary sums
+    assert g_free.n_free == g.n_nodes
+    x = torch.rand(2, g_free.n_free, dtype=torch.float64)
+    (e1, g1), (e2, g2) = field_objective(g_free, "gather")[0](x), field_objective(g_free, "free")[0](x)
+    assert torch.allclose(e1, e2, rtol=1e-13) and torch.allclose(g1, g2, atol=1e-13)
+
+
+def test_unknown_form():
+    with pytest.raises(ValueError, match='Invalid objective form "edges"'):
+        field_objective(fftorch.build_graph(disk(3), "primal"), "edges")
