@@ -33,3 +33,34 @@ def test_counts_each_kind_of_sync_and_only_those():
         x[torch.tensor([0, 2])]
     assert c.n_syncs == 0, c.syncs
     assert torch.Tensor.tolist is not None and x.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]  # methods restored
+
+
+def _marginal(name, b, lo, hi, **params):
+    """Syncs and ATen ops per iteration between runs of ``lo`` and ``hi`` iterations (the set-up
+    cancels), for ``b`` seeds of the duck's dual graph."""
+    import fftorch
+
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual")
+    counts = []
+    for iters in (lo, hi):
+        with OpCounter() as c:
+            fftorch.solve(g, name, "random", seeds=range(b), iters=iters, **params)
+        counts.append((c.n_syncs, c.n_ops))
+    (s0, o0), (s1, o1) = counts
+    return (s1 - s0) / (hi - lo), (o1 - o0) / (hi - lo)
+
+
+def test_adam_and_smooth_are_gpu_ready():
+    """At most one host sync per iteration (Adam: one per CHECK_EVERY), and ATen ops per iteration
+    that do not grow with the batch (issue 13; lbfgs, gd and newton do not meet it yet:
+    ``python scripts/sync_counts.py``)."""
+    from fftorch.solvers.adam import CHECK_EVERY
+
+    syncs, ops = {}, {}
+    for b in (2, 12):
+        syncs["adam", b], ops["adam", b] = _marginal("adam", b, 64, 128)
+        syncs["smooth", b], ops["smooth", b] = _marginal("smooth", b, 40, 80, tol=0.0)  # tol 0: no seed stops early
+    for name in ("adam", "smooth"):
+        assert ops[name, 2] == ops[name, 12], (name, ops)
+    assert max(syncs["adam", 2], syncs["adam", 12]) <= 1 / CHECK_EVERY
+    assert max(syncs["smooth", 2], syncs["smooth", 12]) <= 1

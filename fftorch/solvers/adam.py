@@ -6,7 +6,7 @@ import torch
 
 from fftorch._rows import rowamax
 from fftorch.graph import Graph
-from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, non_negative, positive_int
+from fftorch.solvers._common import check_inputs, check_params, evaluate, non_negative, positive_int
 from fftorch.solvers.base import GRAD, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
@@ -14,6 +14,10 @@ __all__ = ["adam", "ADAM_PARAMS"]
 
 #: Parameters of :func:`adam` and their defaults.
 ADAM_PARAMS = dict(lr=0.01, iters=2000)
+#: torch.optim.Adam's default betas and eps.
+BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
+#: Iterations between the checks whether every seed has stopped (each check reads one value).
+CHECK_EVERY = 16
 
 
 def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -27,8 +31,11 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
 
     Each iteration evaluates the energy and gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded
-    and no longer changes, their rows are not evaluated again) and takes one Adam step on the
-    others; after ``iters`` steps the rest stop with ``max_iter``. A seed whose energy or gradient
+    as it is) and takes one Adam step; after ``iters`` steps the rest stop with ``max_iter``. The
+    step is torch.optim.Adam's arithmetic written out (the same bits, tested), with the step count
+    a Python number, and every row stays in the batch: the loop has fixed shapes and reads one
+    value from the device every :data:`CHECK_EVERY` iterations (whether every seed has stopped),
+    which is what a GPU needs. A stopped row keeps stepping, unrecorded, until that check. A seed whose energy or gradient
     becomes non-finite stops with ``non_finite``. With a constant step, Adam hovers near a
     minimum at a distance set by ``lr`` rather than converging to 1e-7, so ``max_iter`` is the usual
     outcome; ``grad_norm`` says how close it got.
@@ -53,32 +60,31 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     iters = positive_int("adam", "iters", p["iters"])
     objective, _ = field_objective(graph)
     b, dev = x0.shape[0], x0.device
-    out = Outputs(x0)
-    x = x0.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([x], lr=lr, foreach=False)
-    active = torch.ones(b, dtype=torch.bool, device=dev)
-    grad = torch.zeros_like(x0)
-    for k in range(iters + 1):  # loop over iterations, vectorised over seeds
-        idx = torch.nonzero(active).reshape(-1)  # one host sync per iteration
-        if idx.numel() == 0:
-            break
-        xa = x.detach().index_select(0, idx)
-        f, g = evaluate(objective, xa)
+    i64 = dict(dtype=torch.int64, device=dev)
+    x = x0.detach().clone()
+    exp_avg, exp_avg_sq = torch.zeros_like(x), torch.zeros_like(x)
+    out_x, out_f = x.clone(), torch.zeros(b, dtype=torch.float64, device=dev)
+    out_g = torch.zeros(b, dtype=torch.float64, device=dev)
+    out_k = torch.zeros(b, **i64)
+    out_status = torch.full((b,), RUNNING, **i64)
+    for k in range(iters + 1):  # loop over iterations, vectorised over seeds: fixed shapes, no host sync
+        f, g = evaluate(objective, x)
         gmax = rowamax(g)
-        status = torch.where(gmax <= options.tolerance_grad, GRAD, RUNNING)
-        if k == iters:
-            status = torch.where(status == RUNNING, MAX_ITER, status)
+        status = torch.where(gmax <= options.tolerance_grad, GRAD, MAX_ITER if k == iters else RUNNING)
         status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
-        stop = status != RUNNING
-        if bool(stop.any()):
-            s = torch.nonzero(stop).reshape(-1)
-            out.write(idx[s], xa[s], f[s], gmax[s], torch.full_like(s, k), torch.full_like(s, k + 1), status[s])
-            active[idx[s]] = False
-            idx, g = idx[~stop], g[~stop]
-        if k == iters or idx.numel() == 0:
-            break
-        grad.zero_()
-        grad.index_copy_(0, idx, g)  # stopped rows get a zero gradient; their output is already written
-        x.grad = grad
-        opt.step()
-    return out.result()
+        stop = (status != RUNNING) & (out_status == RUNNING)  # stopping now: record this point
+        out_x = torch.where(stop[:, None], x, out_x)
+        out_f, out_g = torch.where(stop, f, out_f), torch.where(stop, gmax, out_g)
+        out_k = torch.where(stop, k, out_k)
+        out_status = torch.where(stop, status, out_status)
+        if k == iters or (k % CHECK_EVERY == CHECK_EVERY - 1 and not bool((out_status == RUNNING).any())):
+            break  # the one host sync: every CHECK_EVERY iterations
+        # torch.optim.Adam's step (_single_tensor_adam, betas (0.9, 0.999), eps 1e-8), the same
+        # arithmetic, with the step count a Python number; stopped rows step on, unrecorded
+        step = float(k + 1)
+        exp_avg.lerp_(g, 1 - BETA1)
+        exp_avg_sq.mul_(BETA2).addcmul_(g, g, value=1 - BETA2)
+        bias2_sqrt = (1 - BETA2**step) ** 0.5
+        denom = (exp_avg_sq.sqrt() / bias2_sqrt).add_(EPS)
+        x.addcdiv_(exp_avg, denom, value=-(lr / (1 - BETA1**step)))
+    return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_g, nit=out_k, nfev=out_k + 1, status=out_status)
