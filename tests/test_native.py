@@ -10,6 +10,7 @@ Core tests use the shipped models; the meshes of ``../shared`` add a layer where
 """
 
 import ctypes
+import dataclasses
 import functools
 import json
 import os
@@ -362,7 +363,7 @@ def test_solve_backends():
     assert torch.equal(solve(g, "lbfgs", "random", range(3), options, backend="native", threads=1).theta, nat.theta)
     with pytest.raises(ValueError, match='Invalid backend "gpu"'):
         solve(g, backend="gpu")
-    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" only'):
+    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" only'):
         solve(g, "dedicated", backend="native")
     with pytest.raises(ValueError, match='backend "native" supports float64 and float32'):
         solve(g.to(dtype=torch.float16), "lbfgs", "random", [0], backend="native")
@@ -820,3 +821,18 @@ def test_solve_native_refuses_chunk_size_zero():
     g = graph("duck_coarse", "dual")
     with pytest.raises(ValueError, match="chunk_size"):
         solve(g, "lbfgs", "random", range(2), backend="native", chunk_size=0)
+
+
+def test_gd_runs_natively():
+    """gd has the native backend too: lbfgs_field with history 0, which follows the torch path's gd
+    (same counters, iterates within 1e-10); auto picks it on the CPU."""
+    g = graph("duck_coarse", "dual")
+    options = LBFGSOptions(max_iter=20, max_eval=200)
+    nat = solve(g, "gd", "random", range(3), options, backend="native")
+    tor = solve(g, "gd", "random", range(3), options, backend="torch")
+    assert nat.backend == "native" and tor.backend == "torch" and solve(g, "gd", "random", range(3), options).backend == "native"
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    direct = _native.lbfgs_field(g, x0, dataclasses.replace(options, history_size=0))
+    assert torch.equal(nat.theta[:, g.free_index], direct.x)
+    assert nat.status == tor.status and torch.equal(nat.iterations, tor.iterations) and torch.equal(nat.evaluations, tor.evaluations)
+    assert (nat.theta - tor.theta).abs().max() < 1e-10

@@ -55,7 +55,7 @@ def test_registry_entries_are_read_only_and_documented():
         with pytest.raises(TypeError):
             s.defaults["bogus"] = 1  # a read-only view
     assert not SOLVERS["dedicated"].seeded and all(s.seeded for n, s in SOLVERS.items() if n != "dedicated")
-    assert [n for n, s in SOLVERS.items() if s.native is not None] == ["lbfgs"]
+    assert [n for n, s in SOLVERS.items() if s.native is not None] == ["lbfgs", "gd"]
 
 
 # -- solve runs every name, with the same result as the function called directly ------------------
@@ -107,7 +107,7 @@ def test_solve_parameters_and_backends_are_checked():
         solve(g, "dedicated", mode="x")
     with pytest.raises(ValueError, match=r"^lbfgs: unknown parameter\(s\) 'lr'; allowed: none$"):  # chunk_size, progress: solve's keywords
         solve(g, "lbfgs", backend="torch", lr=0.1)
-    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" only, got method "adam"'):
+    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" only, got method "adam"'):
         solve(g, "adam", backend="native")
     with pytest.raises(ValueError, match='Invalid backend "gpu"'):
         solve(g, "adam", backend="gpu")

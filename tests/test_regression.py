@@ -98,8 +98,9 @@ def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False)
 
 
 def _on_the_free_form(backend: str):
-    """Which rows ran on the torch path's L-BFGS: ``gd`` always (it has no native version), and
-    ``lbfgs`` with the torch backend."""
+    """Which rows moved by rounding: with the torch backend, ``lbfgs`` and ``gd`` (the per-node
+    objective); with the native one, ``gd``, which the reference ran on the torch path and which
+    has run natively since issue 13."""
     methods = ("lbfgs", "gd") if backend == "torch" else ("gd",)
     return lambda row: row["method"].split("[")[0] in methods
 
@@ -114,9 +115,9 @@ def test_sweep_rows_match_the_reference(backend, tmp_path, monkeypatch):
     assert main(SWEEP + ["--backend", backend, "--out", str(tmp_path / "s")]) == 0
     rows = _read(tmp_path / "s" / "runs.csv")
     _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"), _on_the_free_form(backend))
-    lbfgs = [r for r in rows if r["method"].split("[")[0] == "lbfgs"]  # each row records the backend it used
+    lbfgs = [r for r in rows if r["method"].split("[")[0] in ("lbfgs", "gd")]  # each row records the backend it used
     assert lbfgs and {r["backend"] for r in lbfgs} == {backend}
-    assert {r["backend"] for r in rows if r["method"].split("[")[0] != "lbfgs"} == {"none"}
+    assert {r["backend"] for r in rows if r["method"].split("[")[0] not in ("lbfgs", "gd")} == {"none"}
 
 
 def test_dedicated_rows_match_the_reference_anywhere(tmp_path):

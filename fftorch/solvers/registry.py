@@ -22,7 +22,8 @@ name                     method                                      params (def
 ``lbfgs``                batched per-seed L-BFGS (:func:`fftorch.     ``chunk_size="auto"``,        all
                          lbfgs`); also a native C backend            ``progress=False``
 ``gd``                   the same with history ``m = 0``: direction  ``chunk_size="auto"``,        all but ``history_size``
-                         ``-gamma g``, same line search and tests    ``progress=False``            (forced to 0)
+                         ``-gamma g``, same line search and tests;   ``progress=False``            (forced to 0)
+                         also on the native C backend
 ``torch-lbfgs``          ONE torch.optim.LBFGS over stacked seeds    ``stack=None`` (all seeds)    all
                          (couples them; ``docs/lbfgs.md`` section 2)
 ``torch-lbfgs-seedwise`` torch.optim.LBFGS seed by seed (reference)  none                          all
@@ -106,7 +107,7 @@ class Solver:
 SOLVERS: dict[str, Solver] = {
     "dedicated": Solver(solve_dedicated, {}, "relaxed linear solve, normalised (no start, no seed)", seeded=False),
     "lbfgs": Solver(lbfgs_field, LBFGS_PARAMS, "batched L-BFGS with per-seed state (torch or native backend)", native=native.lbfgs_field),
-    "gd": Solver(gd, GD_PARAMS, "per-seed L-BFGS with history 0: scaled gradient descent, strong Wolfe"),
+    "gd": Solver(gd, GD_PARAMS, "per-seed L-BFGS with history 0: scaled gradient descent, strong Wolfe (torch or native backend)", native=native.gd_field),
     "torch-lbfgs": Solver(torch_lbfgs_field, TORCH_LBFGS_PARAMS, "ONE torch.optim.LBFGS over the stacked seeds (couples them)"),
     "torch-lbfgs-seedwise": Solver(torch_lbfgs_seedwise_field, SEEDWISE_PARAMS, "torch.optim.LBFGS seed by seed (the reference)"),
     "adam": Solver(adam, ADAM_PARAMS, "torch.optim.Adam on the stacked seeds (exact per seed)"),

@@ -38,6 +38,7 @@ import ctypes
 import sys
 import threading
 import weakref
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -66,6 +67,7 @@ __all__ = [
     "build_log",
     "library_path",
     "lbfgs_field",
+    "gd_field",
     "energy_and_grad_free",
     "DTYPES",
 ]
@@ -356,6 +358,15 @@ def lbfgs_field(
     if rc != 0:
         raise RuntimeError(f"native L-BFGS failed with code {rc}")
     return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_gnorm, nit=out_nit, nfev=out_nfev, status=out_status)
+
+
+def gd_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **kwargs) -> OptimizeResult:
+    """Gradient descent with L-BFGS's line search, in C: :func:`lbfgs_field` with history 0, which
+    is what :func:`fftorch.solvers.lbfgs.gd` runs on the torch path (the same algorithm; the two
+    differ by rounding). ``kwargs`` as :func:`lbfgs_field`'s."""
+    options = LBFGSOptions() if options is None else options
+    kwargs.setdefault("desc", "gd")
+    return lbfgs_field(graph, x0, replace(options, history_size=0), **kwargs)
 
 
 def _call_interruptible(fn, args, counter, cancel, total: int, desc: str | None) -> int:
