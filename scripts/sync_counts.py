@@ -3,7 +3,7 @@ measure), counted on the CPU with fftorch.solvers._sync.OpCounter.
 
     python scripts/sync_counts.py [--mesh duck_coarse] [--graph dual] [--batches 4,16]
 
-A solver is GPU-ready by this measure when it makes at most one sync per iteration and its ops
+The torch path throughout (lbfgs and gd with backend torch). A solver is GPU-ready by this measure when it makes at most one sync per iteration and its ops
 per iteration do not grow with B. Iterations are the largest per-seed count (the loop's length).
 """
 
@@ -31,7 +31,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for name, params in SOLVERS:
         for b in batches:
-            kw = {"backend": "torch"} if name == "lbfgs" else {}
+            kw = {"backend": "torch"} if name in ("lbfgs", "gd") else {}
             with OpCounter() as c:
                 r = fftorch.solve(g, name, "random", seeds=range(b), options=LBFGSOptions(max_iter=30), **kw, **params)
             it = max(int(r.iterations.max()), 1)
