@@ -64,3 +64,21 @@ def test_adam_and_smooth_are_gpu_ready():
         assert ops[name, 2] == ops[name, 12], (name, ops)
     assert max(syncs["adam", 2], syncs["adam", 12]) <= 1 / CHECK_EVERY
     assert max(syncs["smooth", 2], syncs["smooth", 12]) <= 1
+
+
+def test_gpu_benchmark_is_ready_to_run(tmp_path):
+    """scripts/bench_gpu.py, which a session lent a GPU runs as is, runs end to end here in its
+    --quick form on the CPU and prints one table row per configuration; asking for CUDA where
+    there is none is one error line."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_gpu.py"
+    p = subprocess.run([sys.executable, str(script), "--device", "cpu", "--quick"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    rows = [line for line in p.stdout.splitlines() if line.startswith("| primal") or line.startswith("| dual")]
+    assert len(rows) == 2 * 2 * 2  # graphs x dtypes x batches
+    if not torch.cuda.is_available():
+        p = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True)
+        assert p.returncode == 1 and p.stderr.strip().startswith("error: --device cuda") and p.stderr.count("\n") == 1
