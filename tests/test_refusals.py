@@ -26,6 +26,7 @@ from fftorch.solvers.base import MemoryLimitError
 from fftorch.solvers.dedicated import solve_dedicated
 from fftorch.solvers import dispatch
 from fftorch.solvers.dispatch import _native_plan
+from fftorch.solvers.lbfgs import LBFGS_FORM
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import SOLVERS
 from fftorch.solvers.scipy_lbfgsb import scipy_lbfgsb, scipy_lbfgsb_runs
@@ -254,7 +255,7 @@ def test_history_cap_is_bitwise_identical_torch_path(duck):
 
 def test_huge_history_runs_as_max_iter(duck, monkeypatch):
     """``--history 100000000`` no longer allocates 1e8 slots: the run equals history = max_iter."""
-    objective, _ = field_objective(duck)
+    objective, _ = field_objective(duck, LBFGS_FORM)  # the torch path's form
     x0 = fftorch.initial_field(duck, "random", range(4))[:, duck.free_index]
     huge = fftorch.lbfgs(objective, x0, fftorch.LBFGSOptions(history_size=10**8, max_iter=6))
     assert_bitwise(huge, fftorch.lbfgs(objective, x0, fftorch.LBFGSOptions(history_size=6, max_iter=6)))
@@ -310,7 +311,7 @@ def test_solve_refuses_what_does_not_fit(duck, monkeypatch, method):
 
 
 def test_lbfgs_chunk_shrinks_to_fit_and_results_are_identical(duck, monkeypatch):
-    objective, _ = field_objective(duck)
+    objective, _ = field_objective(duck, LBFGS_FORM)  # the torch path's form
     x0 = fftorch.initial_field(duck, "random", range(10))[:, duck.free_index]
     options = fftorch.LBFGSOptions(max_iter=25)
     whole = fftorch.lbfgs(objective, x0, options, chunk_size=None)
