@@ -83,3 +83,17 @@ def test_graphs_without_free_or_fixed_nodes(kind):
 def test_unknown_form():
     with pytest.raises(ValueError, match='Invalid objective form "edges"'):
         field_objective(fftorch.build_graph(disk(3), "primal"), "edges")
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_torch_path_lbfgs_on_the_free_form_is_per_seed(kind):
+    """The torch path's L-BFGS (which evaluates the per-node form): a seed alone, in a batch, in
+    any working set and in any order gives bitwise the same run."""
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), kind)
+    options = fftorch.LBFGSOptions(max_iter=40)
+    batch = fftorch.solve(g, "lbfgs", "random", seeds=range(6), options=options, backend="torch", chunk_size=None)
+    for k in (0, 3, 5):
+        alone = fftorch.solve(g, "lbfgs", "random", seeds=[k], options=options, backend="torch")
+        assert torch.equal(alone.theta[0], batch.theta[k]) and alone.iterations[0] == batch.iterations[k]
+    chunked = fftorch.solve(g, "lbfgs", "random", seeds=[5, 2, 0, 4, 1, 3], options=options, backend="torch", chunk_size=2)
+    assert torch.equal(chunked.theta, batch.theta[[5, 2, 0, 4, 1, 3]])
