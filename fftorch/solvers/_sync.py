@@ -10,6 +10,7 @@ can bound them without a GPU (issue 13's "GPU-ready by construction, checked on 
         fftorch.solve(graph, "lbfgs", "random", seeds=range(8), backend="torch")
     c.syncs      # Counter of the syncing ops by name
     c.ops        # every ATen op dispatched
+    c.bytes      # bytes of their tensor inputs and outputs (an estimate of the memory traffic)
 """
 
 from __future__ import annotations
@@ -35,6 +36,15 @@ SYNC_OPS = frozenset(
         "aten.unique_consecutive",
     }
 )
+
+
+def _nbytes(obj) -> int:
+    """Bytes of the tensors in ``obj`` (a tensor, or a tuple/list of them and other things)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, (tuple, list)) or hasattr(obj, "__iter__") and not isinstance(obj, (str, bytes, dict)):
+        return sum(_nbytes(o) for o in obj if isinstance(o, (torch.Tensor, tuple, list)))
+    return 0
 
 
 def _name(func) -> str:
@@ -63,6 +73,7 @@ class OpCounter(TorchDispatchMode):
         super().__init__()
         self.ops: Counter = Counter()
         self.syncs: Counter = Counter()
+        self.bytes = 0  # bytes of every op's tensor inputs and outputs: an estimate of memory traffic
 
     #: Tensor methods that read to the host without an ATen op on the CPU (``tolist`` reads the
     #: memory directly; ``cpu`` and ``numpy`` are no-ops there): counted where they are called.
@@ -96,7 +107,9 @@ class OpCounter(TorchDispatchMode):
         self.ops[name] += 1
         if _is_sync(name, args, kwargs):
             self.syncs[name] += 1
-        return func(*args, **kwargs)
+        out = func(*args, **kwargs)
+        self.bytes += _nbytes(args) + _nbytes(kwargs.values()) + _nbytes(out)
+        return out
 
     @property
     def n_ops(self) -> int:
