@@ -13,8 +13,9 @@ def test_counts_each_kind_of_sync_and_only_those():
         y = (x * 2 + 1).sum()  # no sync: three ops
     assert c.n_syncs == 0 and c.n_ops >= 3
     with OpCounter() as c:
-        x + 1  # reads 6 doubles, writes 6
-    assert c.bytes == 2 * 6 * 8
+        x + 1  # reads 6 floats, writes 6
+        x[:3]  # a view: no bytes
+    assert c.bytes == 2 * 6 * 4
     cases = [
         (lambda: y.item(), "aten._local_scalar_dense"),
         (lambda: bool(mask.any()), "aten._local_scalar_dense"),

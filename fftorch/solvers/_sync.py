@@ -38,9 +38,23 @@ SYNC_OPS = frozenset(
 )
 
 
+#: Ops that make a view (no data moves): their bytes are not counted.
+VIEW_OPS = frozenset(
+    f"aten.{n}"
+    for n in ("select", "slice", "view", "_unsafe_view", "permute", "expand", "as_strided", "t", "transpose", "unsqueeze",
+              "squeeze", "alias", "detach", "lift_fresh", "unbind", "split", "chunk", "narrow", "diagonal", "_reshape_alias",
+              "reshape", "unfold", "view_as_real", "view_as_complex", "_conj", "conj", "resolve_conj", "resolve_neg")
+)
+
+
 def _nbytes(obj) -> int:
-    """Bytes of the tensors in ``obj`` (a tensor, or a tuple/list of them and other things)."""
+    """Bytes of the tensors in ``obj`` (a tensor, or a tuple/list of them and other things); a
+    sparse tensor counts its stored values and indices."""
     if isinstance(obj, torch.Tensor):
+        if obj.layout == torch.sparse_csr:
+            return sum(t.numel() * t.element_size() for t in (obj.values(), obj.crow_indices(), obj.col_indices()))
+        if obj.is_sparse:
+            return obj._values().numel() * obj.element_size() + obj._indices().numel() * 8
         return obj.numel() * obj.element_size()
     if isinstance(obj, (tuple, list)) or hasattr(obj, "__iter__") and not isinstance(obj, (str, bytes, dict)):
         return sum(_nbytes(o) for o in obj if isinstance(o, (torch.Tensor, tuple, list)))
@@ -73,7 +87,7 @@ class OpCounter(TorchDispatchMode):
         super().__init__()
         self.ops: Counter = Counter()
         self.syncs: Counter = Counter()
-        self.bytes = 0  # bytes of every op's tensor inputs and outputs: an estimate of memory traffic
+        self.bytes = 0  # bytes of every op's tensor inputs and outputs, views left out: an estimate of memory traffic
 
     #: Tensor methods that read to the host without an ATen op on the CPU (``tolist`` reads the
     #: memory directly; ``cpu`` and ``numpy`` are no-ops there): counted where they are called.
@@ -108,7 +122,8 @@ class OpCounter(TorchDispatchMode):
         if _is_sync(name, args, kwargs):
             self.syncs[name] += 1
         out = func(*args, **kwargs)
-        self.bytes += _nbytes(args) + _nbytes(kwargs.values()) + _nbytes(out)
+        if name not in VIEW_OPS:
+            self.bytes += _nbytes(args) + _nbytes(kwargs.values()) + _nbytes(out)
         return out
 
     @property
