@@ -169,6 +169,8 @@ def test_yardstick_is_the_raw_dedicated_field_without_the_polished_run():
     assert two["numbers"]["yardstick"] == 6 and two["numbers"]["yardstick_run"] == "dedicated"
     assert "vs dedicated 6" in two["text"]
     assert {e["numbers"]["matches"] == [] for e in entries if e["observation"] == 1} == {True}  # fronts at 4/6 match raw 6/8 nowhere
+    four = next(e for e in entries if e["observation"] == 4)
+    assert "; dedicated +4;" in four["text"] and "polished" not in four["text"]
 
 
 def test_observations_without_the_runs_are_not_measured():

@@ -277,6 +277,7 @@ def observations(rows) -> list[dict]:
                 start, final, y = one(mesh, graph, f"start:{variant}"), one(mesh, graph, f"lbfgs:{variant}"), yardstick(mesh, graph)
                 if start is None or final is None or y is None:
                     continue
+                y_name = "polished dedicated" if one(mesh, graph, "lbfgs:dedicated") else "dedicated"
                 holes = len(final["hole_turning"] or [])
                 kept = start["hole_turning"] == final["hole_turning"]
                 wrong = start["hole_turning"] != y["hole_turning"]
@@ -287,7 +288,7 @@ def observations(rows) -> list[dict]:
                 else:
                     text = (
                         f"turning {_turning(start['hole_turning'])} (start) -> {_turning(final['hole_turning'])}; "
-                        f"polished dedicated {_turning(y['hole_turning'])}; singularities {start['count']} -> {final['count']}"
+                        f"{y_name} {_turning(y['hole_turning'])}; singularities {start['count']} -> {final['count']}"
                         + ("" if wrong else " (the start already turns as the dedicated field: nothing to undo)")
                     )
                 entry(4, variant, mesh, graph, held, numbers, text)
