@@ -21,32 +21,21 @@ H100-class card) is the row nodes 50000, B 4096.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import fftorch
-from fftorch.mesh import generate_mesh, write_obj
+from _duck import duck_mesh
 
 CACHE = Path("results/bench_gpu")
-#: duck at edge length 0.0176 has 9,896 vertices; vertices scale as 1 / h^2
-REF_H, REF_V = 0.0176, 9896
 
 
 def duck_with_nodes(nodes: int, kind: str) -> Path:
     """The duck meshed so that its ``kind`` graph has about ``nodes`` nodes (dual: two triangles
-    per vertex), cached as an OBJ file."""
-    vertices = nodes if kind == "primal" else nodes // 2
-    h = REF_H * math.sqrt(REF_V / vertices)
-    path = CACHE / f"duck_{kind}_{nodes}.obj"
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        v, f = generate_mesh("duck", h)
-        write_obj(path, v, f)
-    return path
+    per vertex)."""
+    return duck_mesh(nodes if kind == "primal" else nodes // 2, CACHE)
 
 
 def run(graph, seeds: int, options, device) -> tuple[float, float, float | None]:

@@ -15,27 +15,17 @@ second run; bandwidth is that of a large tensor copy (read + write), the best of
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
 import torch
 
 import fftorch
-from fftorch.mesh import generate_mesh, write_obj
 from fftorch.solvers import lbfgs as lbfgs_module
 from fftorch.solvers._sync import OpCounter
+from _duck import duck_mesh
 
 CACHE = Path("results/bench_torch")
-REF_H, REF_V = 0.0176, 9896  # the duck at edge length 0.0176 has 9,896 vertices
-
-
-def duck(vertices: int) -> Path:
-    path = CACHE / f"duck_{vertices}.obj"
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_obj(path, *generate_mesh("duck", REF_H * math.sqrt(REF_V / vertices)))
-    return path
 
 
 def bandwidth() -> float:
@@ -96,7 +86,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=256)
     ap.add_argument("--max-iter", type=int, default=50)
     args = ap.parse_args()
-    mesh = fftorch.load_mesh(duck(args.vertices))
+    mesh = fftorch.load_mesh(duck_mesh(args.vertices, CACHE))
     bw = bandwidth()
     options = fftorch.LBFGSOptions(max_iter=args.max_iter)
     print(f"duck, {len(mesh.vertices)} vertices; {args.seeds} seeds, max_iter {args.max_iter}; float64, {torch.get_num_threads()} threads; copy bandwidth {bw / 1e9:.1f} GB/s")

@@ -60,10 +60,10 @@ def test_free_form_dtypes_and_devices(device, dtype):
     g = fftorch.build_graph(disk(4), "dual").to(device=device)
     x = fftorch.initial_field(g, "random", range(2))[:, g.free_index].to(device=device, dtype=dtype)
     e, grad = field_objective(g, "free")[0](x)
-    assert e.dtype == torch.float64 and grad.dtype == dtype and e.device.type == grad.device.type == torch.device(device).type
+    assert e.dtype == grad.dtype == dtype and e.device.type == grad.device.type == torch.device(device).type
     e64, g64 = field_objective(g, "gather")[0](x.double())
     tol = 1e-9 if dtype == torch.float64 else 2e-3
-    assert torch.allclose(e.cpu(), e64.cpu(), rtol=tol, atol=tol) and torch.allclose(grad.double().cpu(), g64.cpu(), rtol=tol, atol=tol * 10)
+    assert torch.allclose(e.double().cpu(), e64.cpu(), rtol=tol, atol=tol) and torch.allclose(grad.double().cpu(), g64.cpu(), rtol=tol, atol=tol * 10)
 
 
 @pytest.mark.parametrize("kind", ["primal", "dual"])

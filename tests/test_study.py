@@ -37,6 +37,10 @@ def test_history_study(small, tmp_path):
     ST.run_study("history", tmp_path / "h", seeds=3, meshes=(small,), log=lambda *a: None)
     text = _check_report(tmp_path / "h", "history", 2)  # one paragraph per graph
     rows = S.read_rows(tmp_path / "h" / "sweep")
+    line = next(l for l in text.splitlines() if l.startswith("Solving time per run"))
+    for run, t in ST.solving_seconds(json.loads((tmp_path / "h" / "summary.json").read_text())).items():  # each run's rows, summed
+        want = sum(r["seconds"] for r in rows if r["method"] + (f":{r['init']}" if r["init"] else "") == run)
+        assert t == pytest.approx(want, rel=1e-9, abs=1e-9) and f"{run} {t:.2f} s" in line
     assert {r["method"] for r in rows} == {"dedicated", "gd"} | {f"lbfgs[m={m}]" for m in ST.HISTORY_SIZES}
     # the table's numbers are the rows' means
     g = [r["n_singularities"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs[m=5]"]

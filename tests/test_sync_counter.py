@@ -9,6 +9,7 @@ from fftorch.solvers._sync import OpCounter
 def test_counts_each_kind_of_sync_and_only_those():
     x = torch.arange(6.0)
     mask = x > 2
+    originals = {name: getattr(torch.Tensor, name) for name in OpCounter.HOST_METHODS}
     with OpCounter() as c:
         y = (x * 2 + 1).sum()  # no sync: three ops
     assert c.n_syncs == 0 and c.n_ops >= 3
@@ -37,6 +38,7 @@ def test_counts_each_kind_of_sync_and_only_those():
         x[torch.tensor([0, 2])]
     assert c.n_syncs == 0, c.syncs
     assert torch.Tensor.tolist is not None and x.tolist() == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]  # methods restored
+    assert all(getattr(torch.Tensor, name) is method for name, method in originals.items())
 
 
 def _marginal(name, b, lo, hi, **params):

@@ -142,8 +142,13 @@ def observations(rows) -> list[dict]:
         return None if not g else _field(g[0])
 
     def yardstick(mesh, graph):
-        """The polished dedicated field where it was run, else the raw one (or None)."""
-        return one(mesh, graph, "lbfgs:dedicated") or one(mesh, graph, "dedicated")
+        """The polished dedicated field where it was run, else the raw one (or None), with its
+        ``name``."""
+        polished = one(mesh, graph, "lbfgs:dedicated")
+        if polished is not None:
+            return {**polished, "name": "polished dedicated"}
+        raw = one(mesh, graph, "dedicated")
+        return None if raw is None else {**raw, "name": "dedicated"}
 
     out = []
 
@@ -173,38 +178,39 @@ def observations(rows) -> list[dict]:
                 entry(1, variant, mesh, graph, bool(matches), numbers, text)
 
     # 2. and 3. random starts: one Holm family of tests
-    tests = []  # (entry index, key in numbers, raw p)
+    tests = []  # (entry index, key in numbers of its raw p)
 
     def excess(mesh, graph):
-        """The random starts' counts minus the yardstick's, and the yardstick (named)."""
+        """The random starts' counts minus the yardstick's, and the yardstick."""
         g, y = groups.get((mesh, graph, "lbfgs", "random")), yardstick(mesh, graph)
         if not g or y is None:
             return None, None
-        name = "polished dedicated" if one(mesh, graph, "lbfgs:dedicated") else "dedicated"
-        return _counts(g) - y["count"], {**y, "name": name}
+        return _counts(g) - y["count"], y
+
+    def random_case(mesh, graph, x, y, seed):
+        """The numbers and text that observations 2 and 3 share for one mesh and graph."""
+        m = margin(y["count"])
+        lo, hi = bootstrap_mean_ci(x, rng=np.random.default_rng(seed))
+        numbers = {
+            "yardstick": y["count"],
+            "yardstick_run": y["name"],
+            "dedicated": (one(mesh, graph, "dedicated") or {}).get("count"),
+            "seeds": int(x.size),
+            "mean_excess": float(x.mean()),
+            "ci_excess": [lo, hi],
+            "margin": m,
+        }
+        text = f"random {x.mean() + y['count']:.2f} vs {y['name']} {y['count']} (excess {x.mean():+.2f} [{lo:+.2f}, {hi:+.2f}], margin {m:g})"
+        return numbers, text
 
     for mesh in meshes:
         x, y = excess(mesh, "primal")
         if x is None:
             continue
-        m = margin(y["count"])
-        lo, hi = bootstrap_mean_ci(x, rng=np.random.default_rng(2))
-        t = tost(x, np.zeros_like(x), margin=m)
-        numbers = {
-            "yardstick": y["count"],
-            "yardstick_run": y["name"],
-            "dedicated": (one(mesh, "primal", "dedicated") or {}).get("count"),
-            "seeds": int(x.size),
-            "mean_excess": float(x.mean()),
-            "ci_excess": [lo, hi],
-            "share_reaching": float(np.mean(x <= 0)),
-            "margin": m,
-            "p_close": t["p"],
-        }
-        text = (
-            f"random {x.mean() + y['count']:.2f} vs {y['name']} {y['count']} (excess {x.mean():+.2f} [{lo:+.2f}, {hi:+.2f}], "
-            f"margin {m:g}); {100 * numbers['share_reaching']:.0f}% of {x.size} seeds reach it"
-        )
+        numbers, text = random_case(mesh, "primal", x, y, 2)
+        numbers["share_reaching"] = float(np.mean(x <= 0))
+        numbers["p_close"] = tost(x, np.zeros_like(x), margin=numbers["margin"])["p"]
+        text += f"; {100 * numbers['share_reaching']:.0f}% of {x.size} seeds reach it"
         entry(2, "random", mesh, "primal", None, numbers, text)
         tests.append((len(out) - 1, "p_close"))
 
@@ -212,19 +218,8 @@ def observations(rows) -> list[dict]:
         x, y = excess(mesh, "dual")
         if x is None:
             continue
-        m = margin(y["count"])
-        lo, hi = bootstrap_mean_ci(x, rng=np.random.default_rng(3))
-        numbers = {
-            "yardstick": y["count"],
-            "yardstick_run": y["name"],
-            "dedicated": (one(mesh, "dual", "dedicated") or {}).get("count"),
-            "seeds": int(x.size),
-            "mean_excess": float(x.mean()),
-            "ci_excess": [lo, hi],
-            "margin": m,
-            "p_far": mean_test(x, m, alternative="greater"),
-        }
-        text = f"random {x.mean() + y['count']:.2f} vs {y['name']} {y['count']} (excess {x.mean():+.2f} [{lo:+.2f}, {hi:+.2f}], margin {m:g})"
+        numbers, text = random_case(mesh, "dual", x, y, 3)
+        numbers["p_far"] = mean_test(x, numbers["margin"], alternative="greater")
         xp, _ = excess(mesh, "primal")
         if xp is not None:
             dlo, dhi = bootstrap_diff_ci(x, xp, rng=np.random.default_rng(4))
@@ -257,18 +252,15 @@ def observations(rows) -> list[dict]:
         entry(3, "resolution", fine, "dual", None, numbers, text)
         tests.append((len(out) - 1, "p_grows"))
 
-    if tests:
+    if tests:  # an entry holds when every test it made survives Holm over the whole family
         adjusted = holm([out[i]["numbers"][k] for i, k in tests])
         for (i, k), p in zip(tests, adjusted):
             out[i]["numbers"][k + "_holm"] = float(p)
-        for e in out:
-            if e["observation"] not in (2, 3):
-                continue
-            n = e["numbers"]
-            keys = {"random": ["p_close"], "far": ["p_far", "p_worse_than_primal"], "resolution": ["p_grows"]}[e["variant"]]
-            held = all(n.get(k + "_holm", 1.0) < ALPHA for k in keys if k in n)
-            e["held"] = bool(held)
-            e["text"] += "; Holm p " + ", ".join(f"{n[k + '_holm']:.2g}" for k in keys if k in n)
+        for i in dict.fromkeys(i for i, _ in tests):
+            keys = [k + "_holm" for j, k in tests if j == i]
+            n = out[i]["numbers"]
+            out[i]["held"] = all(n[k] < ALPHA for k in keys)
+            out[i]["text"] += "; Holm p " + ", ".join(f"{n[k]:.2g}" for k in keys)
 
     # 4. the rotation around each hole
     for variant in ("zero", "front", "front-seq"):
@@ -277,7 +269,6 @@ def observations(rows) -> list[dict]:
                 start, final, y = one(mesh, graph, f"start:{variant}"), one(mesh, graph, f"lbfgs:{variant}"), yardstick(mesh, graph)
                 if start is None or final is None or y is None:
                     continue
-                y_name = "polished dedicated" if one(mesh, graph, "lbfgs:dedicated") else "dedicated"
                 holes = len(final["hole_turning"] or [])
                 kept = start["hole_turning"] == final["hole_turning"]
                 wrong = start["hole_turning"] != y["hole_turning"]
@@ -288,7 +279,7 @@ def observations(rows) -> list[dict]:
                 else:
                     text = (
                         f"turning {_turning(start['hole_turning'])} (start) -> {_turning(final['hole_turning'])}; "
-                        f"{y_name} {_turning(y['hole_turning'])}; singularities {start['count']} -> {final['count']}"
+                        f"{y['name']} {_turning(y['hole_turning'])}; singularities {start['count']} -> {final['count']}"
                         + ("" if wrong else " (the start already turns as the dedicated field: nothing to undo)")
                     )
                 entry(4, variant, mesh, graph, held, numbers, text)

@@ -13,8 +13,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from fftorch.experiments.observations import RUNS as OBSERVATION_RUNS
-from fftorch.experiments.observations import observations, verdict_summary
+from fftorch.experiments.observations import RUNS, observations, verdict_summary
 from fftorch.experiments.stats import summarize, summary_markdown, write_summary
 
 __all__ = ["MESHES", "RUNS", "reproduce", "observations", "report_markdown"]
@@ -38,7 +37,6 @@ MESHES = (
     "annulus070_coarse",
     "annulus070_fine",
 )
-RUNS = OBSERVATION_RUNS
 
 
 def _held(h) -> str:
@@ -66,11 +64,12 @@ def report_markdown(summary: dict, entries: list[dict], figures: dict, meta: dic
         "| # | observation | criterion | holds on |",
         "|---|---|---|---|",
     ]
-    for v in verdict_summary(entries):
+    verdicts = verdict_summary(entries)
+    for v in verdicts:
         na = f" ({v['not_applicable']} n/a)" if v["not_applicable"] else ""
         holds = f"{v['held']} of {v['cases']}{na}" if v["cases"] else f"not measured{na}"
         lines.append(f"| {v['observation']} ({v['variant']}) | {v['claim']} | {v['criterion']} | **{holds}** |")
-    for v in verdict_summary(entries):
+    for v in verdicts:
         mine = [e for e in entries if (e["observation"], e["variant"]) == (v["observation"], v["variant"])]
         if not mine:
             continue

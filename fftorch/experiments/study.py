@@ -484,6 +484,14 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
     return summary, body
 
 
+def solving_seconds(summary: dict) -> dict:
+    """``{run: seconds}``: the solve time of each run of a summary, summed over its meshes and graphs."""
+    out = {}
+    for g in summary["groups"]:
+        out[g["run"]] = out.get(g["run"], 0.0) + g["seconds_total"]
+    return out
+
+
 def run_study(
     name: str,
     out,
@@ -525,6 +533,10 @@ def run_study(
         "",
         f"{seeds} random seeds per run; {dtype} on {device}; this invocation took {seconds:.1f} s (a rerun resumes the sweep). "
         "Rows: `sweep/runs.csv`; statistics: `summary.json`; reproduce with `fftorch study " + name + "`.",
+        "",
+        "Solving time per run, all meshes and graphs (the rows' `seconds`): "
+        + ", ".join(f"{run} {t:.2f} s" for run, t in solving_seconds(summary).items())
+        + ".",
         "",
     ]
     report = out / "report.md"

@@ -56,8 +56,8 @@ def _nbytes(obj) -> int:
         if obj.is_sparse:
             return obj._values().numel() * obj.element_size() + obj._indices().numel() * 8
         return obj.numel() * obj.element_size()
-    if isinstance(obj, (tuple, list)) or hasattr(obj, "__iter__") and not isinstance(obj, (str, bytes, dict)):
-        return sum(_nbytes(o) for o in obj if isinstance(o, (torch.Tensor, tuple, list)))
+    if isinstance(obj, (tuple, list)):
+        return sum(_nbytes(o) for o in obj)
     return 0
 
 
@@ -70,9 +70,11 @@ def _is_sync(name: str, args, kwargs) -> bool:
         return True
     if name in ("aten.index", "aten.index_put_", "aten.index_put") and len(args) > 1:
         return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or ()))
-    if name in ("aten._to_copy", "aten.to", "aten.copy_"):
+    if name == "aten._to_copy":  # .cpu(), .to("cpu") of a device tensor
         dev = kwargs.get("device")
-        return dev is not None and torch.device(dev).type == "cpu" and isinstance(args[0], torch.Tensor) and args[0].device.type != "cpu"
+        return dev is not None and torch.device(dev).type == "cpu" and args[0].device.type != "cpu"
+    if name == "aten.copy_":  # cpu_tensor.copy_(device_tensor)
+        return args[0].device.type == "cpu" and isinstance(args[1], torch.Tensor) and args[1].device.type != "cpu"
     return False
 
 
@@ -123,7 +125,7 @@ class OpCounter(TorchDispatchMode):
             self.syncs[name] += 1
         out = func(*args, **kwargs)
         if name not in VIEW_OPS:
-            self.bytes += _nbytes(args) + _nbytes(kwargs.values()) + _nbytes(out)
+            self.bytes += _nbytes(args) + _nbytes(tuple(kwargs.values())) + _nbytes(out)
         return out
 
     @property

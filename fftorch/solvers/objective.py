@@ -115,4 +115,4 @@ class _FreeObjective:
         ac, as_ = sums[:w], sums[w:]
         e = rowsum(k - c * (ac + 2.0 * bc) - s * (as_ + 2.0 * bs)) + const
         grad = 8.0 * (s * (ac + bc) - c * (as_ + bs))
-        return e.to(torch.float64) if x.dtype != torch.float64 else e, grad
+        return e, grad

@@ -36,12 +36,11 @@ def start(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, *
     fun, grad = evaluate(objective, x)
     grad_norm = grad.abs().amax(1).double()
     i64 = dict(dtype=torch.int64, device=x.device)
-    status = torch.where(grad_norm <= options.tolerance_grad, torch.tensor(GRAD, **i64), torch.tensor(MAX_ITER, **i64))
     return OptimizeResult(
         x=x.clone(),
         fun=fun,
         grad_norm=grad_norm,
         nit=torch.zeros(x.shape[0], **i64),
         nfev=torch.ones(x.shape[0], **i64),
-        status=status,
+        status=torch.where(grad_norm <= options.tolerance_grad, GRAD, MAX_ITER),
     )
