@@ -17,7 +17,7 @@ import torch
 
 from fftorch._rows import rowamax, rowdot
 
-__all__ = ["C1", "C2", "LS_TOLERANCE_CHANGE", "cubic_interpolate", "strong_wolfe", "where_rows"]
+__all__ = ["C1", "C2", "LS_TOLERANCE_CHANGE", "Search", "cubic_interpolate", "strong_wolfe", "where_rows"]
 
 C1, C2 = 1e-4, 0.9  # strong Wolfe constants (torch.optim.LBFGS's)
 LS_TOLERANCE_CHANGE = 1e-9  # torch's line search uses its own default, not the optimizer's
@@ -57,7 +57,8 @@ def strong_wolfe(evaluate_rows, x, d, f, g, t, gtd, live, max_ls):
 
     The first trial is evaluated for all live rows at once. Rows whose first trial satisfies
     the strong Wolfe conditions (most of them, on the frame-field energy) are done; the others
-    continue in :func:`_wolfe_machine` on a compacted sub-batch.
+    continue on a compacted sub-batch, one :meth:`Search.round` and one evaluation of the rows
+    that need a trial point at a time.
     """
     dtype = x.dtype
     f_new, g_new = f.clone(), g.clone()
@@ -69,44 +70,97 @@ def strong_wolfe(evaluate_rows, x, d, f, g, t, gtd, live, max_ls):
     rest = torch.nonzero(live & ~done).reshape(-1)  # host sync
     if rest.numel():
         sel = lambda v: v.index_select(0, rest)  # noqa: E731
-        t_r, f_r, g_r, ev_r, fail_r = _wolfe_machine(
-            evaluate_rows, sel(x), sel(d), sel(f), sel(g), sel(gtd), sel(t), sel(max_ls), sel(f_new), sel(g_new), sel(gtd_new)
-        )
+        xr, dr, gr = sel(x), sel(d), sel(g)
+        search = Search(sel(f), gr, sel(gtd), sel(t), dr, sel(max_ls))
+        search.f_new, search.g_new, search.gtd_new = sel(f_new), sel(g_new), sel(gtd_new)
+        fresh = torch.ones(rest.numel(), dtype=torch.bool, device=x.device)
+        while True:
+            need = search.round(fresh, gr)
+            if evaluate_rows(need, xr + search.t.to(dtype)[:, None] * dr, search.f_new, search.g_new) == 0:
+                break
+            search.gtd_new = torch.where(need, rowdot(search.g_new, dr).double(), search.gtd_new)
+            search.ls_iter = search.ls_iter + need.to(torch.int64)
+            fresh = need
+        t_r, f_r, g_r, ev_r, fail_r = search.result()
         t = t.index_copy(0, rest, t_r)
         f_new = f_new.index_copy(0, rest, f_r)
         g_new = g_new.index_copy(0, rest, g_r)
-        evals = evals.index_add(0, rest, ev_r)
+        evals = evals.index_add(0, rest, ev_r - 1)  # the first trial is counted above
         failed = failed.index_copy(0, rest, fail_r)
     return t, f_new, g_new, evals, failed
 
 
-def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_new):
-    """torch.optim.lbfgs._strong_wolfe as a masked state machine over rows.
+class Search:
+    """One strong Wolfe line search per row: the locals of torch.optim.lbfgs._strong_wolfe as
+    ``[W]`` tensors (``[W, n]`` for gradients), advanced one round at a time by :meth:`round`.
 
-    Every row has evaluated its first trial ``t`` (``f_new, g_new, gtd_new``). Each round, rows take
-    their own branch (bracketing, then zoom); the rows that need a new trial point are evaluated
-    together. Returns ``(t, f, g, extra evaluations, failed)`` per row; ``failed`` marks rows whose
-    search ended on the start point (step 0: no trial was better).
+    A row's search starts at a point with energy ``f``, gradient ``g``, ``g.d = gtd`` and a first
+    trial step ``t``; the caller evaluates the trial ``x + t d`` into ``f_new, g_new, gtd_new`` and
+    calls :meth:`round` with the rows it evaluated. :func:`strong_wolfe` loops over rounds on a
+    compacted sub-batch; the fixed-shape schedule of :func:`fftorch.lbfgs` runs one round per
+    step on every row, with rows at different points of their searches (:meth:`restart` starts
+    new searches on some rows). Either way a row's arithmetic is the same.
     """
-    w, dt, dev = x.shape[0], x.dtype, x.device
-    n = x.shape[1]
-    f64 = dict(dtype=torch.float64, device=dev)
-    d_norm = rowamax(d)
-    f_new, g_new = f_new.clone(), g_new.clone()
-    evals = torch.zeros(w, dtype=torch.int64, device=dev)
-    ls_iter = torch.zeros(w, dtype=torch.int64, device=dev)
-    t_prev, f_prev, gtd_prev = torch.zeros(w, **f64), f.clone(), gtd.clone()
-    g_prev = g.clone()
-    br_t = torch.zeros(w, 2, **f64)  # bracket steps
-    br_f = torch.zeros(w, 2, **f64)
-    br_gtd = torch.zeros(w, 2, **f64)
-    br_g = torch.zeros(w, 2, n, dtype=dt, device=dev)
-    low = torch.zeros(w, dtype=torch.int64, device=dev)
-    phase = torch.full((w,), BRACKET, dtype=torch.int64, device=dev)
-    insuf = torch.zeros(w, dtype=torch.bool, device=dev)
-    fresh = torch.ones(w, dtype=torch.bool, device=dev)  # rows holding an unprocessed evaluation
-    ar = torch.arange(w, device=dev)
-    while True:
+
+    def __init__(self, f, g, gtd, t, d, max_ls):
+        w, n = g.shape
+        dev = g.device
+        f64 = dict(dtype=torch.float64, device=dev)
+        self.f, self.gtd, self.t, self.max_ls = f, gtd, t, max_ls
+        self.d_norm = rowamax(d)
+        self.f_new, self.g_new, self.gtd_new = f.clone(), g.clone(), gtd.clone()
+        self.ls_iter = torch.zeros(w, dtype=torch.int64, device=dev)  # evaluations after the first trial
+        self.t_prev, self.f_prev, self.gtd_prev, self.g_prev = torch.zeros(w, **f64), f, gtd, g
+        self.br_t = torch.zeros(w, 2, **f64)  # bracket steps
+        self.br_f = torch.zeros(w, 2, **f64)
+        self.br_gtd = torch.zeros(w, 2, **f64)
+        self.br_g = torch.zeros(w, 2, n, dtype=g.dtype, device=dev)
+        self.low = torch.zeros(w, dtype=torch.int64, device=dev)
+        self.phase = torch.full((w,), BRACKET, dtype=torch.int64, device=dev)
+        self.insuf = torch.zeros(w, dtype=torch.bool, device=dev)
+        self.quick = torch.zeros(w, dtype=torch.bool, device=dev)  # the first trial satisfied the conditions
+
+    FIELDS = ("f", "gtd", "t", "max_ls", "d_norm", "f_new", "g_new", "gtd_new", "ls_iter", "t_prev", "f_prev", "gtd_prev", "g_prev",
+              "br_t", "br_f", "br_gtd", "br_g", "low", "phase", "insuf", "quick")
+
+    def restart(self, rows, f, g, gtd, t, d, max_ls) -> None:
+        """Start a new search on the rows where ``rows [W]`` holds (the others keep theirs)."""
+        w = lambda new, old: torch.where(rows, new, old)  # noqa: E731
+        self.f, self.gtd, self.t, self.max_ls = w(f, self.f), w(gtd, self.gtd), w(t, self.t), w(max_ls, self.max_ls)
+        self.d_norm = w(rowamax(d), self.d_norm)
+        self.ls_iter = w(torch.zeros_like(self.ls_iter), self.ls_iter)
+        self.t_prev = w(torch.zeros_like(self.t_prev), self.t_prev)
+        self.f_prev, self.gtd_prev = w(f, self.f_prev), w(gtd, self.gtd_prev)
+        self.g_prev = where_rows(rows, g, self.g_prev)
+        self.phase = w(torch.full_like(self.phase, BRACKET), self.phase)
+        self.insuf = self.insuf & ~rows
+        self.quick = self.quick & ~rows
+
+    def select(self, keep: torch.Tensor) -> None:
+        """Keep the rows ``keep`` (indices), in that order."""
+        for name in self.FIELDS:
+            setattr(self, name, getattr(self, name).index_select(0, keep))
+
+    def result(self):
+        """``(t, f, g, evaluations, failed)`` of each row's search (meaningful once it finished):
+        the bracket's low end, the evaluations it made, and ``failed`` where the search went past
+        its first trial and ended on the start point (step 0: no trial was better)."""
+        ar = torch.arange(self.low.numel(), device=self.low.device)
+        t_out = self.br_t[ar, self.low]
+        return t_out, self.br_f[ar, self.low], self.br_g[ar, self.low], self.ls_iter + 1, ~self.quick & (t_out == 0)
+
+    def round(self, fresh: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """Take the rows where ``fresh`` holds an unprocessed evaluation of their trial through
+        one pass of torch's loop (bracketing, then zoom): each row ends its search (``phase``
+        FINISHED) or sets its next trial step ``t``. Returns the rows that need an evaluation at
+        ``x + t d``; the caller evaluates them and adds 1 to their ``ls_iter``. ``g [W, n]`` is the
+        gradient at each row's start point.
+        """
+        f, gtd, t, f_new, gtd_new = self.f, self.gtd, self.t, self.f_new, self.gtd_new
+        ls_iter, max_ls, t_prev, f_prev, gtd_prev, g_prev = self.ls_iter, self.max_ls, self.t_prev, self.f_prev, self.gtd_prev, self.g_prev
+        br_t, br_f, br_gtd, br_g, low, phase, insuf = self.br_t, self.br_f, self.br_gtd, self.br_g, self.low, self.phase, self.insuf
+        ar = torch.arange(t.numel(), device=t.device)
+
         # ---- bracketing phase, rows with a fresh evaluation ------------------------------------
         br = fresh & (phase == BRACKET)
         exhausted = br & (ls_iter >= max_ls)
@@ -116,6 +170,7 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         to_zoom_c = br & ~exhausted & ~armijo_fail & ~wolfe & (gtd_new >= 0)
         extrapolate = br & ~exhausted & ~armijo_fail & ~wolfe & ~to_zoom_c
         to_zoom = to_zoom_a | to_zoom_c
+        self.quick = self.quick | (wolfe & (ls_iter == 0))
         # bracket [t_prev, t] for zoom; [t] for Wolfe; [0, t] when exhausted
         set_pair = to_zoom | exhausted
         b0_t = torch.where(exhausted, torch.zeros_like(t), t_prev)
@@ -126,8 +181,8 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         br_gtd = torch.where(to_zoom[:, None], torch.stack([gtd_prev, gtd_new], 1), br_gtd)
         br_g = torch.where(
             set_pair[:, None, None],
-            torch.stack([b0_g, g_new], 1),
-            torch.where(wolfe[:, None, None], g_new[:, None, :].expand(-1, 2, -1), br_g),
+            torch.stack([b0_g, self.g_new], 1),
+            torch.where(wolfe[:, None, None], self.g_new[:, None, :].expand(-1, 2, -1), br_g),
         )
         low = torch.where(set_pair, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), torch.where(wolfe, 0, low))
         phase = torch.where(to_zoom, ZOOM, torch.where(wolfe | exhausted, FINISHED, phase))
@@ -137,7 +192,7 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         t_ext = cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
         t_prev = torch.where(extrapolate, t, t_prev)
         f_prev = torch.where(extrapolate, f_new, f_prev)
-        g_prev = where_rows(extrapolate, g_new, g_prev)
+        g_prev = where_rows(extrapolate, self.g_new, g_prev)
         gtd_prev = torch.where(extrapolate, gtd_new, gtd_prev)
         t = torch.where(extrapolate, t_ext, t)
 
@@ -156,13 +211,13 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         br_t = torch.where(from_low, br_t[ar, low][:, None], torch.where(from_trial, t[:, None], br_t))
         br_f = torch.where(from_low, br_f[ar, low][:, None], torch.where(from_trial, f_new[:, None], br_f))
         br_gtd = torch.where(from_low, br_gtd[ar, low][:, None], torch.where(from_trial, gtd_new[:, None], br_gtd))
-        br_g = torch.where(from_low[..., None], br_g[ar, low][:, None, :], torch.where(from_trial[..., None], g_new[:, None, :], br_g))
+        br_g = torch.where(from_low[..., None], br_g[ar, low][:, None, :], torch.where(from_trial[..., None], self.g_new[:, None, :], br_g))
         low = torch.where(worse, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), low)
         phase = torch.where(wolfe_z, FINISHED, phase)
 
         # ---- zoom loop head: next trial point or stop ------------------------------------------
         zoom = phase == ZOOM
-        stop = zoom & ((ls_iter >= max_ls) | ((br_t[:, 1] - br_t[:, 0]).abs() * d_norm < LS_TOLERANCE_CHANGE))
+        stop = zoom & ((ls_iter >= max_ls) | ((br_t[:, 1] - br_t[:, 0]).abs() * self.d_norm < LS_TOLERANCE_CHANGE))
         phase = torch.where(stop, FINISHED, phase)
         zoom = zoom & ~stop
         lo_t, hi_t = br_t.amin(dim=1), br_t.amax(dim=1)
@@ -175,13 +230,6 @@ def _wolfe_machine(evaluate_rows, x, d, f, g, gtd, t, max_ls, f_new, g_new, gtd_
         insuf = torch.where(zoom, near & ~jump, insuf)
         t = torch.where(zoom, t_z, t)
 
-        # ---- evaluate the rows that need a new trial point -------------------------------------
-        need = extrapolate | zoom
-        fresh = need
-        if evaluate_rows(need, x + t.to(dt)[:, None] * d, f_new, g_new) == 0:
-            break
-        gtd_new = torch.where(need, rowdot(g_new, d).double(), gtd_new)
-        evals = evals + need.to(torch.int64)
-        ls_iter = ls_iter + need.to(torch.int64)
-    t_out = br_t[ar, low]
-    return t_out, br_f[ar, low], br_g[ar, low], evals, t_out == 0  # failed: no better point than the start
+        self.t, self.t_prev, self.f_prev, self.gtd_prev, self.g_prev = t, t_prev, f_prev, gtd_prev, g_prev
+        self.br_t, self.br_f, self.br_gtd, self.br_g, self.low, self.phase, self.insuf = br_t, br_f, br_gtd, br_g, low, phase, insuf
+        return extrapolate | zoom
