@@ -3,7 +3,8 @@ measure), counted on the CPU with fftorch.solvers._sync.OpCounter.
 
     python scripts/sync_counts.py [--mesh duck_coarse] [--graph dual] [--batches 4,16]
 
-The torch path throughout (lbfgs and gd with backend torch). A solver is GPU-ready by this measure when it makes at most one sync per iteration and its ops
+The torch path throughout (lbfgs and gd with backend torch, on the CPU's compacted schedule and on
+the fixed-shape one a GPU runs, `schedule="masked"`). A solver is GPU-ready by this measure when it makes at most one sync per iteration and its ops
 per iteration do not grow with B. Iterations are the largest per-seed count (the loop's length).
 """
 
@@ -15,7 +16,15 @@ import fftorch
 from fftorch.solvers._sync import OpCounter
 from fftorch.solvers.base import LBFGSOptions
 
-SOLVERS = (("lbfgs", {}), ("gd", {}), ("adam", {"iters": 200}), ("smooth", {"iters": 200}), ("newton", {"max_iter": 20}))
+SOLVERS = (
+    ("lbfgs", {}),
+    ("lbfgs", {"schedule": "masked"}),
+    ("gd", {}),
+    ("gd", {"schedule": "masked"}),
+    ("adam", {"iters": 200}),
+    ("smooth", {"iters": 200}),
+    ("newton", {"max_iter": 20}),
+)
 
 
 def main() -> None:
@@ -36,7 +45,8 @@ def main() -> None:
                 r = fftorch.solve(g, name, "random", seeds=range(b), options=LBFGSOptions(max_iter=30), **kw, **params)
             it = max(int(r.iterations.max()), 1)
             top = ", ".join(f"{k} {v}" for k, v in c.syncs.most_common(3))
-            print(f"| {name} | {b} | {it} | {c.n_syncs / it:.1f} | {c.n_ops / it:.0f} | {top} |")
+            label = f"{name} ({params['schedule']})" if "schedule" in params else name
+            print(f"| {label} | {b} | {it} | {c.n_syncs / it:.1f} | {c.n_ops / it:.0f} | {top} |")
 
 
 if __name__ == "__main__":

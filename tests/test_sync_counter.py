@@ -1,6 +1,7 @@
 """The instrument of issue 13's GPU-readiness checks: OpCounter sees each kind of host sync on the
 CPU, and nothing else."""
 
+import pytest
 import torch
 
 from fftorch.solvers._sync import OpCounter
@@ -70,6 +71,41 @@ def test_adam_and_smooth_are_gpu_ready():
         assert ops[name, 2] == ops[name, 12], (name, ops)
     assert max(syncs["adam", 2], syncs["adam", 12]) <= 1 / CHECK_EVERY
     assert max(syncs["smooth", 2], syncs["smooth", 12]) <= 1
+
+
+@pytest.mark.parametrize("name", ["lbfgs", "gd"])
+def test_lbfgs_and_gd_are_gpu_ready_on_the_masked_schedule(name, monkeypatch):
+    """The schedule a GPU runs (``schedule="masked"``): no host sync inside a step, the same ATen
+    ops in every step whatever the batch, and one read per ``CHECK_EVERY`` steps, so at most one
+    sync per iteration counting the checks, admissions and write-outs (``lbfgs`` and ``gd`` on the
+    CPU's compacted schedule sync about 5 times per iteration: ``python scripts/sync_counts.py``)."""
+    import fftorch
+    from fftorch.solvers import lbfgs as lbfgs_module
+
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual")
+    options = fftorch.LBFGSOptions(max_iter=60)
+    per_step = {}
+    original = lbfgs_module._MaskedRun._step
+
+    def counted(run):
+        with OpCounter() as c:
+            original(run)
+        per_step[key].append((c.n_ops, c.n_syncs))
+
+    monkeypatch.setattr(lbfgs_module._MaskedRun, "_step", counted)
+    for b in (2, 12):
+        key = b
+        per_step[key] = []
+        fftorch.solve(g, name, "random", seeds=range(b), options=options, backend="torch", schedule="masked")
+    monkeypatch.setattr(lbfgs_module._MaskedRun, "_step", original)
+    short, long = per_step[2], per_step[12]
+    assert len(short) >= 60 and all(syncs == 0 for _, syncs in short + long)
+    assert [ops for ops, _ in short] == [ops for ops, _ in long[: len(short)]]  # ops per step do not grow with B
+    for b in (2, 12):
+        with OpCounter() as c:
+            res = fftorch.solve(g, name, "random", seeds=range(b), options=options, backend="torch", schedule="masked")
+        assert c.n_syncs <= int(res.iterations.sum()) / b, (b, c.syncs)  # per iteration of a seed: at most one
+        assert c.n_syncs <= 2 * len(long) / lbfgs_module.CHECK_EVERY + 20, (b, c.syncs)
 
 
 def test_gpu_benchmark_is_ready_to_run(tmp_path):

@@ -162,6 +162,19 @@ def solve(
         return _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress)
 
 
+def _torch_only(params: dict) -> dict:
+    """``params`` less the torch path's ``schedule`` (checked: the native backend has one schedule,
+    and results do not depend on it)."""
+    from fftorch.solvers.lbfgs import SCHEDULES
+
+    if "schedule" not in params:
+        return params
+    schedule = params["schedule"]
+    if not isinstance(schedule, str) or schedule not in SCHEDULES:
+        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    return {k: v for k, v in params.items() if k != "schedule"}
+
+
 def _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress) -> SolveResult:
     """:func:`solve` after its argument checks."""
     b = len(seed_list)
@@ -180,6 +193,7 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
         if solver.native is not None:
             used = "native" if _use_native(backend, graph, x0.dtype) else "torch"
         if used == "native":
+            params = _torch_only(params)
             native_options, threads = _native_plan(graph, x0, options, threads)
             res = solver.native(graph, x0, native_options, threads=threads, chunk_size=runtime.get("chunk_size", "auto"), progress=progress, **params)
         else:

@@ -47,11 +47,13 @@ from fftorch.solvers._common import (
     seeds_text,
 )
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
-from fftorch.solvers.line_search import strong_wolfe, where_rows
+from fftorch.solvers.line_search import Search, strong_wolfe, where_rows
 from fftorch.solvers.objective import field_objective
 
 __all__ = ["lbfgs", "auto_chunk_size", "lbfgs_field", "gd", "LBFGS_PARAMS", "GD_PARAMS"]
 
+#: Steps between the fixed-shape schedule's reads from the device (finished rows wait that long).
+CHECK_EVERY = 16
 CACHE_BYTES = 16 * 2**20  # history budget of the CPU working set (scripts/bench_lbfgs.py --section chunks)
 
 
@@ -74,6 +76,7 @@ def lbfgs(
     chunk_size: int | None | str = "auto",
     progress: bool = False,
     desc: str = "lbfgs",
+    schedule: str = "auto",
 ) -> OptimizeResult:
     """Minimise ``B`` independent problems with per-seed L-BFGS (``docs/lbfgs.md`` section 4).
 
@@ -94,6 +97,14 @@ def lbfgs(
             CPU and the whole batch on a GPU, ``None`` the whole batch. It shrinks to what fits in
             the memory available. Results do not depend on it.
         progress: show a tqdm bar (iterations, active seeds, best/median energy).
+        schedule: how rows are advanced; results do not depend on it (bitwise, tested).
+            ``"compact"``: all rows in flight take an iteration together, and the rows whose line
+            search needs more trials continue on a compacted sub-batch (the fewest evaluations
+            and passes: the CPU's choice). ``"masked"``: every step evaluates every row once at
+            whatever point of its iteration it is, with fixed shapes, and reads from the device
+            once every ``CHECK_EVERY`` steps (a GPU's choice: about 1/16 host synchronisation
+            per iteration, ATen operations per step independent of the batch). ``"auto"``:
+            compact on the CPU, masked elsewhere.
 
     Returns:
         :class:`~fftorch.solvers.base.OptimizeResult` with per-seed ``x, fun, grad_norm, nit, nfev, status``.
@@ -104,10 +115,13 @@ def lbfgs(
     """
     if not isinstance(x0, torch.Tensor) or x0.dim() != 2 or not x0.is_floating_point():
         raise ValueError(f"x0 must be a floating point tensor [B, n], got {getattr(x0, 'shape', type(x0))}")
-    return _minimise(objective, x0, check_options(options), chunk_size, progress, desc, 0)
+    return _minimise(objective, x0, check_options(options), chunk_size, progress, desc, 0, schedule)
 
 
-def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, progress: bool, desc: str, eval_bytes: int) -> OptimizeResult:
+SCHEDULES = ("auto", "compact", "masked")
+
+
+def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, progress: bool, desc: str, eval_bytes: int, schedule: str = "auto") -> OptimizeResult:
     """:func:`lbfgs` after its argument checks; ``eval_bytes`` is what one evaluation of the
     objective allocates per row (known for the frame-field energy, 0 for any other objective).
 
@@ -125,6 +139,10 @@ def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, pr
         raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
     if b == 0:
         raise ValueError("x0 must hold at least one seed")
+    if not isinstance(schedule, str) or schedule not in SCHEDULES:
+        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    if schedule == "auto":
+        schedule = "compact" if x0.device.type == "cpu" else "masked"
     capacity = b if chunk_size is None else min(b, chunk_size)
     per_row = lbfgs_row_bytes(n, m, itemsize) + eval_bytes
     outputs = b * (n * itemsize + 5 * 8)
@@ -132,7 +150,7 @@ def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, pr
     bar = _Progress(b, desc) if progress else None
     try:
         with memory_guard(desc):
-            return _Run(objective, x0, options, capacity, bar).result()
+            return (_Run if schedule == "compact" else _MaskedRun)(objective, x0, options, capacity, bar).result()
     finally:
         if bar is not None:
             bar.close()
@@ -275,6 +293,7 @@ class _Run:
                 getattr(self, name).index_fill_(0, use, value)
             self.head.index_fill_(0, use, self.head0 if self.uniform else 0)
             self.d.index_fill_(0, use, 0)
+            self._admitted(use)
             # torch.optim.LBFGS returns at once when the start is already optimal
             gmax = rowamax(g)
             status = torch.where(gmax <= self.opt.tolerance_grad, GRAD, RUNNING)
@@ -298,6 +317,9 @@ class _Run:
             self.out_nfev.index_copy_(0, rows, self.nfev[idx])
             self.out_status.index_copy_(0, rows, status[idx])
         return idx
+
+    def _admitted(self, use: torch.Tensor) -> None:
+        """Hook: the rows ``use`` now hold new seeds (their state above is set)."""
 
     def _drop(self, slots: torch.Tensor) -> None:
         """Remove physical rows (the queue is empty): the working set shrinks."""
@@ -324,26 +346,37 @@ class _Run:
             x=self.out_x, fun=self.out_f, grad_norm=self.out_gnorm, nit=self.out_nit, nfev=self.out_nfev, status=self.out_status
         )
 
-    def _direction(self) -> None:
+    def _direction(self, start: torch.Tensor | None = None) -> None:
         """Pair update and L-BFGS direction per row (``-g`` on a row's first iteration).
 
         With ``m = 0`` no pair is stored: the direction is ``-gamma g``, with ``gamma = s.y / y.y``
         of the last pair that passed the acceptance test (1 before the first), i.e. gradient
         descent with L-BFGS's scaling, first step and line search.
+
+        ``start [W]``: only these rows begin an iteration (the fixed-shape schedule, which reads
+        no count from the device: the recursion runs to ``self.kbound`` with per-row positions);
+        the others keep their history and direction. ``None``: every row does.
         """
         m = self.m
         y = self.g - self.prev_g  # [W, n]
         s = self.d * self.t.to(self.dtype)[:, None]  # [W, n]
         ys = rowdot(y, s)  # [W]
         accept = (ys > 1e-10) & ~self.first
+        if start is not None:
+            accept = accept & start
         gamma_new = ys / rowdot(y, y)
+        keep = (lambda new, old: new) if start is None else (lambda new, old: where_rows(start, new, old))  # noqa: E731
         if m == 0:  # the two-loop recursion with no pair: r = q * gamma, q = -g
             self.gamma = torch.where(accept, gamma_new, self.gamma)
-            self.d = -self.g * self.gamma[:, None]
+            self.d = keep(-self.g * self.gamma[:, None], self.d)
             return
         step = accept.to(torch.int64)
         count = torch.clamp(self.count + step, max=m)
-        fast, kmin, kmax = torch.stack([(accept | self.first).all().to(torch.int64), count.min(), count.max()]).tolist()
+        if start is None:
+            fast, kmin, kmax = torch.stack([(accept | self.first).all().to(torch.int64), count.min(), count.max()]).tolist()
+        else:
+            self.kbound = min(m, self.kbound + 1)
+            fast, kmin, kmax = False, 0, self.kbound
         if self.uniform and fast:  # every row that had a pair to store stored it: shared slot
             slot = self.head0
             self.S[slot] = s
@@ -361,13 +394,15 @@ class _Run:
             self.uniform = False
         self.gamma = torch.where(accept, gamma_new, self.gamma)
         self.count = count
-        self.d = self._two_loop(-self.g, kmin, kmax)
+        self.d = keep(self._two_loop(-self.g, kmin, kmax), self.d)
 
     def _two_loop(self, q: torch.Tensor, kmin: int, kmax: int) -> torch.Tensor:
         """``H q`` for each row with its own history (newest pair first, then back).
 
-        Rows with fewer than ``k + 1`` pairs leave ``q``/``r`` unchanged at position ``k``; a row with
-        no pair returns ``q * 1``, i.e. ``-g`` on its first iteration.
+        Positions ``k < kmin`` hold a pair on every row; from ``kmin`` on, a row with fewer than
+        ``k + 1`` pairs takes the position with coefficient 0, which leaves ``q``/``r`` unchanged
+        (the stored pairs are finite; only a zero's sign may differ). A row with no pair returns
+        ``q * gamma``, i.e. ``-g`` on its first iteration.
         """
         m = self.m
         ar = torch.arange(self.rows.numel(), device=self.device)
@@ -383,14 +418,16 @@ class _Run:
         al = []
         for s_k, y_k, rho_k, valid in pairs:
             a_k = rowdot(s_k, q) * rho_k
-            q_new = torch.addcmul(q, a_k[:, None], y_k, value=-1)  # fused; both paths use it
-            q = q_new if valid is None else where_rows(valid, q_new, q)
+            if valid is not None:
+                a_k = torch.where(valid, a_k, 0.0)
+            q = torch.addcmul(q, a_k[:, None], y_k, value=-1)
             al.append(a_k)
         r = q * self.gamma[:, None]
         for (s_k, y_k, rho_k, valid), a_k in zip(reversed(pairs), reversed(al)):
-            be = rowdot(y_k, r) * rho_k
-            r_new = torch.addcmul(r, (a_k - be)[:, None], s_k)
-            r = r_new if valid is None else where_rows(valid, r_new, r)
+            c_k = a_k - rowdot(y_k, r) * rho_k
+            if valid is not None:
+                c_k = torch.where(valid, c_k, 0.0)
+            r = torch.addcmul(r, c_k[:, None], s_k)
         return r
 
     def _iterate(self) -> torch.Tensor:
@@ -446,6 +483,125 @@ class _Run:
         return torch.where(finite, status, NON_FINITE)
 
 
+class _MaskedRun(_Run):
+    """The fixed-shape schedule: every step evaluates every row once, whatever point of its
+    iteration the row is at, and reads nothing from the device but once every ``CHECK_EVERY``
+    steps (for GPUs, where each read is a synchronisation).
+
+    A step (:meth:`_step`): the rows that begin an iteration compute their direction and first
+    trial step and start a line search (:meth:`Search.restart`); every row's trial is evaluated;
+    one :meth:`Search.round` per row either ends its search, and with it the iteration (the step
+    is applied, the stopping tests run), or sets its next trial. A row that finished waits, with
+    its state frozen, for the next check, which writes it out, admits queued seeds into free rows
+    and drops the rows left empty. Each row's arithmetic is :class:`_Run`'s, so the runs are
+    bitwise the same as the compacted schedule's.
+    """
+
+    STATE = _Run.STATE + ("status", "start")
+
+    def __init__(self, *args):
+        self.status = self.start = None  # set per admitted row by _admitted
+        self.search = None
+        super().__init__(*args)
+        self.uniform = False  # rows begin iterations at different steps: per-row history positions
+        self.kbound = 0  # an upper bound of count (it grows by at most one per step), known on the host
+
+    def _admitted(self, use: torch.Tensor) -> None:
+        w = self.rows.numel()
+        if self.status is None or self.status.numel() != w:
+            self.status = torch.full((w,), RUNNING, dtype=torch.int64, device=self.device)
+            self.start = torch.ones(w, dtype=torch.bool, device=self.device)
+        self.status.index_fill_(0, use, RUNNING)
+        self.start.index_fill_(0, use, True)
+
+    def _drop(self, slots: torch.Tensor) -> None:
+        keep = torch.ones(self.rows.numel(), dtype=torch.bool, device=self.device)
+        keep[slots] = False
+        super()._drop(slots)
+        if self.search is not None:
+            self.search.select(torch.nonzero(keep).reshape(-1))
+
+    def result(self) -> OptimizeResult:
+        w = self.rows.numel()
+        z = torch.zeros(w, dtype=torch.float64, device=self.device)
+        self.search = Search(z, self.g, z, z, self.d, torch.zeros(w, dtype=torch.int64, device=self.device))
+        steps = 0
+        while self.rows.numel():
+            self._step()
+            steps += 1
+            if steps % CHECK_EVERY == 0:
+                self._check()
+        return OptimizeResult(
+            x=self.out_x, fun=self.out_f, grad_norm=self.out_gnorm, nit=self.out_nit, nfev=self.out_nfev, status=self.out_status
+        )
+
+    def _check(self) -> None:
+        """The one read from the device: write out finished rows, refill them from the queue."""
+        done, cmax = torch.stack([(self.status != RUNNING).sum(), self.count.max()]).tolist()
+        self.kbound = min(self.kbound, cmax)
+        if done:
+            free = self._finish(self.status)
+            self._admit(free)
+
+    def _step(self) -> None:
+        opt = self.opt
+        start = self.start
+        # -- rows that begin an iteration: direction, first trial step, a new line search
+        self.nit = self.nit + start.to(torch.int64)
+        self._direction(start)
+        self.prev_g = self.g  # rows that do not begin one kept g since they began theirs
+        self.prev_f = self.f
+        inv = 1.0 / rowsum(self.g.abs()).double()
+        t_first = torch.where(inv < 1.0, inv, torch.ones_like(inv)) * opt.lr
+        t0 = torch.where(self.first, t_first, torch.full_like(t_first, float(opt.lr)))
+        self.first = self.first & ~start
+        gtd = rowdot(self.g, self.d).double()
+        no_descent = start & (gtd > -opt.tolerance_change)
+        self.status = torch.where(no_descent, CHANGE, self.status)
+        begin = start & ~no_descent
+        search = self.search
+        search.restart(begin, self.f, self.g, gtd, t0, self.d, opt.eval_limit - self.nfev)
+        live = self.status == RUNNING  # rows in a line search (or taking their unit step)
+        # -- every row's trial point
+        f_new, g_new = self._evaluate(self.x + search.t.to(self.dtype)[:, None] * self.d)
+        if opt.line_search == "strong_wolfe":
+            search.f_new, search.g_new, search.gtd_new = f_new, g_new, rowdot(g_new, self.d).double()
+            need = search.round(live, self.g)
+            search.ls_iter = search.ls_iter + need.to(torch.int64)
+            ended = live & ~need
+            t, f_new, g_new, evals, ls_failed = search.result()
+            self.nfev = self.nfev + torch.where(ended, evals, 0)
+        else:
+            ended = live
+            t, ls_failed = search.t, torch.zeros_like(live)
+            self.nfev = self.nfev + (ended & (self.nit != opt.max_iter)).to(torch.int64)
+        # -- rows whose iteration ended: the step, then the stopping tests in torch's order
+        self.t = torch.where(ended, t, self.t)
+        self.x = where_rows(ended, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
+        self.f = torch.where(ended, f_new, self.f)
+        self.g = where_rows(ended, g_new, self.g)
+        gmax = rowamax(self.g)
+        step = (rowamax(self.d).to(self.dtype) * self.t.to(self.dtype).abs()).double()
+        tests = [
+            (self.nit >= opt.max_iter, MAX_ITER),
+            (self.nfev >= opt.eval_limit, MAX_EVAL),
+            (gmax <= opt.tolerance_grad, GRAD),
+            (step <= opt.tolerance_change, CHANGE),
+            ((self.f - self.prev_f).abs() < opt.tolerance_change, CHANGE),
+        ]
+        status = torch.full_like(self.status, RUNNING)
+        decided = torch.zeros_like(ended)
+        for cond, code in tests:
+            hit = ~decided & cond
+            status = torch.where(hit, code, status)
+            decided = decided | hit
+        status = torch.where(ls_failed & (status == CHANGE), LS_FAILED, status)
+        finite = torch.isfinite(self.f) & torch.isfinite(gmax)
+        status = torch.where(finite, status, NON_FINITE)
+        self.status = torch.where(ended, status, self.status)
+        self.start = ended & (self.status == RUNNING)
+
+
 # -- the registry's entries: the frame-field energy of the free angles --------------------------------
 #: The objective form of the torch path (:func:`fftorch.solvers.objective.field_objective`): the
 #: per-node form, 1.6 times faster per L-BFGS iteration than the per-edge one on the primal graph
@@ -453,8 +609,8 @@ class _Run:
 #: default tolerance_change (1e-9) needs, not as finely as a Newton solve to max |grad| 1e-9 does.
 LBFGS_FORM = "free"
 #: Parameters of :func:`lbfgs_field` and :func:`gd` (neither changes a result).
-LBFGS_PARAMS = dict(chunk_size="auto", progress=False)
-GD_PARAMS = dict(chunk_size="auto", progress=False)
+LBFGS_PARAMS = dict(chunk_size="auto", progress=False, schedule="auto")
+GD_PARAMS = dict(chunk_size="auto", progress=False, schedule="auto")
 
 
 def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -463,6 +619,7 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     Params:
         chunk_size: seeds in flight (default ``"auto"``; results do not depend on it).
         progress: a tqdm bar (default False).
+        schedule: ``"auto"``, ``"compact"`` or ``"masked"`` (:func:`lbfgs`; results do not depend on it).
 
     Uses every field of ``options`` (history 10, strong Wolfe, ``max_iter`` 2000 by default). The
     native C implementation of the same algorithm is :func:`fftorch.solvers.native.lbfgs_field`.
@@ -470,7 +627,7 @@ def lbfgs_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     options = check_inputs(graph, x0, options)
     p = check_params("lbfgs", LBFGS_PARAMS, params)
     objective, _ = field_objective(graph, LBFGS_FORM)
-    return _minimise(objective, x0, options, p["chunk_size"], p["progress"], "lbfgs", field_eval_bytes(graph, x0.element_size()))
+    return _minimise(objective, x0, options, p["chunk_size"], p["progress"], "lbfgs", field_eval_bytes(graph, x0.element_size()), p["schedule"])
 
 
 def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -486,6 +643,7 @@ def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -
     Params:
         chunk_size: seeds in flight (default ``"auto"``; results do not depend on it).
         progress: a tqdm bar (default False).
+        schedule: ``"auto"``, ``"compact"`` or ``"masked"`` (:func:`lbfgs`; results do not depend on it).
 
     Measured on ``duck.obj`` (8 random starts, default options): it converges (every seed by the
     energy-change test) in 285-569 iterations on the primal graph and 334-631 on the dual one,
@@ -496,4 +654,4 @@ def gd(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -
     options = check_inputs(graph, x0, options)
     p = check_params("gd", GD_PARAMS, params)
     objective, _ = field_objective(graph, LBFGS_FORM)
-    return _minimise(objective, x0, replace(options, history_size=0), p["chunk_size"], p["progress"], "gd", field_eval_bytes(graph, x0.element_size()))
+    return _minimise(objective, x0, replace(options, history_size=0), p["chunk_size"], p["progress"], "gd", field_eval_bytes(graph, x0.element_size()), p["schedule"])

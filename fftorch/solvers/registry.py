@@ -20,10 +20,11 @@ name                     method                                      params (def
 ======================== ==========================================  ============================  ==========================
 ``dedicated``            relaxed linear solve (``docs/dedicated.md``) none                         none
 ``lbfgs``                batched per-seed L-BFGS (:func:`fftorch.     ``chunk_size="auto"``,        all
-                         lbfgs`); also a native C backend            ``progress=False``
+                         lbfgs`); also a native C backend            ``progress=False``,
+                                                                     ``schedule="auto"``
 ``gd``                   the same with history ``m = 0``: direction  ``chunk_size="auto"``,        all but ``history_size``
-                         ``-gamma g``, same line search and tests;   ``progress=False``            (forced to 0)
-                         also on the native C backend
+                         ``-gamma g``, same line search and tests;   ``progress=False``,           (forced to 0)
+                         also on the native C backend                ``schedule="auto"``
 ``torch-lbfgs``          ONE torch.optim.LBFGS over stacked seeds    ``stack=None`` (all seeds)    all
                          (couples them; ``docs/lbfgs.md`` section 2)
 ``torch-lbfgs-seedwise`` torch.optim.LBFGS seed by seed (reference)  none                          all
