@@ -162,20 +162,32 @@ def hessian_operator(theta: torch.Tensor, graph: Graph):
     """
     t, _ = _check_theta(theta, graph)
     i, j = graph.edge_index
-    curvature = 32.0 * torch.cos(4.0 * (t[:, i] - t[:, j]).detach())  # [B, E]
+    curvature = edge_curvature(t, graph)  # [B, E]
 
     def apply(v: torch.Tensor) -> torch.Tensor:
         if not isinstance(v, torch.Tensor):
             raise TypeError(f"v must be a torch.Tensor, got {type(v).__name__}")
         if v.shape != t.shape:
             raise ValueError(f"v must be {list(t.shape)} like theta, got {list(v.shape)}")
-        q = curvature * (v[:, i] - v[:, j])  # [B, E]
-        out = torch.zeros_like(v)
-        out.index_add_(1, i, q)
-        out.index_add_(1, j, -q)
-        return out
+        return curvature_product(curvature, v, graph)
 
     return apply
+
+
+def edge_curvature(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """``32 cos(4 (theta_i - theta_j))`` per edge, ``[B, N] -> [B, E]`` (:func:`hessian_operator`'s)."""
+    i, j = graph.edge_index
+    return 32.0 * torch.cos(4.0 * (theta[:, i] - theta[:, j]).detach())
+
+
+def curvature_product(curvature: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:
+    """``H v`` for the Hessian of the edge curvatures ``[B, E]`` (:func:`edge_curvature`), ``v [B, N]``."""
+    i, j = graph.edge_index
+    q = curvature * (v[:, i] - v[:, j])  # [B, E]
+    out = torch.zeros_like(v)
+    out.index_add_(1, i, q)
+    out.index_add_(1, j, -q)
+    return out
 
 
 def hessian_vector_product(theta: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:

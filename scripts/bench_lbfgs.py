@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
+    python scripts/bench_lbfgs.py [--section paths,throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -8,6 +8,13 @@ graph. All runs use the default LBFGSOptions (history 10, strong Wolfe, max_iter
 same random starts (seeds 0..B-1), float64.
 
 Sections:
+  paths       the three CPU paths of a user's sweep on the same seeds 0..B-1, B in --batches: the
+              torch path as `solve(..., backend="torch")` runs it (fftorch.solvers.lbfgs.lbfgs_field:
+              the per-node objective, the default working set, the compact schedule), the native C
+              backend (`backend="native"`, all threads), and SciPy L-BFGS-B seed by seed (measured
+              on --baseline-seeds seeds; its seeds/s does not depend on B), with mean iterations and
+              us per seed-iteration; the rule of issue 13 is torch path >= 3x SciPy, and native is
+              kept only while it is >= 2x the torch path.
   throughput  seeds/s of the batched per-seed L-BFGS for B in --batches, against torch.optim.LBFGS
               and SciPy L-BFGS-B run seed by seed (measured on --baseline-seeds seeds; a seed-by-seed
               method's seeds/s does not depend on B). Combinations with B * free nodes above
@@ -94,6 +101,38 @@ def median_time(fn, repeat: int) -> float:
         t, _ = timed(fn)
         times.append(t)
     return sorted(times)[len(times) // 2]
+
+
+def section_paths(args):
+    from fftorch.solvers.lbfgs import lbfgs_field
+
+    why = _native_unavailable()
+    print("\n## The CPU paths side by side (solve only, float64, default options, same seeds)\n")
+    print(f"{torch.get_num_threads()} threads; native: {why or 'built'}\n")
+    print("| mesh nodes | graph | free | B | torch path s | torch seeds/s | us per seed-it | native s | native seeds/s | us per seed-it | SciPy seeds/s | us per seed-it | torch / SciPy | native / torch |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for lv, mesh in meshes(args.levels).items():
+        for kind in ("primal", "dual"):
+            g, _, xb = problem(mesh, kind, args.baseline_seeds, args.device)
+            t_sp, sp = timed(lambda: run_scipy(g, xb.cpu().numpy()))
+            sp_rate = args.baseline_seeds / t_sp
+            sp_it = float(sp[2].sum())  # (x, fun, nit, nfev)
+            for b in args.batches:
+                _, _, x0 = problem(mesh, kind, b, args.device)
+                lbfgs_field(g, x0[:2], fftorch.LBFGSOptions(max_iter=3))  # warm
+                t, res = timed(lambda: lbfgs_field(g, x0))
+                its = int(res.nit.sum())
+                cells = [f"{t:.2f}", f"{b / t:.2f}", f"{1e6 * t / its:.0f}"]
+                if not why:
+                    _native.lbfgs_field(g, x0[:2])
+                    tn, rn = timed(lambda: _native.lbfgs_field(g, x0))
+                    cells += [f"{tn:.2f}", f"{b / tn:.1f}", f"{1e6 * tn / int(rn.nit.sum()):.0f}"]
+                else:
+                    cells += ["", "", ""]
+                sp_cell = f"{1e6 * t_sp / sp_it:.0f}"
+                ratio_n = f"{t / tn:.1f}" if not why else ""
+                print(f"| {g.n_nodes} | {kind} | {g.n_free} | {b} | {' | '.join(cells)} | {sp_rate:.2f} | {sp_cell} | {(b / t) / sp_rate:.2f} | {ratio_n} |")
+                sys.stdout.flush()
 
 
 def section_throughput(args):
@@ -501,6 +540,7 @@ def main(argv=None) -> int:
     if args.device.startswith("cuda"):
         print(f"card: {torch.cuda.get_device_name(torch.device(args.device))}")
     sections = {
+        "paths": section_paths,
         "throughput": section_throughput,
         "process": section_process,
         "profile": section_profile,

@@ -24,6 +24,7 @@ SOLVERS = (
     ("adam", {"iters": 200}),
     ("smooth", {"iters": 200}),
     ("newton", {"max_iter": 20}),
+    ("newton", {"max_iter": 20, "schedule": "masked"}),
 )
 
 

@@ -129,3 +129,26 @@ def test_what_holds_on_cuda():
         rows = slice(None) if other.x.shape[0] == 8 else slice(3, 4)
         assert torch.equal(other.nfev.cpu(), batch.nfev[rows].cpu())
         assert torch.allclose(other.x, batch.x[rows], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_newton_schedules_give_the_same_runs(kind):
+    from fftorch.solvers.newton import newton
+
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), kind)
+    x0 = fftorch.initial_field(g, "random", range(5))[:, g.free_index]
+    for params in ({"max_iter": 25}, {"cg_iter": 3, "max_iter": 25}, {"max_iter": 7}):
+        compact = newton(g, x0, None, schedule="compact", **params)
+        assert_bitwise(compact, newton(g, x0, None, schedule="masked", **params))
+    assert compact.status_names() == ["max_iter"] * 5
+    # float32 (where the backtracking search can fail), and a start that is already optimal
+    g32 = fftorch.build_graph(disk(5), kind).to(dtype=torch.float32)
+    x32 = fftorch.initial_field(g32, "random", range(4))[:, g32.free_index]
+    opt = newton(g32, x32[:1], LBFGSOptions(tolerance_grad=1e-4, tolerance_change=0.0))
+    x32 = torch.cat([x32[:2], opt.x, x32[2:]])
+    options = LBFGSOptions(tolerance_grad=1e-3, tolerance_change=0.0)
+    res = newton(g32, x32, options, schedule="compact")
+    assert_bitwise(res, newton(g32, x32, options, schedule="masked"))
+    assert res.nit[2] == 0 and res.status_names()[2] == "converged_grad"
+    with pytest.raises(ValueError, match="newton: Invalid schedule 'gpu'"):
+        newton(g, x0, None, schedule="gpu")

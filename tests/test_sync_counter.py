@@ -108,6 +108,41 @@ def test_lbfgs_and_gd_are_gpu_ready_on_the_masked_schedule(name, monkeypatch):
         assert c.n_syncs <= 2 * len(long) / lbfgs_module.CHECK_EVERY + 20, (b, c.syncs)
 
 
+def test_newton_is_gpu_ready_on_the_masked_schedule(monkeypatch):
+    """Newton's masked schedule: each step (one CG step or line-search trial per row) ends with one
+    energy evaluation; between two evaluations no host sync but at the checks, and the same ATen
+    ops at B = 2 and 12 (views left out: a dropped row leaves some tensors needing a free view);
+    at most one sync per Newton iteration over the whole solve."""
+    import fftorch
+    from fftorch.solvers import newton as newton_module
+    from fftorch.solvers._sync import VIEW_OPS
+
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual")
+    original = newton_module.evaluate
+    marks = {}
+
+    for b in (2, 12):
+        with OpCounter() as c:
+            def marked(objective, x, _c=c, _b=b):  # a step boundary: the ops and syncs so far
+                marks[_b].append((_c.n_ops - sum(_c.ops[v] for v in VIEW_OPS), _c.n_syncs))
+                return original(objective, x)
+
+            marks[b] = []
+            monkeypatch.setattr(newton_module, "evaluate", marked)
+            res = fftorch.solve(g, "newton", "random", seeds=range(b), max_iter=40, schedule="masked")
+        monkeypatch.setattr(newton_module, "evaluate", original)
+        assert c.n_syncs <= int(res.iterations.max()), (b, c.syncs)  # at most one per iteration
+        steps = [(o1 - o0, s1 - s0) for (o0, s0), (o1, s1) in zip(marks[b][1:], marks[b][2:])]
+        marks[b] = steps
+        check = newton_module.CHECK_EVERY
+        quiet = [d for n, d in enumerate(steps) if (n + 1) % check]  # spans with no check in them
+        assert all(syncs == 0 for _, syncs in quiet), b
+    short, long = marks[2], marks[12]
+    quiet_ops = lambda steps: [ops for n, (ops, _) in enumerate(steps) if (n + 1) % newton_module.CHECK_EVERY]  # noqa: E731
+    assert len(quiet_ops(short)) > 20
+    assert quiet_ops(short) == quiet_ops(long)[: len(quiet_ops(short))]  # ops per step do not grow with B
+
+
 def test_gpu_benchmark_is_ready_to_run(tmp_path):
     """scripts/bench_gpu.py, which a session lent a GPU runs as is, runs end to end here in its
     --quick form on the CPU and prints one table row per configuration; asking for CUDA where

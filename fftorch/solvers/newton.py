@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from fftorch._rows import rowamax, rowdot
-from fftorch.energy import hessian_operator
+from fftorch.energy import curvature_product, edge_curvature, hessian_operator
 from fftorch.graph import Graph
 from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, positive_int
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
@@ -14,7 +14,11 @@ from fftorch.solvers.objective import field_objective
 __all__ = ["newton", "NEWTON_PARAMS"]
 
 #: Parameters of :func:`newton` and their defaults.
-NEWTON_PARAMS = dict(max_iter=200, cg_iter=50)
+NEWTON_PARAMS = dict(max_iter=200, cg_iter=50, schedule="auto")
+#: Steps between the masked schedule's reads from the device.
+CHECK_EVERY = 16
+# masked schedule: what a row does in a step
+_START, _CG, _LS, _DONE = 0, 1, 2, 3
 
 ARMIJO_C1 = 1e-4  # newton: sufficient decrease constant
 BACKTRACK = 0.5  # newton: step reduction per rejected trial
@@ -48,6 +52,13 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     Params:
         max_iter: Newton iteration limit (default 200).
         cg_iter: CG steps per Newton iteration (default 50).
+        schedule: ``"compact"`` (every row in flight through an iteration together, CG and line
+            search on the rows still running: a host sync per CG step and per trial, the CPU's
+            choice), ``"masked"`` (fixed shapes: every step takes each row one CG step or one
+            line-search trial, whichever it is at, with one Hessian product and one energy
+            evaluation over all rows, and reads from the device once every ``CHECK_EVERY``
+            steps: a GPU's choice) or ``"auto"`` (compact on the CPU). The runs are bitwise
+            the same (tested).
 
     How the defaults were chosen (``duck.obj``, 8 random starts): with ``cg_iter`` 25, 50, 100 or
     400 the runs end at the same energies (mean 358.90 primal, 360.60 dual) after 68-119 and
@@ -61,6 +72,11 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     p = check_params("newton", NEWTON_PARAMS, params)
     max_iter = positive_int("newton", "max_iter", p["max_iter"])
     cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
+    schedule = p["schedule"]
+    if not isinstance(schedule, str) or schedule not in ("auto", "compact", "masked"):
+        raise ValueError(f'newton: Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    if schedule == "masked" or (schedule == "auto" and x0.device.type != "cpu"):
+        return _newton_masked(graph, x0, options, max_iter, cg_iter)
     objective, to_full = field_objective(graph)
     free = graph.free_index
     out = Outputs(x0)
@@ -172,3 +188,130 @@ def _steihaug_cg(hvp, g: torch.Tensor, cg_iter: int) -> torch.Tensor:
         if not bool(active.any()):  # one host sync per CG step
             break
     return torch.where(active[:, None], z, p)  # rows that used every CG step take the last iterate
+
+
+def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_iter: int, cg_iter: int) -> OptimizeResult:
+    """:func:`newton` on the masked schedule: a per-row state machine with fixed shapes.
+
+    Each row is at the start of an iteration (the edge curvatures at ``x`` and a fresh CG state),
+    in CG (one step per global step, :func:`_steihaug_cg`'s arithmetic with the row's own step
+    index), or in the backtracking search (one trial per global step). Every step computes one
+    Hessian product and one energy evaluation over all rows, and each row uses the one it needs.
+    Finished rows freeze; every ``CHECK_EVERY`` steps one read writes them out and drops them.
+    """
+    objective, to_full = field_objective(graph)
+    free, n_all = graph.free_index, graph.n_nodes
+    out = Outputs(x0)
+    dev, dt = x0.device, x0.dtype
+    slack = 16 * torch.finfo(dt).eps
+    i64 = dict(dtype=torch.int64, device=dev)
+    seeds = torch.arange(x0.shape[0], device=dev)
+    x = x0.detach().clone()
+    f, g = evaluate(objective, x)
+    w = seeds.numel()
+    nit = torch.zeros(w, **i64)
+    nfev = torch.ones_like(nit)
+    gmax = rowamax(g)
+    status = torch.where(gmax <= options.tolerance_grad, GRAD, RUNNING)
+    status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
+    phase = torch.where(status == RUNNING, _START, _DONE)
+    curvature = torch.zeros(w, graph.n_edges, dtype=dt, device=dev)
+    z, r, cd, p, newton_d = (torch.zeros_like(g) for _ in range(5))
+    f64 = dict(dtype=torch.float64, device=dev)
+    rr, tol = torch.zeros(w, dtype=g.dtype, device=dev), torch.zeros(w, dtype=g.dtype, device=dev)
+    j = torch.zeros(w, **i64)  # CG steps taken in this iteration
+    t, gtd = torch.ones(w, **f64), torch.zeros(w, **f64)
+    k = torch.zeros(w, **i64)  # line-search trials in this iteration
+    rows = lambda m: m[:, None]  # noqa: E731
+    steps = 0
+    while True:
+        # -- rows that begin an iteration: curvatures at x, a fresh CG state
+        start = phase == _START
+        nit = nit + start.to(torch.int64)
+        curvature = torch.where(rows(start), edge_curvature(to_full(x), graph), curvature)
+        gnorm = rowdot(g, g).sqrt()
+        tol = torch.where(start, torch.clamp(gnorm.sqrt(), max=0.5) * gnorm, tol)
+        z = torch.where(rows(start), torch.zeros_like(z), z)
+        r = torch.where(rows(start), g, r)
+        cd = torch.where(rows(start), -g, cd)
+        rr = torch.where(start, rowdot(g, g), rr)
+        p = torch.where(rows(start), -g, p)
+        j = torch.where(start, 0, j)
+        phase = torch.where(start, _CG, phase)
+        # -- one CG step on the rows in CG (all of them active: a row leaves CG when it is not)
+        cg = phase == _CG
+        v_full = torch.zeros(w, n_all, dtype=dt, device=dev)
+        v_full[:, free] = cd
+        hd = curvature_product(curvature, v_full, graph)[:, free]
+        dhd = rowdot(cd, hd)
+        neg = cg & (dhd <= 0)
+        p = torch.where(rows(neg & (j > 0)), z, p)
+        active = cg & ~neg
+        alpha = torch.where(active, rr / dhd, torch.zeros_like(rr))
+        z = torch.where(rows(active), z + alpha[:, None] * cd, z)
+        r_new = r + alpha[:, None] * hd
+        rr_new = rowdot(r_new, r_new)
+        conv = active & (rr_new.sqrt() < tol)
+        p = torch.where(rows(conv), z, p)
+        active = active & ~conv
+        beta = torch.where(active, rr_new / rr, torch.zeros_like(rr))
+        cd = torch.where(rows(active), -r_new + beta[:, None] * cd, cd)
+        r = torch.where(rows(active), r_new, r)
+        rr = torch.where(active, rr_new, rr)
+        j = j + cg.to(torch.int64)
+        # rows whose CG ended: the Newton direction, the descent test, a line search from t = 1
+        ended_cg = cg & (~active | (j >= cg_iter))
+        newton_d = torch.where(rows(ended_cg), torch.where(rows(active), z, p), newton_d)
+        gtd = torch.where(ended_cg, rowdot(g, newton_d).double(), gtd)
+        no_descent = ended_cg & (gtd > -options.tolerance_change)
+        status = torch.where(no_descent, CHANGE, status)
+        phase = torch.where(no_descent, _DONE, torch.where(ended_cg, _LS, phase))
+        t = torch.where(ended_cg, 1.0, t)
+        k = torch.where(ended_cg, 0, k)
+        # -- one backtracking trial on the rows in the line search
+        ls = phase == _LS
+        ft, gt = evaluate(objective, x + t.to(dt)[:, None] * newton_d)
+        nfev = nfev + ls.to(torch.int64)
+        k = k + ls.to(torch.int64)
+        ok = ls & (ft <= f + ARMIJO_C1 * t * gtd + slack * f.abs())  # False for NaN
+        failed = ls & ~ok & (k >= MAX_BACKTRACK)
+        t = torch.where(ls & ~ok, t * BACKTRACK, t)
+        ended = ok | failed
+        x = torch.where(rows(ok), x + t.to(dt)[:, None] * newton_d, x)
+        f_prev = f
+        f = torch.where(ok, ft, f)
+        g = torch.where(rows(ok), gt, g)
+        gmax = rowamax(g)
+        step = rowamax(newton_d) * t
+        tests = [
+            (failed, LS_FAILED),
+            (nit >= max_iter, MAX_ITER),
+            (gmax <= options.tolerance_grad, GRAD),
+            (step <= options.tolerance_change, CHANGE),
+            ((f - f_prev).abs() < options.tolerance_change, CHANGE),
+        ]
+        new = torch.full_like(status, RUNNING)
+        decided = torch.zeros_like(ended)
+        for cond, code in tests:
+            hit = ~decided & cond
+            new = torch.where(hit, code, new)
+            decided = decided | hit
+        new = torch.where(torch.isfinite(f) & torch.isfinite(gmax), new, NON_FINITE)
+        status = torch.where(ended, new, status)
+        phase = torch.where(ended, torch.where(status == RUNNING, _START, _DONE), phase)
+        steps += 1
+        if steps % CHECK_EVERY:
+            continue
+        # -- the one read: write out finished rows and drop them
+        fin = phase == _DONE
+        n_fin = int(fin.sum())
+        if n_fin:
+            idx = torch.nonzero(fin).reshape(-1)
+            out.write(seeds[idx], x[idx], f[idx], rowamax(g[idx]), nit[idx], nfev[idx], status[idx])
+            if n_fin == w:
+                break
+            keep = torch.nonzero(~fin).reshape(-1)
+            seeds, x, f, g, nit, nfev, status, phase, curvature = (v[keep] for v in (seeds, x, f, g, nit, nfev, status, phase, curvature))
+            z, r, cd, p, newton_d, rr, tol, j, t, gtd, k = (v[keep] for v in (z, r, cd, p, newton_d, rr, tol, j, t, gtd, k))
+            w = seeds.numel()
+    return out.result()

@@ -32,7 +32,8 @@ name                     method                                      params (def
 ``smooth``               nonlinear smoothing: each free node to the  ``mode="gauss-seidel"``,      none
                          4-fold average of its neighbours            ``iters=5000``, ``tol=1e-9``
 ``newton``               truncated Newton-CG (exact sparse Hessian,  ``max_iter=200``,             ``tolerance_grad``,
-                         Steihaug-style CG, Armijo backtracking)     ``cg_iter=50``                ``tolerance_change``
+                         Steihaug-style CG, Armijo backtracking)     ``cg_iter=50``,               ``tolerance_change``
+                                                                     ``schedule="auto"``
 ``scipy-lbfgsb``         SciPy L-BFGS-B seed by seed, NumPy float64  ``ftol=2.2e-9``,              ``history_size`` (maxcor),
                                                                      ``gtol=1e-5``, ``maxls=20``   ``max_iter``
 ``start``                the start itself, evaluated (no iteration:  none                          ``tolerance_grad`` (status)
