@@ -2,7 +2,7 @@
 
     python scripts/bench_gpu.py [--device cuda] [--nodes 10000,50000] [--batches 256,1024,4096]
                                 [--dtypes float32,float64] [--graphs primal,dual] [--max-iter 2000]
-                                [--baseline-seeds 64] [--scipy-seeds 2] [--quick]
+                                [--baseline-seeds 64] [--scipy-seeds 2] [--schedules auto] [--quick]
 
 Meshes: the duck outline generated (fftorch.mesh.generate_mesh) at the edge length that gives
 about the requested number of nodes on each graph (cached in results/bench_gpu/). For every graph,
@@ -12,6 +12,10 @@ second, wall time, median iterations, and the peak device memory (torch.cuda.max
 on the CPU, "-"). Beside each size and graph: the native C backend on this machine's CPU
 (--baseline-seeds seeds, float64, all cores) and SciPy L-BFGS-B seed by seed (--scipy-seeds seeds),
 whose seeds/s do not depend on B. One table, Markdown, on stdout.
+
+--schedules masked,compact times both schedules of the batched L-BFGS (`docs/lbfgs.md` section 4;
+the same runs bit for bit on the CPU) on each configuration; the default, auto, is masked on a
+GPU and compact on the CPU.
 
 --quick runs a tiny configuration (1k nodes, B in {4, 8}, 30 iterations) to check the script, on
 any device. The goal the README states (4096 seeds on a 50k-node mesh in under 2 minutes on an
@@ -38,13 +42,13 @@ def duck_with_nodes(nodes: int, kind: str) -> Path:
     return duck_mesh(nodes if kind == "primal" else nodes // 2, CACHE)
 
 
-def run(graph, seeds: int, options, device) -> tuple[float, float, float | None]:
+def run(graph, seeds: int, options, device, schedule: str = "auto") -> tuple[float, float, float | None]:
     """(seconds, median iterations, peak bytes or None) of one batched torch-path solve."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         torch.cuda.reset_peak_memory_stats(device)
     t = time.perf_counter()
-    r = fftorch.solve(graph, "lbfgs", "random", seeds=range(seeds), options=options, backend="torch")
+    r = fftorch.solve(graph, "lbfgs", "random", seeds=range(seeds), options=options, backend="torch", schedule=schedule)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     dt = time.perf_counter() - t
@@ -70,6 +74,7 @@ def main() -> None:
     ap.add_argument("--max-iter", type=int, default=2000)
     ap.add_argument("--baseline-seeds", type=int, default=64)
     ap.add_argument("--scipy-seeds", type=int, default=2)
+    ap.add_argument("--schedules", default="auto")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -80,8 +85,8 @@ def main() -> None:
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     options = fftorch.LBFGSOptions(max_iter=args.max_iter)
     print(f"device {args.device} ({card}); torch {torch.__version__}; max_iter {args.max_iter}; CPU baselines on {torch.get_num_threads()} threads")
-    print("| graph | nodes | dtype | B | seeds/s | s | median iterations | peak memory | native CPU seeds/s | SciPy seeds/s | vs native | vs SciPy |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| graph | nodes | dtype | B | schedule | seeds/s | s | median iterations | peak memory | native CPU seeds/s | SciPy seeds/s | vs native | vs SciPy |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for kind in args.graphs.split(","):
         for nodes in (int(v) for v in args.nodes.split(",")):
             cpu_graph = fftorch.build_graph(fftorch.load_mesh(duck_with_nodes(nodes, kind)), kind)
@@ -92,14 +97,16 @@ def main() -> None:
                 graph = cpu_graph.to(device=device, dtype=dtype)
                 run(graph, 2, fftorch.LBFGSOptions(max_iter=3), device)  # warm-up: kernels, allocator
                 for b in (int(v) for v in args.batches.split(",")):
-                    dt, its, peak = run(graph, b, options, device)
-                    mem = "-" if peak is None else f"{peak / 2**30:.2f} GiB"
-                    rate = b / dt
-                    print(
-                        f"| {kind} | {cpu_graph.n_nodes} | {name} | {b} | {rate:.1f} | {dt:.1f} | {its:g} | {mem} | "
-                        f"{native:.1f} | {scipy:.2f} | {rate / native:.2f} | {rate / scipy:.1f} |",
-                        flush=True,
-                    )
+                    for schedule in args.schedules.split(","):
+                        dt, its, peak = run(graph, b, options, device, schedule)
+                        mem = "-" if peak is None else f"{peak / 2**30:.2f} GiB"
+                        rate = b / dt
+                        shown = schedule if schedule != "auto" else ("compact" if device.type == "cpu" else "masked")
+                        print(
+                            f"| {kind} | {cpu_graph.n_nodes} | {name} | {b} | {shown} | {rate:.1f} | {dt:.1f} | {its:g} | {mem} | "
+                            f"{native:.1f} | {scipy:.2f} | {rate / native:.2f} | {rate / scipy:.1f} |",
+                            flush=True,
+                        )
 
 
 if __name__ == "__main__":
