@@ -105,7 +105,7 @@ def test_solve_parameters_and_backends_are_checked():
         solve(g, "adam", bogus=1)
     with pytest.raises(ValueError, match=r"^dedicated: unknown parameter\(s\) 'mode'; allowed: none$"):
         solve(g, "dedicated", mode="x")
-    with pytest.raises(ValueError, match=r"^lbfgs: unknown parameter\(s\) 'lr'; allowed: schedule$"):  # chunk_size, progress: solve's keywords
+    with pytest.raises(ValueError, match=r"^lbfgs: unknown parameter\(s\) 'lr'; allowed: none$"):  # chunk_size, progress, schedule: solve's keywords
         solve(g, "lbfgs", backend="torch", lr=0.1)
     with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" only, got method "adam"'):
         solve(g, "adam", backend="native")

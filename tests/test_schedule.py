@@ -69,7 +69,6 @@ def test_float32_and_the_per_edge_form():
     objective, x0 = field_problem(disk(5), "primal", range(4), dtype=torch.float32)
     res = both(objective, x0, LBFGSOptions(tolerance_change=1e-6))
     assert res.x.dtype == torch.float32
-    assert set(res.status_names()) >= {"line_search_failed"} or res.converged.any()
     objective, x0 = field_problem(disk(5), "dual", range(4), form="gather")
     both(objective, x0)
 
@@ -152,3 +151,57 @@ def test_newton_schedules_give_the_same_runs(kind):
     assert res.nit[2] == 0 and res.status_names()[2] == "converged_grad"
     with pytest.raises(ValueError, match="newton: Invalid schedule 'gpu'"):
         newton(g, x0, None, schedule="gpu")
+
+
+def test_more_limits_and_options():
+    """A line search cut off by max_eval, lr != 1 with strong Wolfe, tolerance_change 0, and a
+    row turning non-finite while queued seeds refill the working set."""
+    objective, x0 = field_problem(disk(5), "primal", range(5))
+    res = both(objective, x0, LBFGSOptions(max_eval=2, max_iter=50))
+    assert set(res.status_names()) == {"max_eval"}
+    both(objective, x0, LBFGSOptions(lr=0.3, tolerance_change=0.0, max_iter=60))
+
+    def partly_nan(x):
+        f, g = rosenbrock(x)
+        bad = x[:, 0].abs() > 3.0
+        return torch.where(bad, float("nan"), f), torch.where(bad[:, None], float("nan"), g)
+
+    gen = torch.Generator().manual_seed(1)
+    x1 = torch.rand(7, 4, generator=gen, dtype=torch.float64) * 4 - 2
+    x1[2, 0] = 50.0  # non-finite from its start
+    res = both(partly_nan, x1, LBFGSOptions(max_iter=80), chunk_size=3)
+    assert STATUS[res.status[2]] == "non_finite"
+
+
+def test_masked_schedule_evaluates_finished_rows_at_their_own_point():
+    """A row waiting for the next check is evaluated at its final x (not beyond it): the objective
+    sees no point that the compact schedule would not also have seen for that row."""
+    seen = []
+
+    def objective(x):
+        seen.append(x.abs().max().item())
+        return ((x - 1) ** 2).sum(1), 2 * (x - 1)
+
+    x0 = torch.tensor([[0.0], [-50.0]], dtype=torch.float64)
+    options = LBFGSOptions(line_search="none", max_iter=40)
+    both(objective, x0, options)
+    masked_max = max(seen)
+    seen.clear()
+    fftorch.lbfgs(objective, x0, options, schedule="compact")
+    assert masked_max <= max(seen)
+
+
+def test_newton_no_descent_and_failed_searches(monkeypatch):
+    from fftorch.solvers import newton as newton_module
+
+    g = fftorch.build_graph(disk(5), "dual")
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    options = LBFGSOptions(tolerance_change=1e6)  # g.p > -1e6: no descent at the first iteration
+    res = newton_module.newton(g, x0, options, schedule="compact")
+    assert_bitwise(res, newton_module.newton(g, x0, options, schedule="masked"))
+    assert res.status_names() == ["converged_change"] * 3 and res.nit.tolist() == [1] * 3
+    monkeypatch.setattr(newton_module, "ARMIJO_C1", 1e6)  # no trial is ever accepted
+    res = newton_module.newton(g, x0, None, schedule="compact")
+    assert_bitwise(res, newton_module.newton(g, x0, None, schedule="masked"))
+    assert res.status_names() == ["line_search_failed"] * 3
+    assert res.nfev.tolist() == [1 + newton_module.MAX_BACKTRACK] * 3

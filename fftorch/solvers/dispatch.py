@@ -23,6 +23,7 @@ from fftorch.solvers._common import (
     solve_bytes,
 )
 from fftorch.solvers.base import LBFGSOptions
+from fftorch.solvers.lbfgs import SCHEDULES
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
 from fftorch.topology import Singularities, hole_turning, singularities, twist
@@ -90,6 +91,7 @@ def solve(
     backend: str = "auto",
     chunk_size: int | None | str = "auto",
     progress: bool = False,
+    schedule: str = "auto",
     threads: int | None = None,
     **params,
 ) -> SolveResult:
@@ -115,6 +117,10 @@ def solve(
         chunk_size: seeds in flight at once for ``lbfgs``/``gd`` on the torch path (see
             :func:`fftorch.lbfgs`; results do not depend on it); other methods ignore it.
         progress: a tqdm progress bar, for ``lbfgs``/``gd``; other methods ignore it.
+        schedule: ``"auto"``, ``"compact"`` or ``"masked"``: how ``lbfgs``, ``gd`` and ``newton``
+            advance their rows on the torch path (:func:`fftorch.lbfgs`; ``"auto"``: compact on
+            the CPU, masked, with no host sync inside a step, elsewhere). Results do not depend on
+            it (bitwise on the CPU); the native backend and the other methods ignore it.
         threads: CPU threads of the native backend (default ``torch.get_num_threads()``); results
             do not depend on it.
         params: the method's own parameters (``SOLVERS[method].defaults``, e.g. ``lr``/``iters``
@@ -149,8 +155,10 @@ def solve(
         raise ValueError(f'backend "native" runs method {natives} only, got method "{method}"')
     if not (init is None and not solver.seeded) and init not in INITS:
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
-    runtime = {k: v for k, v in dict(chunk_size=chunk_size, progress=progress).items() if k in solver.defaults}
-    unknown = sorted(set(params) - set(solver.defaults))  # chunk_size and progress are solve()'s own keywords
+    if not isinstance(schedule, str) or schedule not in SCHEDULES:
+        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    runtime = {k: v for k, v in dict(chunk_size=chunk_size, progress=progress, schedule=schedule).items() if k in solver.defaults}
+    unknown = sorted(set(params) - set(solver.defaults))  # RUNTIME keys are solve()'s own keywords
     if unknown:
         allowed = ", ".join(k for k in solver.defaults if k not in RUNTIME) or "none"
         raise ValueError(f"{method}: unknown parameter(s) {', '.join(map(repr, unknown))}; allowed: {allowed}")
@@ -160,19 +168,6 @@ def solve(
     check_memory(solve_bytes(graph, b), method, f"{seeds_text(b)} x {graph.n_nodes} nodes", device)
     with memory_guard(method):
         return _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress)
-
-
-def _torch_only(params: dict) -> dict:
-    """``params`` less the torch path's ``schedule`` (checked: the native backend has one schedule,
-    and results do not depend on it)."""
-    from fftorch.solvers.lbfgs import SCHEDULES
-
-    if "schedule" not in params:
-        return params
-    schedule = params["schedule"]
-    if not isinstance(schedule, str) or schedule not in SCHEDULES:
-        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
-    return {k: v for k, v in params.items() if k != "schedule"}
 
 
 def _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress) -> SolveResult:
@@ -193,7 +188,6 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
         if solver.native is not None:
             used = "native" if _use_native(backend, graph, x0.dtype) else "torch"
         if used == "native":
-            params = _torch_only(params)
             native_options, threads = _native_plan(graph, x0, options, threads)
             res = solver.native(graph, x0, native_options, threads=threads, chunk_size=runtime.get("chunk_size", "auto"), progress=progress, **params)
         else:

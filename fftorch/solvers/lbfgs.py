@@ -103,8 +103,10 @@ def lbfgs(
             and passes: the CPU's choice). ``"masked"``: every step evaluates every row once at
             whatever point of its iteration it is, with fixed shapes, and reads from the device
             once every ``CHECK_EVERY`` steps (a GPU's choice: about 1/16 host synchronisation
-            per iteration, ATen operations per step independent of the batch). ``"auto"``:
-            compact on the CPU, masked elsewhere.
+            per iteration, ATen operations per step independent of the batch). A row that
+            finished waits for the next check and is evaluated at its own ``x`` meanwhile, so
+            the objective sees no point the compact schedule would not. ``"auto"``: compact on
+            the CPU, masked elsewhere.
 
     Returns:
         :class:`~fftorch.solvers.base.OptimizeResult` with per-seed ``x, fun, grad_norm, nit, nfev, status``.
@@ -145,6 +147,8 @@ def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, pr
         schedule = "compact" if x0.device.type == "cpu" else "masked"
     capacity = b if chunk_size is None else min(b, chunk_size)
     per_row = lbfgs_row_bytes(n, m, itemsize) + eval_bytes
+    if schedule == "masked":  # every row's line-search state (bracket gradients, trial) and its round's temporaries
+        per_row += 8 * n * itemsize
     outputs = b * (n * itemsize + 5 * 8)
     capacity = fit_rows(capacity, per_row, outputs, x0.device, desc, lambda k: f"history {m} x {seeds_text(k)} x {n} nodes")
     bar = _Progress(b, desc) if progress else None
@@ -293,6 +297,8 @@ class _Run:
                 getattr(self, name).index_fill_(0, use, value)
             self.head.index_fill_(0, use, self.head0 if self.uniform else 0)
             self.d.index_fill_(0, use, 0)
+            for name in self.HISTORY:  # no stale pair of an earlier seed (a zero coefficient times inf is NaN)
+                getattr(self, name).index_fill_(1, use, 0)
             self._admitted(use)
             # torch.optim.LBFGS returns at once when the start is already optimal
             gmax = rowamax(g)
@@ -562,8 +568,9 @@ class _MaskedRun(_Run):
         search = self.search
         search.restart(begin, self.f, self.g, gtd, t0, self.d, opt.eval_limit - self.nfev)
         live = self.status == RUNNING  # rows in a line search (or taking their unit step)
-        # -- every row's trial point
-        f_new, g_new = self._evaluate(self.x + search.t.to(self.dtype)[:, None] * self.d)
+        # -- every row's trial point; a row that finished is evaluated at its own x (step 0)
+        t_eval = torch.where(live, search.t, 0.0)
+        f_new, g_new = self._evaluate(self.x + t_eval.to(self.dtype)[:, None] * self.d)
         if opt.line_search == "strong_wolfe":
             search.f_new, search.g_new, search.gtd_new = f_new, g_new, rowdot(g_new, self.d).double()
             need = search.round(live, self.g)

@@ -270,7 +270,7 @@ def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_it
         k = torch.where(ended_cg, 0, k)
         # -- one backtracking trial on the rows in the line search
         ls = phase == _LS
-        ft, gt = evaluate(objective, x + t.to(dt)[:, None] * newton_d)
+        ft, gt = evaluate(objective, x + torch.where(ls, t, 0.0).to(dt)[:, None] * newton_d)  # the others at their own x
         nfev = nfev + ls.to(torch.int64)
         k = k + ls.to(torch.int64)
         ok = ls & (ft <= f + ARMIJO_C1 * t * gtd + slack * f.abs())  # False for NaN

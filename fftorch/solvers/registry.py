@@ -76,7 +76,7 @@ __all__ = ["Solver", "SOLVERS", "RUNTIME", "get_solver"]
 
 #: Keywords of :func:`fftorch.solve` that it passes to a solver whose ``defaults`` name them (the
 #: others ignore them). They change how a run is carried out, never its result.
-RUNTIME = ("chunk_size", "progress")
+RUNTIME = ("chunk_size", "progress", "schedule")
 
 
 @dataclass(frozen=True)
