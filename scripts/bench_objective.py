@@ -4,7 +4,10 @@
 
 For each graph: the time of one evaluation (energy and gradient) at 16, 45 and 128 rows, and the
 torch path's batched L-BFGS (default options but --max-iter, the default working set) from the
-same random starts, in microseconds per seed-iteration. Runs alternate between the forms and
+same random starts, in microseconds per seed-iteration. Then the per-node form's one kernel
+choice, its neighbour sums `A c`, `A s`, two ways: the CSR product it uses, and a gather-only
+alternative over padded neighbour lists (`c[:, nbr].sum(-1)`, deterministic on any device; the
+issue's candidate), at 45 and 128 rows. Runs alternate between the forms and
 the best of --repeats is shown, so that a busy moment of a shared machine does not pick the
 winner. Float64, the CPU's threads as torch sets them.
 """
@@ -72,6 +75,43 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for kind, n, per in loops:
         print(f"| {kind} | {n} | {per['gather']:.0f} | {per['free']:.0f} | {per['gather'] / per['free']:.2f} |")
+    print()
+    print("The per-node form's neighbour sums (A c and A s), us per row:")
+    print("| graph | free nodes | most neighbours | rows | CSR product | padded gather | gather / CSR | same values |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind in ("primal", "dual"):
+        neighbour_sums(fftorch.build_graph(mesh, kind), args.repeats)
+
+
+def neighbour_sums(g, repeats: int) -> None:
+    from fftorch.solvers.objective import _FreeObjective
+
+    adjacency = _FreeObjective(g)._build(torch.float64)[0]
+    n = adjacency.shape[0]
+    crow, col = adjacency.crow_indices(), adjacency.col_indices()
+    degree = crow[1:] - crow[:-1]
+    nbr = torch.full((n, int(degree.max())), n, dtype=torch.int64)  # padding points at a zero column
+    owner = torch.repeat_interleave(torch.arange(n), degree)
+    nbr[owner, torch.arange(col.numel()) - crow[:-1][owner]] = col
+    for rows in (45, 128):
+        x = fftorch.initial_field(g, "random", range(rows))[:, g.free_index]
+        c, s = torch.cos(4 * x), torch.sin(4 * x)
+        zero = torch.zeros(rows, 1, dtype=c.dtype)
+
+        def csr():
+            sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T
+            return sums[:rows], sums[rows:]
+
+        def gather():
+            return torch.cat([c, zero], 1)[:, nbr].sum(-1), torch.cat([s, zero], 1)[:, nbr].sum(-1)
+
+        t = {}
+        for _ in range(repeats):
+            for name, fn in (("csr", csr), ("gather", gather)):
+                t[name] = min(t.get(name, float("inf")), best_ms(fn, 1, 5))
+        same = all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(csr(), gather()))
+        us = {k: 1e3 * v / rows for k, v in t.items()}
+        print(f"| {g.kind} | {n} | {nbr.shape[1]} | {rows} | {us['csr']:.1f} | {us['gather']:.1f} | {us['gather'] / us['csr']:.2f} | {'yes' if same else 'no'} |")
 
 
 if __name__ == "__main__":
