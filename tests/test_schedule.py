@@ -16,10 +16,17 @@ from _meshes import annulus, disk
 from test_lbfgs import assert_same_result, rosenbrock
 
 
+def _bits(t: torch.Tensor) -> torch.Tensor:
+    """The tensor's bit patterns (a zero's sign and NaN payloads included)."""
+    if not t.is_floating_point():
+        return t
+    return t.contiguous().view(torch.int64 if t.element_size() == 8 else torch.int32)
+
+
 def assert_bitwise(a, b):
-    """Every output equal, bit for bit (NaN where NaN)."""
+    """Every output equal, bit for bit (a zero's sign and NaNs included)."""
     for name in ("x", "fun", "grad_norm", "nit", "nfev", "status"):
-        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=0, equal_nan=True, msg=name)
+        assert torch.equal(_bits(getattr(a, name)), _bits(getattr(b, name))), name
 
 
 def both(objective, x0, options=None, **kw):
