@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section paths,throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
+    python scripts/bench_lbfgs.py [--section paths,schedules,throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -15,6 +15,9 @@ Sections:
               on --baseline-seeds seeds; its seeds/s does not depend on B), with mean iterations and
               us per seed-iteration; the rule of issue 13 is torch path >= 3x SciPy, and native is
               kept only while it is >= 2x the torch path.
+  schedules   the torch path's two schedules (`schedule="compact"`, the CPU's default, and
+              `"masked"`, a GPU's) on the same seeds, B in --batches, --repeat alternating runs
+              each: us per seed-iteration and whether the results are bitwise the same.
   throughput  seeds/s of the batched per-seed L-BFGS for B in --batches, against torch.optim.LBFGS
               and SciPy L-BFGS-B run seed by seed (measured on --baseline-seeds seeds; a seed-by-seed
               method's seeds/s does not depend on B). Combinations with B * free nodes above
@@ -132,6 +135,30 @@ def section_paths(args):
                 sp_cell = f"{1e6 * t_sp / sp_it:.0f}"
                 ratio_n = f"{t / tn:.1f}" if not why else ""
                 print(f"| {g.n_nodes} | {kind} | {g.n_free} | {b} | {' | '.join(cells)} | {sp_rate:.2f} | {sp_cell} | {(b / t) / sp_rate:.2f} | {ratio_n} |")
+                sys.stdout.flush()
+
+
+def section_schedules(args):
+    from fftorch.solvers.lbfgs import lbfgs_field
+
+    print("\n## The torch path's schedules on the CPU (solve only, float64, default options, same seeds)\n")
+    print("| mesh nodes | graph | free | B | compact us per seed-iteration | masked us per seed-iteration | masked / compact | same results |")
+    print("|---|---|---|---|---|---|---|---|")
+    for lv, mesh in meshes(args.levels).items():
+        for kind in ("primal", "dual"):
+            for b in args.batches:
+                g, _, x0 = problem(mesh, kind, b, args.device)
+                lbfgs_field(g, x0[:2], fftorch.LBFGSOptions(max_iter=3))  # warm
+                times, results = {}, {}
+                for _ in range(args.repeat):
+                    for schedule in ("compact", "masked"):
+                        t, res = timed(lambda: lbfgs_field(g, x0, schedule=schedule))
+                        times.setdefault(schedule, []).append(1e6 * t / int(res.nit.sum()))
+                        results[schedule] = res
+                same = all(torch.equal(getattr(results["compact"], k), getattr(results["masked"], k)) for k in ("x", "fun", "nit", "nfev", "status"))
+                c, m = (f"{min(times[k]):.0f}-{max(times[k]):.0f}" for k in ("compact", "masked"))
+                ratio = min(times["masked"]) / min(times["compact"])
+                print(f"| {g.n_nodes} | {kind} | {g.n_free} | {b} | {c} | {m} | {ratio:.2f} | {'yes' if same else 'no'} |")
                 sys.stdout.flush()
 
 
@@ -525,6 +552,7 @@ def main(argv=None) -> int:
     p.add_argument("--process-batches", default="256")
     p.add_argument("--baseline-seeds", type=int, default=8)
     p.add_argument("--max-work", type=float, default=3e6)
+    p.add_argument("--repeat", type=int, default=2, help="schedules section: alternating runs of each schedule")
     p.add_argument("--process-repeat", type=int, default=3, help="native section: runs of the SciPy and command-line processes (medians)")
     p.add_argument("--baseline-source", help="sources section: another lbfgs.c to time against this one")
     p.add_argument("--agreement-seeds", type=int, default=32, help="agreement section: seeds per mesh and graph")
@@ -541,6 +569,7 @@ def main(argv=None) -> int:
         print(f"card: {torch.cuda.get_device_name(torch.device(args.device))}")
     sections = {
         "paths": section_paths,
+        "schedules": section_schedules,
         "throughput": section_throughput,
         "process": section_process,
         "profile": section_profile,

@@ -30,6 +30,7 @@ __all__ = [
     "non_negative",
     "check_inputs",
     "check_options",
+    "check_schedule",
     "objective_output",
     "Outputs",
     "evaluate",
@@ -77,6 +78,20 @@ def check_inputs(graph: Graph, x0: torch.Tensor, options) -> LBFGSOptions:
     if x0.device != graph.device:
         raise ValueError(f"x0 is on {x0.device} but the graph is on {graph.device}: use graph.to(x0.device)")
     return check_options(options)
+
+
+#: How the torch path's lbfgs, gd and newton advance their rows (:func:`fftorch.lbfgs`).
+SCHEDULES = ("auto", "compact", "masked")
+
+
+def check_schedule(schedule, device, name: str = "") -> str:
+    """``schedule`` resolved for ``device`` (``"auto"``: ``"compact"`` on the CPU, ``"masked"``
+    elsewhere); a ValueError for anything but one of :data:`SCHEDULES`."""
+    if not isinstance(schedule, str) or schedule not in SCHEDULES:
+        raise ValueError(f'{name + ": " if name else ""}Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    if schedule == "auto":
+        return "compact" if torch.device(device).type == "cpu" else "masked"
+    return schedule
 
 
 def check_options(options) -> LBFGSOptions:

@@ -16,6 +16,7 @@ from fftorch.solvers._common import (
     capped_history,
     check_memory,
     check_options,
+    check_schedule,
     fit_rows,
     memory_guard,
     native_thread_bytes,
@@ -23,7 +24,6 @@ from fftorch.solvers._common import (
     solve_bytes,
 )
 from fftorch.solvers.base import LBFGSOptions
-from fftorch.solvers.lbfgs import SCHEDULES
 from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import RUNTIME, SOLVERS, get_solver
 from fftorch.topology import Singularities, hole_turning, singularities, twist
@@ -155,8 +155,7 @@ def solve(
         raise ValueError(f'backend "native" runs method {natives} only, got method "{method}"')
     if not (init is None and not solver.seeded) and init not in INITS:
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
-    if not isinstance(schedule, str) or schedule not in SCHEDULES:
-        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
+    check_schedule(schedule, graph.device)  # here too: the native backend and other methods ignore it
     runtime = {k: v for k, v in dict(chunk_size=chunk_size, progress=progress, schedule=schedule).items() if k in solver.defaults}
     unknown = sorted(set(params) - set(solver.defaults))  # RUNTIME keys are solve()'s own keywords
     if unknown:

@@ -38,6 +38,7 @@ from fftorch.solvers._common import (
     capped_history,
     check_inputs,
     check_options,
+    check_schedule,
     check_params,
     field_eval_bytes,
     fit_rows,
@@ -120,9 +121,6 @@ def lbfgs(
     return _minimise(objective, x0, check_options(options), chunk_size, progress, desc, 0, schedule)
 
 
-SCHEDULES = ("auto", "compact", "masked")
-
-
 def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, progress: bool, desc: str, eval_bytes: int, schedule: str = "auto") -> OptimizeResult:
     """:func:`lbfgs` after its argument checks; ``eval_bytes`` is what one evaluation of the
     objective allocates per row (known for the frame-field energy, 0 for any other objective).
@@ -141,10 +139,7 @@ def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, pr
         raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
     if b == 0:
         raise ValueError("x0 must hold at least one seed")
-    if not isinstance(schedule, str) or schedule not in SCHEDULES:
-        raise ValueError(f'Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
-    if schedule == "auto":
-        schedule = "compact" if x0.device.type == "cpu" else "masked"
+    schedule = check_schedule(schedule, x0.device)
     capacity = b if chunk_size is None else min(b, chunk_size)
     per_row = lbfgs_row_bytes(n, m, itemsize) + eval_bytes
     if schedule == "masked":  # every row's line-search state (bracket gradients, trial) and its round's temporaries
@@ -336,6 +331,10 @@ class _Run:
             setattr(self, name, getattr(self, name).index_select(0, keep))
         for name in self.HISTORY:
             setattr(self, name, getattr(self, name).index_select(1, keep))
+        self._kept(keep)
+
+    def _kept(self, keep: torch.Tensor) -> None:
+        """Hook: the working set now holds the rows ``keep`` (indices, in order) of before."""
 
     # -- main loop ------------------------------------------------------------------------------
     def result(self) -> OptimizeResult:
@@ -468,7 +467,13 @@ class _Run:
         self.x = where_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
         self.f = torch.where(live, f_new, self.f)
         self.g = g_new  # equals the old g on rows that were not evaluated
-        # stopping tests, in torch's order, for rows that took a step
+        return self._stopping(status, ~live, ls_failed)
+
+    def _stopping(self, status: torch.Tensor, decided: torch.Tensor, ls_failed: torch.Tensor) -> torch.Tensor:
+        """The stopping tests after a step, in torch's order, on the rows not ``decided`` yet
+        (``status`` holds the others'); ``converged_change`` becomes ``line_search_failed`` where
+        the search ``ls_failed``, and non-finite values are ``non_finite`` on every row."""
+        opt = self.opt
         gmax = rowamax(self.g)
         # max |t d| = |t| max |d| exactly (rounding is monotone), without a pass over t * d
         step = (rowamax(self.d).to(self.dtype) * self.t.to(self.dtype).abs()).double()
@@ -479,12 +484,11 @@ class _Run:
             (step <= opt.tolerance_change, CHANGE),
             ((self.f - self.prev_f).abs() < opt.tolerance_change, CHANGE),
         ]
-        decided = ~live
         for cond, code in tests:
             hit = ~decided & cond
             status = torch.where(hit, code, status)
             decided = decided | hit
-        status = torch.where(live & ls_failed & (status == CHANGE), LS_FAILED, status)
+        status = torch.where(ls_failed & (status == CHANGE), LS_FAILED, status)  # ls_failed only on rows that searched
         finite = torch.isfinite(self.f) & torch.isfinite(gmax)  # amax propagates NaN and inf
         return torch.where(finite, status, NON_FINITE)
 
@@ -513,19 +517,16 @@ class _MaskedRun(_Run):
         self.kbound = 0  # an upper bound of count (it grows by at most one per step), known on the host
 
     def _admitted(self, use: torch.Tensor) -> None:
-        w = self.rows.numel()
-        if self.status is None or self.status.numel() != w:
+        if self.status is None:  # the first admission (drops then select these rows with the rest of STATE)
+            w = self.rows.numel()
             self.status = torch.full((w,), RUNNING, dtype=torch.int64, device=self.device)
             self.start = torch.ones(w, dtype=torch.bool, device=self.device)
         self.status.index_fill_(0, use, RUNNING)
         self.start.index_fill_(0, use, True)
 
-    def _drop(self, slots: torch.Tensor) -> None:
-        keep = torch.ones(self.rows.numel(), dtype=torch.bool, device=self.device)
-        keep[slots] = False
-        super()._drop(slots)
+    def _kept(self, keep: torch.Tensor) -> None:
         if self.search is not None:
-            self.search.select(torch.nonzero(keep).reshape(-1))
+            self.search.select(keep)
 
     def result(self) -> OptimizeResult:
         w = self.rows.numel()
@@ -587,24 +588,7 @@ class _MaskedRun(_Run):
         self.x = where_rows(ended, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
         self.f = torch.where(ended, f_new, self.f)
         self.g = where_rows(ended, g_new, self.g)
-        gmax = rowamax(self.g)
-        step = (rowamax(self.d).to(self.dtype) * self.t.to(self.dtype).abs()).double()
-        tests = [
-            (self.nit >= opt.max_iter, MAX_ITER),
-            (self.nfev >= opt.eval_limit, MAX_EVAL),
-            (gmax <= opt.tolerance_grad, GRAD),
-            (step <= opt.tolerance_change, CHANGE),
-            ((self.f - self.prev_f).abs() < opt.tolerance_change, CHANGE),
-        ]
-        status = torch.full_like(self.status, RUNNING)
-        decided = torch.zeros_like(ended)
-        for cond, code in tests:
-            hit = ~decided & cond
-            status = torch.where(hit, code, status)
-            decided = decided | hit
-        status = torch.where(ls_failed & (status == CHANGE), LS_FAILED, status)
-        finite = torch.isfinite(self.f) & torch.isfinite(gmax)
-        status = torch.where(finite, status, NON_FINITE)
+        status = self._stopping(torch.full_like(self.status, RUNNING), torch.zeros_like(ended), ls_failed)
         self.status = torch.where(ended, status, self.status)
         self.start = ended & (self.status == RUNNING)
 

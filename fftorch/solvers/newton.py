@@ -7,7 +7,7 @@ import torch
 from fftorch._rows import rowamax, rowdot
 from fftorch.energy import curvature_product, edge_curvature, hessian_operator
 from fftorch.graph import Graph
-from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, positive_int
+from fftorch.solvers._common import Outputs, check_inputs, check_params, check_schedule, evaluate, positive_int
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
@@ -72,10 +72,7 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     p = check_params("newton", NEWTON_PARAMS, params)
     max_iter = positive_int("newton", "max_iter", p["max_iter"])
     cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
-    schedule = p["schedule"]
-    if not isinstance(schedule, str) or schedule not in ("auto", "compact", "masked"):
-        raise ValueError(f'newton: Invalid schedule {schedule!r}. Must be one of {{"auto", "compact", "masked"}}')
-    if schedule == "masked" or (schedule == "auto" and x0.device.type != "cpu"):
+    if check_schedule(p["schedule"], x0.device, "newton") == "masked":
         return _newton_masked(graph, x0, options, max_iter, cg_iter)
     objective, to_full = field_objective(graph)
     free = graph.free_index
@@ -137,23 +134,7 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
         f_prev = f
         f = torch.where(stepped, f_new, f)
         g = torch.where(stepped[:, None], g_new, g)
-        gmax = rowamax(g)
-        step = rowamax(d) * t
-        status = torch.full((w,), RUNNING, dtype=torch.int64, device=dev)
-        tests = [
-            (no_descent, CHANGE),
-            (failed, LS_FAILED),
-            (nit >= max_iter, MAX_ITER),
-            (gmax <= options.tolerance_grad, GRAD),
-            (step <= options.tolerance_change, CHANGE),
-            ((f - f_prev).abs() < options.tolerance_change, CHANGE),
-        ]
-        decided = torch.zeros(w, dtype=torch.bool, device=dev)
-        for cond, code in tests:
-            hit = ~decided & cond
-            status = torch.where(hit, code, status)
-            decided = decided | hit
-        status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
+        status = _stopping([(no_descent, CHANGE), (failed, LS_FAILED)], nit >= max_iter, g, rowamax(d) * t, f, f_prev, options)
     return out.result()
 
 
@@ -168,26 +149,54 @@ def _steihaug_cg(hvp, g: torch.Tensor, cg_iter: int) -> torch.Tensor:
     p = -g  # the answer for rows with negative curvature at the first step
     active = torch.ones(g.shape[0], dtype=torch.bool, device=g.device)
     for j in range(cg_iter):  # loop over CG steps, vectorised over rows
-        hd = hvp(d)
-        dhd = rowdot(d, hd)
-        neg = active & (dhd <= 0)
-        if j > 0:
-            p = torch.where(neg[:, None], z, p)
-        active = active & ~neg
-        alpha = torch.where(active, rr / dhd, torch.zeros_like(rr))
-        z = torch.where(active[:, None], z + alpha[:, None] * d, z)
-        r_new = r + alpha[:, None] * hd
-        rr_new = rowdot(r_new, r_new)
-        conv = active & (rr_new.sqrt() < tol)
-        p = torch.where(conv[:, None], z, p)
-        active = active & ~conv
-        beta = torch.where(active, rr_new / rr, torch.zeros_like(rr))
-        d = torch.where(active[:, None], -r_new + beta[:, None] * d, d)
-        r = torch.where(active[:, None], r_new, r)
-        rr = torch.where(active, rr_new, rr)
+        z, r, d, rr, p, active = _cg_step(d, hvp(d), z, r, rr, p, active, tol, j > 0)
         if not bool(active.any()):  # one host sync per CG step
             break
     return torch.where(active[:, None], z, p)  # rows that used every CG step take the last iterate
+
+
+def _cg_step(d, hd, z, r, rr, p, active, tol, later):
+    """One CG step on ``H p = -g`` for the ``active`` rows, ``hd = H d``; ``later`` (a bool, or one
+    per row) says the step is not a row's first, where negative curvature takes the iterate ``z``
+    rather than ``-g``. Returns ``(z, r, d, rr, p, active)``: rows that meet negative curvature or
+    the forcing term leave ``active`` with their answer in ``p``; inactive rows keep their state."""
+    dhd = rowdot(d, hd)
+    neg = active & (dhd <= 0)
+    p = torch.where((neg & later)[:, None], z, p)
+    active = active & ~neg
+    alpha = torch.where(active, rr / dhd, torch.zeros_like(rr))
+    z = torch.where(active[:, None], z + alpha[:, None] * d, z)
+    r_new = r + alpha[:, None] * hd
+    rr_new = rowdot(r_new, r_new)
+    conv = active & (rr_new.sqrt() < tol)
+    p = torch.where(conv[:, None], z, p)
+    active = active & ~conv
+    beta = torch.where(active, rr_new / rr, torch.zeros_like(rr))
+    d = torch.where(active[:, None], -r_new + beta[:, None] * d, d)
+    r = torch.where(active[:, None], r_new, r)
+    rr = torch.where(active, rr_new, rr)
+    return z, r, d, rr, p, active
+
+
+def _stopping(leading, at_limit, g, step, f, f_prev, options) -> torch.Tensor:
+    """The status after a step: the ``leading`` ``(condition, status)`` tests, then the iteration
+    limit, ``max |g|``, the step and the energy change, in :func:`fftorch.lbfgs`'s order; the first
+    that holds decides; non-finite values are ``non_finite``."""
+    gmax = rowamax(g)
+    tests = [
+        *leading,
+        (at_limit, MAX_ITER),
+        (gmax <= options.tolerance_grad, GRAD),
+        (step <= options.tolerance_change, CHANGE),
+        ((f - f_prev).abs() < options.tolerance_change, CHANGE),
+    ]
+    status = torch.full(f.shape, RUNNING, dtype=torch.int64, device=f.device)
+    decided = torch.zeros(f.shape, dtype=torch.bool, device=f.device)
+    for cond, code in tests:
+        hit = ~decided & cond
+        status = torch.where(hit, code, status)
+        decided = decided | hit
+    return torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
 
 
 def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_iter: int, cg_iter: int) -> OptimizeResult:
@@ -229,12 +238,13 @@ def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_it
         start = phase == _START
         nit = nit + start.to(torch.int64)
         curvature = torch.where(rows(start), edge_curvature(to_full(x), graph), curvature)
-        gnorm = rowdot(g, g).sqrt()
+        gg = rowdot(g, g)
+        gnorm = gg.sqrt()
         tol = torch.where(start, torch.clamp(gnorm.sqrt(), max=0.5) * gnorm, tol)
         z = torch.where(rows(start), torch.zeros_like(z), z)
         r = torch.where(rows(start), g, r)
         cd = torch.where(rows(start), -g, cd)
-        rr = torch.where(start, rowdot(g, g), rr)
+        rr = torch.where(start, gg, rr)
         p = torch.where(rows(start), -g, p)
         j = torch.where(start, 0, j)
         phase = torch.where(start, _CG, phase)
@@ -243,21 +253,7 @@ def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_it
         v_full = torch.zeros(w, n_all, dtype=dt, device=dev)
         v_full[:, free] = cd
         hd = curvature_product(curvature, v_full, graph)[:, free]
-        dhd = rowdot(cd, hd)
-        neg = cg & (dhd <= 0)
-        p = torch.where(rows(neg & (j > 0)), z, p)
-        active = cg & ~neg
-        alpha = torch.where(active, rr / dhd, torch.zeros_like(rr))
-        z = torch.where(rows(active), z + alpha[:, None] * cd, z)
-        r_new = r + alpha[:, None] * hd
-        rr_new = rowdot(r_new, r_new)
-        conv = active & (rr_new.sqrt() < tol)
-        p = torch.where(rows(conv), z, p)
-        active = active & ~conv
-        beta = torch.where(active, rr_new / rr, torch.zeros_like(rr))
-        cd = torch.where(rows(active), -r_new + beta[:, None] * cd, cd)
-        r = torch.where(rows(active), r_new, r)
-        rr = torch.where(active, rr_new, rr)
+        z, r, cd, rr, p, active = _cg_step(cd, hd, z, r, rr, p, cg, tol, j > 0)
         j = j + cg.to(torch.int64)
         # rows whose CG ended: the Newton direction, the descent test, a line search from t = 1
         ended_cg = cg & (~active | (j >= cg_iter))
@@ -281,22 +277,7 @@ def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_it
         f_prev = f
         f = torch.where(ok, ft, f)
         g = torch.where(rows(ok), gt, g)
-        gmax = rowamax(g)
-        step = rowamax(newton_d) * t
-        tests = [
-            (failed, LS_FAILED),
-            (nit >= max_iter, MAX_ITER),
-            (gmax <= options.tolerance_grad, GRAD),
-            (step <= options.tolerance_change, CHANGE),
-            ((f - f_prev).abs() < options.tolerance_change, CHANGE),
-        ]
-        new = torch.full_like(status, RUNNING)
-        decided = torch.zeros_like(ended)
-        for cond, code in tests:
-            hit = ~decided & cond
-            new = torch.where(hit, code, new)
-            decided = decided | hit
-        new = torch.where(torch.isfinite(f) & torch.isfinite(gmax), new, NON_FINITE)
+        new = _stopping([(failed, LS_FAILED)], nit >= max_iter, g, rowamax(newton_d) * t, f, f_prev, options)  # no-descent rows ended above
         status = torch.where(ended, new, status)
         phase = torch.where(ended, torch.where(status == RUNNING, _START, _DONE), phase)
         steps += 1
