@@ -17,6 +17,11 @@ relies on that; a sparse product's kernel depends on the number of right-hand si
 As a loss in a pipeline: :class:`FrameFieldEnergy` (an ``nn.Module`` with a ``reduction`` and a
 ``free_only`` mode that keeps the boundary fixed), and :func:`with_boundary`, the full field of
 given free angles.
+
+On a curved surface each edge compares the crosses through the graph's transport (``docs/surfaces.md``):
+``E = sum 2 (1 - cos 4 (theta_i - theta_j - rho_ij))``, ``rho = graph.transport``. A planar graph has
+no transport (``None``) and takes exactly the code it always took; the ``"sparse"`` form of a
+surface multiplies by the connection matrix (:func:`fftorch.graph_derived.connection_csr`).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import torch
 
 from fftorch._rows import rowsum
 from fftorch.graph import Graph
-from fftorch.graph_derived import adjacency_csr, free_index
+from fftorch.graph_derived import adjacency_csr, connection_csr, free_index
 
 __all__ = [
     "energy",
@@ -71,16 +76,38 @@ def _check_theta(theta: torch.Tensor, graph: Graph) -> tuple[torch.Tensor, bool]
     return _check_rows(theta, graph.n_nodes, graph.device, "theta", "N", "graph", "use graph.to(theta.device)")
 
 
-def _gather_energy(t: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+def edge_difference(t: torch.Tensor, edge_index: torch.Tensor, transport: torch.Tensor | None = None) -> torch.Tensor:
+    """``theta_i - theta_j`` per edge ``[B, E]``, less the edge's transport ``rho_ij`` on a surface."""
     i, j = edge_index
     d = t[:, i] - t[:, j]  # [B, E]
+    return d if transport is None else d - transport.to(t.dtype)
+
+
+def _gather_energy(t: torch.Tensor, edge_index: torch.Tensor, transport: torch.Tensor | None = None) -> torch.Tensor:
+    d = edge_difference(t, edge_index, transport)  # [B, E]
     return 4.0 * rowsum(torch.sin(2.0 * d).square())  # [B]
 
 
-def _sparse_energy(t: torch.Tensor, a: torch.Tensor, n_edges: int) -> torch.Tensor:
+def _sparse_parts(t: torch.Tensor, a: torch.Tensor, surface: bool):
+    """``c, s`` and the neighbour sums ``P, Q`` (``A c, A s`` on a planar graph, ``W z`` on a surface)."""
     c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)  # [B, N]
-    ac, as_ = _adjacency_matmul(a, c, s)
+    if not surface:
+        return (c, s, *_adjacency_matmul(a, c, s))
+    if a.dtype != c.dtype:
+        a = a.to(c.dtype)
+    n = c.shape[1]
+    out = (a @ torch.cat([c, s], dim=1).T).T  # [B, 2N]
+    return c, s, out[:, :n], out[:, n:]
+
+
+def _sparse_energy(t: torch.Tensor, a: torch.Tensor, n_edges: int, surface: bool = False) -> torch.Tensor:
+    c, s, ac, as_ = _sparse_parts(t, a, surface)
     return 2.0 * n_edges - rowsum(c * ac + s * as_)
+
+
+def _sparse_matrix(graph: Graph) -> torch.Tensor:
+    """The matrix of the ``"sparse"`` form: the adjacency, or a surface's connection (memoised)."""
+    return graph.connection() if graph.is_surface else graph.adjacency()
 
 
 def _scatter_free(x: torch.Tensor, free: torch.Tensor, boundary_angle: torch.Tensor) -> torch.Tensor:
@@ -117,22 +144,23 @@ def energy(theta: torch.Tensor, graph: Graph, form: str = "gather") -> torch.Ten
     """
     t, _ = _check_theta(theta, graph)
     if form == "gather":
-        return _gather_energy(t, graph.edge_index)
+        return _gather_energy(t, graph.edge_index, graph.transport)
     if form == "sparse":
-        return _sparse_energy(t, graph.adjacency(), graph.n_edges)
+        return _sparse_energy(t, _sparse_matrix(graph), graph.n_edges, graph.is_surface)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
 
 
 def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> tuple[torch.Tensor, torch.Tensor]:
     """Energy ``[B]`` and its analytic gradient ``[B, N]`` (all nodes; no autograd involved).
 
-    ``dE/dtheta_i = 8 sum_j sin(4 theta_i - 4 theta_j)``. Optimisers zero the fixed nodes' entries.
+    ``dE/dtheta_i = 8 sum_j sin(4 theta_i - 4 theta_j)`` (``- 4 rho_ij`` on a surface).
+    Optimisers zero the fixed nodes' entries.
     """
     t, _ = _check_theta(theta, graph)
     t = t.detach()
     if form == "gather":
         i, j = graph.edge_index
-        d4 = 4.0 * (t[:, i] - t[:, j])  # [B, E]
+        d4 = 4.0 * edge_difference(t, graph.edge_index, graph.transport)  # [B, E]
         e = 4.0 * rowsum(torch.sin(0.5 * d4).square())  # [B]
         g_edge = 8.0 * torch.sin(d4)  # [B, E]
         grad = torch.zeros_like(t)
@@ -140,8 +168,7 @@ def energy_and_grad(theta: torch.Tensor, graph: Graph, form: str = "gather") -> 
         grad.index_add_(1, j, -g_edge)
         return e, grad
     if form == "sparse":
-        c, s = torch.cos(4.0 * t), torch.sin(4.0 * t)
-        ac, as_ = _adjacency_matmul(graph.adjacency(), c, s)
+        c, s, ac, as_ = _sparse_parts(t, _sparse_matrix(graph), graph.is_surface)
         e = 2.0 * graph.n_edges - rowsum(c * ac + s * as_)
         return e, 8.0 * (s * ac - c * as_)
     raise ValueError(f'Invalid energy form "{form}". Must be one of {set(ENERGY_FORMS)}')
@@ -175,9 +202,8 @@ def hessian_operator(theta: torch.Tensor, graph: Graph):
 
 
 def edge_curvature(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
-    """``32 cos(4 (theta_i - theta_j))`` per edge, ``[B, N] -> [B, E]`` (:func:`hessian_operator`'s)."""
-    i, j = graph.edge_index
-    return 32.0 * torch.cos(4.0 * (theta[:, i] - theta[:, j]).detach())
+    """``32 cos(4 (theta_i - theta_j - rho_ij))`` per edge, ``[B, N] -> [B, E]`` (:func:`hessian_operator`'s)."""
+    return 32.0 * torch.cos(4.0 * edge_difference(theta, graph.edge_index, graph.transport).detach())
 
 
 def curvature_product(curvature: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:
@@ -239,6 +265,7 @@ class FrameFieldEnergy(torch.nn.Module):
       nodes, in increasing order.
     * ``boundary_angle`` float ``[N]``: the fixed angles (read by ``free_only`` and
       :meth:`full_field`; follows ``module.to(dtype)``).
+    * ``transport`` float ``[E]`` on a surface's graph (``rho_ij`` of each edge), None on a planar one.
 
     What the module derives from its buffers (the free-node index, the sparse adjacency) is
     recomputed whenever a buffer is replaced or edited in place (its version counter moves;
@@ -268,6 +295,8 @@ class FrameFieldEnergy(torch.nn.Module):
         self.register_buffer("edge_index", graph.edge_index.clone())
         self.register_buffer("boundary", graph.boundary.clone())
         self.register_buffer("boundary_angle", graph.boundary_angle.clone())
+        # a surface's transport (None on a planar graph: no buffer in the state dict)
+        self.register_buffer("transport", None if graph.transport is None else graph.transport.clone())
         self._memo = {}  # name -> (source buffer, its version, value derived from it)
 
     @property
@@ -314,10 +343,13 @@ class FrameFieldEnergy(torch.nn.Module):
         if self.free_only:
             t = _scatter_free(t, self.free_index(), self.boundary_angle)
         if self.form == "gather":
-            e = _gather_energy(t, self.edge_index)
-        else:
+            e = _gather_energy(t, self.edge_index, self.transport)
+        elif self.transport is None:
             a = self._derived(("adjacency", t.dtype), self.edge_index, lambda ei: adjacency_csr(ei, self.n_nodes, t.dtype))
             e = _sparse_energy(t, a, int(self.edge_index.shape[1]))
+        else:
+            a = self._derived(("connection", t.dtype), self.transport, lambda r: connection_csr(self.edge_index, r, self.n_nodes, t.dtype))
+            e = _sparse_energy(t, a, int(self.edge_index.shape[1]), True)
         if self.reduction == "sum":
             return e.sum()
         if self.reduction == "mean":

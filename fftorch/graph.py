@@ -85,6 +85,7 @@ import numpy as np
 import torch
 
 from fftorch import graph_derived
+from fftorch.mesh import surface
 from fftorch.mesh.validate import Mesh, boundary_loops
 
 __all__ = ["Graph", "build_graph", "GRAPH_KINDS"]
@@ -116,6 +117,28 @@ class Graph:
     hole_src: torch.Tensor | None = None
     hole_dst: torch.Tensor | None = None
     hole_of: torch.Tensor | None = None
+    transport: torch.Tensor | None = None
+    edge_angle: torch.Tensor | None = None
+    cycle_curvature: torch.Tensor | None = None
+
+    @property
+    def is_surface(self) -> bool:
+        """True on a curved surface's graph (it has ``transport``), False on a planar mesh's."""
+        return self.transport is not None
+
+    def edge_ids(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """long ``[M]``: the column of ``edge_index`` of each edge ``{a[k], b[k]}`` (either
+        direction); every pair must be an edge of the graph."""
+        keys = self._edge_keys
+        lo, hi = torch.minimum(a, b), torch.maximum(a, b)
+        want = lo * self.n_nodes + hi
+        pos = torch.searchsorted(keys, want).clamp_(max=max(keys.numel() - 1, 0))
+        return pos
+
+    @functools.cached_property
+    def _edge_keys(self) -> torch.Tensor:
+        i, j = self.edge_index
+        return (i * self.n_nodes + j).contiguous()
 
     @property
     def n_edges(self) -> int:
@@ -127,7 +150,7 @@ class Graph:
 
     @property
     def n_holes(self) -> int:
-        return len(self.loops) - 1
+        return max(len(self.loops) - 1, 0)
 
     @property
     def device(self) -> torch.device:
@@ -156,6 +179,17 @@ class Graph:
         """The symmetric adjacency matrix as a sparse CSR tensor ``[N, N]`` of ones in the graph's
         dtype, on its device (memoised)."""
         return self._adjacency
+
+    def connection(self) -> torch.Tensor:
+        """A surface's connection matrix, real sparse CSR ``[2N, 2N]`` in the graph's dtype
+        (memoised; :func:`fftorch.graph_derived.connection_csr`). ValueError on a planar graph."""
+        if not self.is_surface:
+            raise ValueError("a planar graph has no connection matrix (no transport): use graph.adjacency()")
+        return self._connection
+
+    @functools.cached_property
+    def _connection(self) -> torch.Tensor:
+        return graph_derived.connection_csr(self.edge_index, self.transport, self.n_nodes, self.dtype)
 
     def free_colouring(self) -> torch.Tensor:
         """long ``[N]``: a greedy colouring of the free nodes, -1 on fixed nodes (memoised; see
@@ -214,7 +248,7 @@ class Graph:
 
     def __repr__(self) -> str:
         return (
-            f"Graph(kind={self.kind!r}, nodes={self.n_nodes}, edges={self.n_edges}, "
+            f"Graph(kind={self.kind!r}, {'surface, ' if self.is_surface else ''}nodes={self.n_nodes}, edges={self.n_edges}, "
             f"free={self.n_free}, cycles={self.n_cycles}, holes={self.n_holes}, "
             f"dtype={self.dtype}, device={self.device})"
         )
@@ -230,7 +264,7 @@ def build_graph(mesh: Mesh, kind: str, *, dtype: torch.dtype = torch.float64, de
     parts = _primal(mesh, topo) if kind == "primal" else _dual(mesh, topo)
     _, _, vloops = boundary_loops(mesh.faces, mesh.n_vertices, mesh.vertices)  # outer first
     parts["loops"], parts["twist_paths"] = _loops_and_paths(mesh, topo, kind, parts, vloops)
-    parts.update(_hole_loops(mesh, topo, kind, parts, vloops))
+    parts.update(_hole_loops(mesh, topo, kind, parts, [] if mesh.is_surface else vloops))
     g = Graph(mesh=mesh, **_tensors(parts))
     return g.to(device=device, dtype=dtype)
 
@@ -319,7 +353,7 @@ def _reduced_angle(z: np.ndarray) -> np.ndarray:
     return np.where(t <= -np.pi / 4, t + np.pi / 2, t)
 
 
-def _constrained_angles(mesh: Mesh, topo: "_HalfEdges", ends: tuple, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+def _constrained_angles(mesh: Mesh, topo: "_HalfEdges", ends: tuple, n_nodes: int, normals: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fixed angles of boundary nodes: ``(boundary bool [N], angle float64 [N])``.
 
     ``ends`` holds, per half-edge, the node it constrains (primal: both ends, so two arrays;
@@ -335,18 +369,27 @@ def _constrained_angles(mesh: Mesh, topo: "_HalfEdges", ends: tuple, n_nodes: in
     direction of the mean normal, invariant under rigid motions, uniform scaling and mirrors.
     A triangle whose three edges are all boundary (a one-triangle mesh) and cancel takes the
     normal of the edge opposite its lowest-numbered vertex.
+
+    On a surface the normals are in each node's own frame (``normals``: per end, the unit complex
+    normal of each boundary half-edge there, :mod:`fftorch.mesh.surface`), and the same rule
+    applies within the tangent plane.
     """
-    corners, length, normal = _edge_normals(mesh, topo)
+    if mesh.is_surface:
+        corners = np.flatnonzero(topo.is_boundary)
+        length = np.linalg.norm(mesh.vertices[topo.dst[corners]] - mesh.vertices[topo.src[corners]], axis=1)
+        normal = normals[-1]
+    else:
+        corners, length, normal = _edge_normals(mesh, topo)
+        normals = (normal,) * len(ends)
     z = np.zeros(n_nodes, dtype=np.complex128)
     total = np.zeros(n_nodes)
     mean = np.zeros(n_nodes, dtype=np.complex128)
     count = np.zeros(n_nodes, dtype=np.int64)
-    w = length * _fourth_power(normal)
-    for end in ends:  # the nodes each boundary edge constrains (primal: both ends; dual: its triangle)
+    for end, nrm in zip(ends, normals):  # the nodes each boundary edge constrains (primal: both ends; dual: its triangle)
         node = end[corners]
-        np.add.at(z, node, w)
+        np.add.at(z, node, length * _fourth_power(nrm))
         np.add.at(total, node, length)
-        np.add.at(mean, node, normal)
+        np.add.at(mean, node, nrm)
         np.add.at(count, node, 1)
     boundary = count > 0
     angle = np.where(boundary, _reduced_angle(z), 0.0)
@@ -371,10 +414,17 @@ def _primal(mesh: Mesh, topo: _HalfEdges) -> dict:
     keys = np.unique(a * nv + b)
     edge_index = np.stack([keys // nv, keys % nv])
     # a boundary vertex: the boundary edge leaving it and the one entering it
-    boundary, angle = _constrained_angles(mesh, topo, (topo.src, topo.dst), nv)
+    extra, normals = {}, None
+    if mesh.is_surface:
+        frames = surface.SurfaceFrames(mesh)
+        extra = surface.vertex_frames(mesh, frames, edge_index, topo.find)
+        corners = np.flatnonzero(topo.is_boundary)
+        normals = surface.primal_boundary_normals(frames, corners, topo.dst[corners])
+    boundary, angle = _constrained_angles(mesh, topo, (topo.src, topo.dst), nv, normals)
     cycles = f.copy()
     nc = f.shape[0]
     return dict(
+        **extra,
         kind="primal",
         n_nodes=nv,
         edge_index=edge_index,
@@ -397,8 +447,14 @@ def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
     edge_index = np.stack([topo.face[interior], topo.face[topo.twin[interior]]])  # f1 < f2
     order = np.lexsort((edge_index[1], edge_index[0]))
     edge_index = edge_index[:, order]
-    boundary, angle = _constrained_angles(mesh, topo, (topo.face,), nf)
     cycles, cycle_len, centre = _vertex_rings(mesh, topo)
+    extra, normals = {}, None
+    if mesh.is_surface:
+        frames = surface.SurfaceFrames(mesh)
+        corner_of = np.flatnonzero(interior)[order]
+        extra = surface.face_frames(mesh, frames, edge_index, corner_of, topo.twin[corner_of], centre)
+        normals = (surface.dual_boundary_normals(frames, np.flatnonzero(topo.is_boundary)),)
+    boundary, angle = _constrained_angles(mesh, topo, (topo.face,), nf, normals)
     valid = cycles >= 0
     nxt = np.roll(cycles, -1, axis=1)
     # the last valid entry of each ring wraps to its first
@@ -407,6 +463,7 @@ def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
     if rows.size:
         nxt[rows, last] = cycles[:, 0]
     return dict(
+        **extra,
         kind="dual",
         n_nodes=nf,
         edge_index=edge_index,
@@ -528,6 +585,12 @@ def _hole_loops(mesh: Mesh, topo: _HalfEdges, kind: str, parts: dict, vloops: li
     return dict(cycle_loop=cycle_loop, hole_src=src[edges].astype(np.int64), hole_dst=dst[edges].astype(np.int64), hole_of=(own[edges] - 1).astype(np.int64))
 
 
+def _lengths(d: np.ndarray) -> np.ndarray:
+    """Euclidean norms of the rows of ``d [n, 2]`` (``np.hypot``, as the planar graphs always had)
+    or ``d [n, 3]`` (a surface)."""
+    return np.hypot(d[:, 0], d[:, 1]) if d.shape[1] == 2 else np.linalg.norm(d, axis=1)
+
+
 def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Euclidean shortest path from any node of ``src`` to any node of ``dst`` through free nodes.
 
@@ -539,7 +602,7 @@ def _shortest_path(parts: dict, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     n = parts["n_nodes"]
     i, j = parts["edge_index"]
     pos = parts["pos"]
-    w = np.hypot(*(pos[i] - pos[j]).T)
+    w = _lengths(pos[i] - pos[j])
     ok_node = ~parts["boundary"]
     for restrict in (True, False):
         allowed = ok_node.copy()

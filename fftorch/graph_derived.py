@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import torch
 
-__all__ = ["SMOOTH_MODES", "free_index", "adjacency_csr", "free_colouring", "smoothing_classes", "site_edges"]
+__all__ = ["SMOOTH_MODES", "free_index", "adjacency_csr", "connection_csr", "free_colouring", "smoothing_classes", "site_edges"]
 
 SMOOTH_MODES = ("jacobi", "gauss-seidel")
 
@@ -32,6 +32,28 @@ def adjacency_csr(edge_index: torch.Tensor, n_nodes: int, dtype: torch.dtype) ->
     idx = torch.cat([torch.stack([i, j]), torch.stack([j, i])], dim=1)
     val = torch.ones(idx.shape[1], dtype=dtype, device=edge_index.device)
     coo = torch.sparse_coo_tensor(idx, val, (n_nodes, n_nodes), check_invariants=False).coalesce()
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        return coo.to_sparse_csr()
+
+
+def connection_csr(edge_index: torch.Tensor, transport: torch.Tensor, n_nodes: int, dtype: torch.dtype) -> torch.Tensor:
+    """The connection of a surface's graph as a real sparse CSR tensor ``[2N, 2N]`` in ``dtype``.
+
+    It is the Hermitian matrix ``W`` with ``W_ij = exp(4i rho_ij)`` (``rho_ji = -rho_ij``,
+    ``transport [E]`` on the edges ``i < j``) acting on ``z = c + i s``, as the real block matrix
+    ``[[Wc, -Ws], [Ws, Wc]]`` on ``[c; s]`` (``Wc = Re W``, symmetric; ``Ws = Im W``,
+    antisymmetric): ``[P; Q] = M [c; s]`` gives ``W z = P + i Q``. With ``rho = 0`` it is the
+    adjacency twice over, and ``c P + s Q`` per node is ``c (A c) + s (A s)``.
+    """
+    i, j = edge_index
+    n = n_nodes
+    r4 = 4.0 * transport.detach().to(torch.float64)
+    wc, ws = torch.cos(r4).to(dtype), torch.sin(r4).to(dtype)
+    rows = torch.cat([i, j, i, j, n + i, n + j, n + i, n + j])
+    cols = torch.cat([j, i, n + j, n + i, j, i, n + j, n + i])
+    val = torch.cat([wc, wc, -ws, ws, ws, -ws, wc, wc])
+    coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), val, (2 * n, 2 * n), check_invariants=False).coalesce()
     with warnings.catch_warnings():  # "sparse CSR support is in beta"
         warnings.simplefilter("ignore", UserWarning)
         return coo.to_sparse_csr()

@@ -16,7 +16,8 @@
   its lower-index neighbours in its layer has). Nodes of one layer and colour are not adjacent, so
   each such class is set in one vectorised pass, exactly as if its nodes were set one by one: a
   node averages its neighbours with a smaller ``(L, c)``, which are precisely those set before it.
-* ``zero``: free nodes at 0.
+* ``zero``: free nodes at 0 (on a surface: along each node's reference direction, see
+  ``docs/surfaces.md``; not a smooth field there).
 * ``dedicated``: the dedicated solver's field (:func:`fftorch.solvers.dedicated.solve_dedicated`, ``docs/dedicated.md``).
 
 Device and dtype conventions: ``docs/conventions.md`` section 7.
@@ -78,6 +79,8 @@ def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> to
         raise ValueError(f'Invalid init "{init}". Must be one of {set(INITS)}')
     seeds = _seeds_list(seeds)
     b = len(seeds)
+    if init in ("front", "front-seq") and not bool(graph.boundary.any()):
+        raise ValueError(f"init {init!r}: the {graph.kind} graph of a closed surface has no boundary to grow a front from (use random, zero or dedicated)")
     # imported here: fftorch.solvers imports this module
     from fftorch.solvers._common import check_memory, init_bytes, seeds_text
 
@@ -112,17 +115,32 @@ def front_field(graph: Graph) -> torch.Tensor:
     done = graph.boundary.clone()
     src = torch.cat([i, j])  # both directions: [2E]
     dst = torch.cat([j, i])
+    shift = _directed_transport(graph)
     while not bool(done.all()):  # one pass per breadth-first layer
         use = done[src] & ~done[dst]  # edges from a set node to an unset one
         if not bool(use.any()):
             raise ValueError(f"{graph.kind} graph: {int((~done).sum())} free nodes are not connected to the boundary")
-        c = torch.zeros_like(theta).index_add_(0, dst[use], torch.cos(4 * theta[src[use]]))
-        s = torch.zeros_like(theta).index_add_(0, dst[use], torch.sin(4 * theta[src[use]]))
+        came = _carried(theta[src[use]], shift, use)
+        c = torch.zeros_like(theta).index_add_(0, dst[use], torch.cos(4 * came))
+        s = torch.zeros_like(theta).index_add_(0, dst[use], torch.sin(4 * came))
         layer = torch.zeros_like(done)
         layer[dst[use]] = True
         theta = torch.where(layer, torch.atan2(s, c) / 4, theta)
         done = done | layer
     return theta
+
+
+def _directed_transport(graph: Graph) -> torch.Tensor | None:
+    """On a surface, ``[2E]``: the angle a cross gains going along each directed edge of
+    ``cat([i, j]) -> cat([j, i])`` (``theta_j = theta_i - rho_ij`` is smooth); None on a plane."""
+    if graph.transport is None:
+        return None
+    return torch.cat([-graph.transport, graph.transport])
+
+
+def _carried(theta_src: torch.Tensor, shift: torch.Tensor | None, use: torch.Tensor) -> torch.Tensor:
+    """The sources' angles carried to their destinations along the directed edges ``use``."""
+    return theta_src if shift is None else theta_src + shift[use]
 
 
 def front_order(graph: Graph) -> tuple[torch.Tensor, torch.Tensor]:
@@ -178,13 +196,17 @@ def front_seq_field(graph: Graph) -> torch.Tensor:
     src, dst, ks = src[into], dst[into], ks[into]
     order = torch.argsort(ks, stable=True)
     src, dst, ks = src[order], dst[order], ks[order]
+    shift = _directed_transport(graph)
+    if shift is not None:
+        shift = shift[into][order]
     classes, counts = torch.unique_consecutive(ks, return_counts=True)
     start = 0
     for n_in in counts.tolist():  # one pass per (layer, colour) class, in increasing order
         s, d = src[start : start + n_in], dst[start : start + n_in]
+        came = theta[s] if shift is None else theta[s] + shift[start : start + n_in]
         start += n_in
-        c = torch.zeros_like(theta).index_add_(0, d, torch.cos(4 * theta[s]))
-        sn = torch.zeros_like(theta).index_add_(0, d, torch.sin(4 * theta[s]))
+        c = torch.zeros_like(theta).index_add_(0, d, torch.cos(4 * came))
+        sn = torch.zeros_like(theta).index_add_(0, d, torch.sin(4 * came))
         nodes = torch.unique(d)
         theta[nodes] = torch.atan2(sn[nodes], c[nodes]) / 4
     return theta

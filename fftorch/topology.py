@@ -58,7 +58,14 @@ class Singularities:
         return self.cycle_pos[sel], self.index[b][sel]
 
 
-def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+def edge_step(
+    theta: torch.Tensor,
+    src: torch.Tensor,
+    dst: torch.Tensor,
+    pos: torch.Tensor | None = None,
+    transport: torch.Tensor | None = None,
+    direction: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``wrap(theta[dst] - theta[src])`` per directed edge ``[B, M]``, exactly antisymmetric, with
     a geometric rule at the tie.
 
@@ -75,14 +82,25 @@ def edge_step(theta: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, pos: to
     a boundary edge: the turn through the edge's own normal, as the boundary turns), a rule that
     commutes with rotations, mirrors and scalings. Where both are equally near (the edge lies
     along one end's cross), and without ``pos``, a tie gives ``-pi/4`` on the canonical direction.
+
+    On a surface the crosses of the two ends are compared through the edge's transport:
+    ``transport`` ``[M]`` holds ``rho`` of each item's undirected edge (``graph.transport``, whose
+    energy term is ``cos 4 (theta_lo - theta_hi - rho)``), and the canonical step is
+    ``wrap(theta_hi - theta_lo + rho)``; ``direction`` ``[M]`` (``graph.edge_angle``: the edge's
+    direction in the low end's frame) replaces the direction from ``pos`` in the tie rule.
     """
     sign = torch.where(src < dst, 1.0, -1.0).to(theta.dtype)  # [M]
     x = sign * (theta[:, dst] - theta[:, src])  # the canonical direction, low -> high
+    if transport is not None:
+        x = x + transport.to(theta.dtype)
     step = wrap(x + TIE) - TIE  # [-pi/4 - TIE, pi/4 - TIE): every near tie at -pi/4
-    if pos is not None:
+    if pos is not None or direction is not None:
         lo, hi = torch.minimum(src, dst), torch.maximum(src, dst)
-        d = pos[hi] - pos[lo]
-        psi = torch.atan2(d[:, 1], d[:, 0]).to(theta.dtype)  # [M], the edge's direction
+        if direction is not None:
+            psi = direction.to(theta.dtype)
+        else:
+            d = pos[hi] - pos[lo]
+            psi = torch.atan2(d[:, 1], d[:, 0]).to(theta.dtype)  # [M], the edge's direction
         base = theta[:, lo] - psi
         up = wrap(base + math.pi / 8).abs()  # the halfway cross of +pi/4, from the edge's direction
         down = wrap(base - math.pi / 8).abs()
@@ -103,13 +121,29 @@ def _finite_theta(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
     return t
 
 
+def graph_step(theta: torch.Tensor, graph: Graph, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """:func:`edge_step` along the graph's directed edges ``src -> dst`` ``[M]``: with the node
+    positions on a planar mesh, with the edges' transport and directions on a surface."""
+    if not graph.is_surface:
+        return edge_step(theta, src, dst, graph.pos)
+    e = graph.edge_ids(src, dst)
+    return edge_step(theta, src, dst, transport=graph.transport[e], direction=graph.edge_angle[e])
+
+
 def cycle_rotation(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
     """Rotation of the field around every cycle, float ``[B, C]`` (radians, a multiple of pi/2).
-    A ``theta`` with NaN or inf values is refused (ValueError)."""
+    A ``theta`` with NaN or inf values is refused (ValueError).
+
+    On a surface the rotation is measured against parallel transport and the cycle's curvature is
+    added (``graph.cycle_curvature``): ``sum step + K``, still a multiple of ``pi / 2``, and over
+    a closed surface the indices sum to its Euler characteristic (``docs/surfaces.md``)."""
     t = _finite_theta(theta, graph)
-    d = edge_step(t, graph.cycle_src, graph.cycle_dst, graph.pos)  # [B, M]
+    d = graph_step(t, graph, graph.cycle_src, graph.cycle_dst)  # [B, M]
     out = torch.zeros(t.shape[0], graph.n_cycles, dtype=t.dtype, device=t.device)
-    return out.index_add_(1, graph.cycle_of, d)
+    out.index_add_(1, graph.cycle_of, d)
+    if graph.is_surface:
+        out = out + graph.cycle_curvature.to(t.dtype)
+    return out
 
 
 def singularities(theta: torch.Tensor, graph: Graph) -> Singularities:
@@ -137,13 +171,25 @@ def twist(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
     / (pi/2)``. Both ends are fixed nodes, so two fields with equal twists and equal singularities
     between the loops have the same global topology there; a different twist is a different topology.
     A ``theta`` with NaN or inf values is refused (ValueError).
+
+    On a surface the steps go through the transport, and the end-to-end difference is taken with
+    the transport summed along the path (``wrap(theta[n_k] - theta[n_0] + sum of the path's
+    rho)``): the twist is still an integer that two fields on the same graph share exactly when
+    their topology along the path agrees, but it is not a property of the surface alone (another
+    path between the same loops can differ by the curvature between them; ``docs/surfaces.md``).
     """
     t = _finite_theta(theta, graph)
     with torch.no_grad():
         cols = []
         for path in graph.twist_paths:  # loop over holes (a handful)
-            d = edge_step(t, path[:-1], path[1:], graph.pos).sum(dim=1)  # [B]
-            ends = edge_step(t, path[:1], path[-1:], graph.pos)[:, 0]  # [B]
+            src, dst = path[:-1], path[1:]
+            d = graph_step(t, graph, src, dst).sum(dim=1)  # [B]
+            if graph.is_surface:
+                rho = graph.transport[graph.edge_ids(src, dst)]
+                carried = torch.where(src < dst, rho, -rho).sum().to(t.dtype)
+                ends = wrap(t[:, path[-1]] - t[:, path[0]] + carried + TIE) - TIE
+            else:
+                ends = edge_step(t, path[:1], path[-1:], graph.pos)[:, 0]  # [B]
             cols.append(torch.round((d - ends) / QUARTER).to(torch.int64))
         if not cols:
             return torch.zeros(t.shape[0], 0, dtype=torch.int64, device=t.device)
@@ -163,6 +209,11 @@ def hole_turning(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
     Vectorised over seeds and holes. A ``theta`` with NaN or inf values is refused (ValueError).
     """
     t = _finite_theta(theta, graph)
+    if graph.is_surface:
+        raise ValueError(
+            "hole_turning is defined on planar meshes only: on a curved surface a loop's turning depends on the "
+            "curvature it encloses, which a hole does not bound (docs/surfaces.md); use twist"
+        )
     if graph.hole_of is None:
         raise ValueError("graph has no canonical loops around its holes (hole_src, hole_dst, hole_of): build it with fftorch.build_graph")
     with torch.no_grad():

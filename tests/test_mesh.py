@@ -298,10 +298,15 @@ def test_unreferenced_vertex(tmp_mesh, name, text, first):
         load_mesh(path)
 
 
-def test_non_planar(tmp_mesh):
+def test_non_planar_is_a_surface(tmp_mesh):
+    """A bent file is a curved surface now (3D coordinates kept); planar-only validation refuses it
+    with its distance from the best-fit plane."""
     path = tmp_mesh("bent.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0.5\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
+    mesh = load_mesh(path)
+    assert mesh.is_surface and mesh.vertices.shape == (4, 3) and mesh.vertices[2, 2] == 0.5
+    v, f = read_obj(path)
     with pytest.raises(MeshError, match=mesh_error(path, r"not planar \(a vertex lies 0\.131 from the best-fit plane")):
-        load_mesh(path)
+        mesh_from_arrays(v, f, source=str(path), surface=False)
 
 
 def test_planar_within_tolerance_and_constant_z(tmp_mesh):
@@ -373,7 +378,6 @@ def test_globally_overlapping_strip():
         ([[0, 0], [1, 0], [0, 1]], [[0, 1, 3]], r"face indices out of range \(found 0\.\.3, 3 vertices\)"),
         ([[0, 0], [1, 0], [0, 1], [2, 2]], [[0, 1, 2]], r"1 unreferenced vertices \(first: 3\)"),
         ([[0, 0], [0, 0], [0, 0]], [[0, 1, 2]], r"all vertices coincide"),
-        ([[0, 0, 0], [1, 0, 0], [1, 1, 1], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], r"not planar"),
         ([[0, 0], [1, 0], [2, 0]], [[0, 1, 2]], r"degenerate"),
         ([[0, 0], [1, 0], [0, 1]], [[0, 1, 2], [0, 1, 1]], r"degenerate \(zero-area\) triangles \(first: face 1\)"),
     ],

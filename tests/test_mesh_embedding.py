@@ -52,10 +52,11 @@ def test_z_constant_keeps_x_and_y_bitwise():
     assert np.array_equal(flat.vertices, mesh.vertices) and np.array_equal(flat.faces, mesh.faces)
 
 
-def test_a_bent_mesh_is_refused_with_its_distance():
+def test_a_bent_mesh_is_refused_with_its_distance_when_planar_only():
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.01]], dtype=float) @ _rotation_3d((1, 1, 1), 0.7).T
     with pytest.raises(MeshError, match=r"^bent: mesh is not planar \(a vertex lies 0\.0025 from the best-fit plane"):
-        mesh_from_arrays(v, [[0, 1, 2], [0, 2, 3]], source="bent")
+        mesh_from_arrays(v, [[0, 1, 2], [0, 2, 3]], source="bent", surface=False)
+    assert mesh_from_arrays(v, [[0, 1, 2], [0, 2, 3]], source="bent").is_surface  # by default: a surface
 
 
 def _double_annulus(n: int = 12) -> tuple[np.ndarray, np.ndarray]:

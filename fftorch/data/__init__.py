@@ -5,9 +5,11 @@ of truth; building a wheel copies the files it points to into ``fftorch/data/mes
 data (``setup.cfg``). Models are looked up with :mod:`importlib.resources`, so they resolve the same
 way from a checkout, an editable install and a wheel. ``scripts/make_meshes.py`` regenerates them.
 
-The folder holds two listings: :func:`shipped_models`, the ring, rocker and duck models that the
-test suite runs over, and :func:`domain_models`, the domains with holes of :data:`DOMAIN_SHAPES`
-(gear, plate, two annuli), kept apart so those tests do not grow with them. :func:`model_path`,
+The folder holds three listings: :func:`shipped_models`, the ring, rocker and duck models that the
+test suite runs over, :func:`domain_models`, the domains with holes of :data:`DOMAIN_SHAPES`
+(gear, plate, two annuli), kept apart so those tests do not grow with them, and
+:func:`surface_models`, the curved surfaces of :data:`SURFACE_SHAPES` (sphere, torus, genus-2,
+bumps, tube). :func:`model_path`,
 :func:`resolve_mesh_path` (so :func:`fftorch.load_mesh`) and the name hints take either.
 """
 
@@ -17,11 +19,14 @@ import difflib
 import os
 from importlib import resources
 
-__all__ = ["DOMAIN_SHAPES", "shipped_models", "domain_models", "model_path", "close_models", "resolve_mesh_path"]
+__all__ = ["DOMAIN_SHAPES", "SURFACE_SHAPES", "shipped_models", "domain_models", "surface_models", "model_path", "close_models", "resolve_mesh_path"]
 
 
 #: Shapes of the domain models (``gear_coarse``, ...): :data:`fftorch.mesh.outlines.DOMAIN_SHAPES`.
 DOMAIN_SHAPES = ("gear", "plate", "annulus030", "annulus070")
+
+#: Shapes of the shipped surfaces (``sphere_coarse``, ...): :data:`fftorch.mesh.surface_models.SURFACE_SHAPES`.
+SURFACE_SHAPES = ("sphere", "torus", "genus2", "bumps", "tube")
 
 
 def _folder():
@@ -39,9 +44,18 @@ def _is_domain(model: str) -> bool:
     return model.rsplit("_", 1)[0] in DOMAIN_SHAPES
 
 
+def _is_surface(model: str) -> bool:
+    return model.rsplit("_", 1)[0] in SURFACE_SHAPES
+
+
 def shipped_models() -> list[str]:
-    """Names of the shipped models other than the domains (``duck_coarse``, ``ring_fine``, ...), sorted."""
-    return [m for m in _all_models() if not _is_domain(m)]
+    """Names of the shipped planar models other than the domains (``duck_coarse``, ``ring_fine``, ...), sorted."""
+    return [m for m in _all_models() if not _is_domain(m) and not _is_surface(m)]
+
+
+def surface_models() -> list[str]:
+    """Names of the shipped surfaces (``bumps_coarse``, ..., ``tube_fine``), sorted."""
+    return [m for m in _all_models() if _is_surface(m)]
 
 
 def domain_models() -> list[str]:

@@ -449,20 +449,27 @@ def _merge_coincident(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 
 
 def write_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, *, digits: int = 17) -> None:
-    """Write a planar mesh as a minimal OBJ file, atomically.
+    """Write a mesh as a minimal OBJ file, atomically.
 
-    Lines are ``v x y 0`` (``%.{digits}g``; 17 digits round-trip float64 exactly) and ``f a b c``
-    (1-based). The text goes to a temporary file in the same directory, then ``os.replace``.
+    Lines are ``v x y 0`` for a planar mesh, ``v x y z`` for a surface (``%.{digits}g``; 17 digits
+    round-trip float64 exactly) and ``f a b c`` (1-based). The text goes to a temporary file in the
+    same directory, then ``os.replace``.
 
     Args:
         path: output file.
-        vertices: float64 ``[V, 2]`` (or ``[V, 3]``; z is written as 0).
+        vertices: float64 ``[V, 2]`` (planar), or ``[V, 3]``: written with its z where any z is
+            non-zero (a surface), else as a planar mesh.
         faces: integer ``[F, 3]``, 0-based.
     """
     path = os.fspath(path)
-    v = np.asarray(vertices, dtype=np.float64)[:, :2] + 0.0  # + 0.0 turns -0.0 into 0.0
+    v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64) + 1
     fmt = f"%.{int(digits)}g"
-    text = (f"v {fmt} {fmt} 0\n" * len(v)) % tuple(v.ravel().tolist())
+    if v.shape[1] == 3 and np.any(v[:, 2] != 0):
+        v = v + 0.0  # + 0.0 turns -0.0 into 0.0
+        text = (f"v {fmt} {fmt} {fmt}\n" * len(v)) % tuple(v.ravel().tolist())
+    else:
+        v = v[:, :2] + 0.0
+        text = (f"v {fmt} {fmt} 0\n" * len(v)) % tuple(v.ravel().tolist())
     text += ("f %d %d %d\n" * len(f)) % tuple(f.ravel().tolist())
     atomic_text(path, text)

@@ -1,9 +1,11 @@
-"""Planar triangle meshes: the :class:`Mesh` record and its one validator, :func:`mesh_from_arrays`.
+"""Triangle meshes: the :class:`Mesh` record and its one validator, :func:`mesh_from_arrays`.
 
-A :class:`Mesh` holds ``vertices`` as float64 ``[V, 2]`` and ``faces`` as int64 ``[F, 3]``
-(numpy arrays, one row per triangle, counter-clockwise). Vertex and face order are the input's:
-primal graph nodes are the vertices in file order, dual graph nodes the faces in file order
-(``docs/conventions.md``).
+A :class:`Mesh` holds ``vertices`` as float64 ``[V, 2]`` for a planar mesh, or ``[V, 3]`` for a
+curved surface (:attr:`Mesh.is_surface`), and ``faces`` as int64 ``[F, 3]`` (numpy arrays, one row
+per triangle; a planar mesh's counter-clockwise, a surface's consistently oriented as given). Vertex
+and face order are the input's: primal graph nodes are the vertices in file order, dual graph nodes
+the faces in file order (``docs/conventions.md``). Surfaces are validated by
+:func:`fftorch.mesh.surface.check_surface` (``docs/surfaces.md``).
 
 Every validation failure raises :class:`MeshError` (a ``ValueError``) whose message names the
 source and the problem, e.g. ``"part.obj: mesh is not planar (z spans 0.3, tolerance 1e-06)"``.
@@ -41,12 +43,15 @@ class MeshError(ValueError):
 
 @dataclass(frozen=True)
 class Mesh:
-    """A validated planar triangle mesh (build it with :func:`mesh_from_arrays` or
-    :func:`fftorch.mesh.load_mesh`).
+    """A validated triangle mesh, planar or a curved surface (build it with :func:`mesh_from_arrays`
+    or :func:`fftorch.mesh.load_mesh`).
 
     Attributes:
-        vertices: float64 ``[V, 2]`` xy coordinates, in file order.
-        faces: int64 ``[F, 3]`` vertex indices, counter-clockwise, in file order.
+        vertices: float64 ``[V, 2]`` xy coordinates of a planar mesh, or ``[V, 3]`` of a surface,
+            in file order.
+        faces: int64 ``[F, 3]`` vertex indices in file order: counter-clockwise on a planar mesh;
+            on a surface as given (consistently oriented: the normal of each triangle by the
+            right-hand rule).
         source: where the mesh came from (file path or a label), used in messages.
         flipped: bool ``[F]``, True where the input triangle was clockwise and was reversed.
     """
@@ -63,6 +68,11 @@ class Mesh:
     @property
     def n_faces(self) -> int:
         return len(self.faces)
+
+    @property
+    def is_surface(self) -> bool:
+        """True for a curved surface (``vertices [V, 3]``), False for a planar mesh (``[V, 2]``)."""
+        return self.vertices.shape[1] == 3
 
     @property
     def size(self) -> float:
@@ -113,10 +123,13 @@ def corner_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         vertices: float64 ``[V, 2]``.
         faces: integer ``[F, 3]``; corner ``k`` of face ``f`` sits at ``faces[f, k]``.
     """
-    p = vertices[faces]  # [F, 3, 2]
+    p = vertices[faces]  # [F, 3, 2] (or [F, 3, 3] on a surface)
     e1 = np.roll(p, -1, axis=1) - p  # to next corner
     e2 = np.roll(p, 1, axis=1) - p  # to previous corner
-    cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    if p.shape[-1] == 3:
+        cross = np.linalg.norm(np.cross(e1, e2), axis=-1)
+    else:
+        cross = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
     dot = (e1 * e2).sum(-1)
     return np.arctan2(np.abs(cross), dot)
 
@@ -147,7 +160,8 @@ def boundary_loops(faces: np.ndarray, n_vertices: int, vertices: np.ndarray | No
         n_vertices: V.
         vertices: optional float ``[V, 2]`` coordinates; with them the loops are also walked, and
             the outer one found, which needs a vertex-manifold boundary (each boundary vertex
-            starts one boundary half-edge, as in every :class:`Mesh`).
+            starts one boundary half-edge, as in every :class:`Mesh`). On a surface (``[V, 3]``)
+            the loop called outer is the longest one (the lowest vertex first among exact ties).
 
     Returns:
         ``(edges int64 [B, 2], loop int64 [B])``: each boundary half-edge ``a -> b`` (as in its
@@ -172,9 +186,13 @@ def boundary_loops(faces: np.ndarray, n_vertices: int, vertices: np.ndarray | No
         return edges, loop
     walks = _walk_loops(edges, loop)
     p = _normalised(np.asarray(vertices, dtype=np.float64))
-    # shoelace area per loop: positive for the outer loop (CCW), negative for holes
-    areas = [0.5 * float(np.sum(p[w, 0] * p[np.roll(w, -1), 1] - p[np.roll(w, -1), 0] * p[w, 1])) for w in walks]
-    outer = int(np.argmax(areas))
+    if p.shape[1] == 3:  # a surface: no signed area; the longest loop first
+        lengths = [float(np.linalg.norm(p[np.roll(w, -1)] - p[w], axis=1).sum()) for w in walks]
+        outer = int(np.argmax(lengths))
+    else:
+        # shoelace area per loop: positive for the outer loop (CCW), negative for holes
+        areas = [0.5 * float(np.sum(p[w, 0] * p[np.roll(w, -1), 1] - p[np.roll(w, -1), 0] * p[w, 1])) for w in walks]
+        outer = int(np.argmax(areas))
     order = [outer] + [k for k in range(len(walks)) if k != outer]
     rank = np.empty(len(walks), dtype=np.int64)
     rank[order] = np.arange(len(walks))
@@ -217,8 +235,9 @@ def count_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
 # The validator
 
 
-def _to_plane(v: np.ndarray, f: np.ndarray, size: float, source: str) -> np.ndarray:
-    """``[V, 2]`` coordinates of a ``[V, 3]`` mesh in its own plane.
+def _to_plane(v: np.ndarray, f: np.ndarray, size: float, source: str, refuse: bool = True) -> np.ndarray | None:
+    """``[V, 2]`` coordinates of a ``[V, 3]`` mesh in its own plane (None for a mesh that is not
+    planar, unless ``refuse``: then a MeshError).
 
     A mesh at constant z keeps its x and y (bitwise, as a ``[V, 2]`` mesh would). Any other planar
     mesh is mapped to its best-fit plane (the smallest singular direction of the centred points):
@@ -236,6 +255,8 @@ def _to_plane(v: np.ndarray, f: np.ndarray, size: float, source: str) -> np.ndar
     normal = np.linalg.svd(centred, full_matrices=False)[2][2]
     off = float(np.abs(centred @ normal).max())
     if off > PLANAR_RTOL:
+        if not refuse:
+            return None
         raise MeshError(
             f"{source}: mesh is not planar (a vertex lies {off * size:.3g} from the best-fit plane, tolerance {PLANAR_RTOL * size:.3g})"
         )
@@ -261,14 +282,21 @@ def _turning_numbers(u: np.ndarray, walks: list) -> np.ndarray:
     return np.array(out)
 
 
-def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
+def mesh_from_arrays(vertices, faces, source: str = "<arrays>", *, surface: bool | None = None) -> Mesh:
     """Validate vertex and face arrays and build a :class:`Mesh`.
 
     Args:
         vertices: ``[V, 2]`` or ``[V, 3]`` coordinates. A ``[V, 3]`` mesh at constant z keeps
-            its x and y; any other planar one is mapped to its own plane (:func:`_to_plane`).
-        faces: ``[F, 3]`` integer vertex indices, any winding.
+            its x and y; any other planar one is mapped to its own plane (:func:`_to_plane`); a
+            ``[V, 3]`` mesh that is not planar is a curved surface.
+        faces: ``[F, 3]`` integer vertex indices, any winding on a planar mesh; on a surface,
+            consistently oriented.
         source: label used in error messages (usually the file path).
+        surface: None (default): a planar mesh where the coordinates are planar (within
+            ``PLANAR_RTOL`` of the size), else a surface. True: a surface in any case (a planar
+            mesh too, kept in 3D: the surface code path on it, as the tests compare), validated
+            by :func:`fftorch.mesh.surface.check_surface`. False: planar only (a mesh that is not
+            is refused, as before surfaces existed).
 
     Checks, in order: shapes, finite coordinates, indices in range, unreferenced vertices,
     a bounding box within the float64 range, planarity, degenerate triangles, non-manifold
@@ -304,8 +332,18 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
         )
     if size == 0:
         raise MeshError(f"{source}: all vertices coincide")
+    if surface is True:
+        from fftorch.mesh.surface import check_surface
+
+        v3 = v if v.shape[1] == 3 else np.concatenate([v, np.zeros((len(v), 1))], axis=1)
+        return check_surface(v3, f, source)
     if v.shape[1] == 3:
-        v = _to_plane(v, f, size, source)
+        plane = _to_plane(v, f, size, source, refuse=surface is False)
+        if plane is None:
+            from fftorch.mesh.surface import check_surface
+
+            return check_surface(v, f, source)
+        v = plane
     u = _normalised(v)  # bounding-box diagonal 1: the tolerances below are relative
     area = signed_areas(u, f)
     degenerate = np.abs(area) <= AREA_RTOL
@@ -335,8 +373,8 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>") -> Mesh:
             "(not an embedding of the plane)"
         )
     boundary = _open_half_edges(a, b, nv)  # [3F]
-    if not boundary.any():
-        raise MeshError(f"{source}: mesh has no boundary (closed surface)")
+    if not boundary.any():  # unreachable for planar coordinates (kept as a guard)
+        raise MeshError(f"{source}: mesh has no boundary (a closed planar mesh)")
     # Vertex manifoldness: a boundary vertex starts exactly one boundary half-edge and ends one,
     # and the angles around an interior vertex sum to 2*pi (4*pi would be a double cover).
     starts = np.bincount(a[boundary], minlength=nv)

@@ -7,6 +7,13 @@ components as two right-hand sides. Then ``theta_i = atan2(v_i) / 4``; no divisi
 made, so nodes where the relaxed vector nearly vanishes (at singularities) keep a well-defined
 angle (``atan2(0, 0) = 0``), and ``norm`` reports ``|v_i|`` so callers can see them.
 
+On a surface (``docs/surfaces.md``) ``z_i = exp(4i theta_i)`` and the energy is ``z^H L z`` with the
+connection Laplacian ``L = D - W``, ``W_ij = exp(4i rho_ij)`` (Hermitian): with a boundary, the
+complex system ``L_II z_I = W_IB z_B``; on a closed surface, with nothing fixed, the smoothest
+unit field of Knoppel et al. 2013 ("Globally optimal direction fields"): the eigenvector of the
+smallest eigenvalue of ``L`` (SciPy's ``eigsh``, shift-invert just below 0, a fixed start vector),
+its phase fixed so that its largest entry is real and positive.
+
 It takes no start and no seed: ``SOLVERS["dedicated"]`` is registered with ``seeded=False``, and
 :func:`fftorch.solve` repeats its one field for every seed asked.
 """
@@ -81,6 +88,8 @@ def solve_dedicated(graph: Graph) -> DedicatedResult:
     from scipy.sparse.linalg import splu
 
     check_graph(graph)
+    if graph.is_surface:
+        return _solve_surface(graph)
     free, bnd, deg, a_ii, a_ib = _laplacian_blocks(graph)
     theta_b = graph.boundary_angle.detach().cpu().double().numpy()[bnd]
     v_b = np.stack([np.cos(4 * theta_b), np.sin(4 * theta_b)], axis=1)  # [nb, 2]
@@ -104,5 +113,60 @@ def solve_dedicated(graph: Graph) -> DedicatedResult:
         theta=torch.from_numpy(theta).to(**to),
         vector=torch.from_numpy(vec).to(**to),
         norm=torch.from_numpy(np.hypot(vec[:, 0], vec[:, 1])).to(**to),
+        residual=residual,
+    )
+
+
+def _connection(graph: Graph):
+    """``(W, deg)``: the Hermitian connection (SciPy CSR, complex) and the node degrees."""
+    from scipy.sparse import coo_matrix
+
+    n = graph.n_nodes
+    i, j = graph.edge_index.cpu().numpy()
+    w = np.exp(4j * graph.transport.detach().cpu().double().numpy())  # W_ij, i < j
+    wmat = coo_matrix((np.concatenate([w, np.conj(w)]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
+    deg = np.bincount(np.concatenate([i, j]), minlength=n).astype(np.float64)
+    return wmat, deg
+
+
+def _solve_surface(graph: Graph) -> DedicatedResult:
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import eigsh, splu
+
+    wmat, deg = _connection(graph)
+    lap = (diags(deg) - wmat).tocsc()  # Hermitian, positive semi-definite
+    fixed = graph.boundary.cpu().numpy()
+    free, bnd = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+    theta_b = graph.boundary_angle.detach().cpu().double().numpy()[bnd]
+    n = graph.n_nodes
+    z = np.zeros(n, dtype=np.complex128)
+    z[bnd] = np.exp(4j * theta_b)
+    residual = 0.0
+    if bnd.size and free.size:
+        l_ii = lap[free][:, free].tocsc()
+        rhs = -(lap[free][:, bnd] @ z[bnd])
+        _check_free_components_touch_boundary(graph, free, abs(l_ii), abs(lap[free][:, bnd]))
+        z_i = splu(l_ii).solve(rhs)
+        scale = np.linalg.norm(rhs)
+        residual = float(np.linalg.norm(l_ii @ z_i - rhs) / scale) if scale > 0 else float(np.linalg.norm(l_ii @ z_i))
+        z[free] = z_i
+    elif not bnd.size:  # a closed surface: the smallest eigenvector
+        if n < 3:
+            raise ValueError(f"{graph.kind} graph: {n} nodes, too few for the eigensolver")
+        sigma = -1e-8 * float(deg.max())
+        value, vector = eigsh(lap, k=1, sigma=sigma, which="LM", v0=np.ones(n, dtype=np.complex128))
+        z = vector[:, 0]
+        top = int(np.argmax(np.abs(z)))
+        z = z * (np.abs(z[top]) / z[top])  # the largest entry real and positive
+        z = z / np.abs(z).max()
+        residual = float(np.linalg.norm(lap @ z - value[0] * z) / np.linalg.norm(z))
+    theta = np.angle(z) / 4.0
+    theta[bnd] = theta_b
+    vec = np.stack([z.real, z.imag], axis=1)
+    to = dict(dtype=graph.dtype, device=graph.device)
+    return DedicatedResult(
+        theta=torch.from_numpy(theta).to(**to),
+        vector=torch.from_numpy(vec).to(**to),
+        norm=torch.from_numpy(np.abs(z)).to(**to),
         residual=residual,
     )

@@ -61,7 +61,7 @@ class SolveResult:
         singularities: the :class:`~fftorch.topology.Singularities` of the final fields.
         twist: long ``[B, H]`` per-hole twists (:func:`~fftorch.topology.twist`).
         hole_turning: long ``[B, H]`` per-hole turning around each hole, in quarter turns
-            (:func:`~fftorch.topology.hole_turning`).
+            (:func:`~fftorch.topology.hole_turning`); None on a surface, where it is not defined.
         backend: the backend that ran, ``"native"`` or ``"torch"``, for a method with a backend
             choice (``lbfgs``); ``None`` for the others.
     """
@@ -210,7 +210,7 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
         singularities=singularities(theta, graph),
         twist=twist(theta, graph),
         backend=used,
-        hole_turning=hole_turning(theta, graph),
+        hole_turning=None if graph.is_surface else hole_turning(theta, graph),
     )
 
 

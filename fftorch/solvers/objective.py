@@ -23,6 +23,11 @@ Two forms compute the same function (up to rounding):
   subtracting once would lose a hundred times more: about ``|edges| * eps``, 3e-12 on 13k edges,
   enough to stop a Newton line search near ``max |grad|`` 1e-9).
 
+On a surface the neighbour sums are those of the connection, ``P + i Q = W z`` with ``W_ij =
+exp(4i rho_ij)`` (:func:`fftorch.graph_derived.connection_csr`, one CSR product on ``[2n, W]``), and
+the fixed neighbours' phases are ``4 (phi_j + rho_ij)``: the same formulas with ``P, Q`` for
+``A c, A s``.
+
 Rows are independent in both (the sparse product and :func:`fftorch._rows.rowsum` compute each
 row alone: a seed gives bitwise the same values alone as inside a batch, tested).
 """
@@ -79,7 +84,7 @@ class _FreeObjective:
         self._parts = {}
 
     def _build(self, dtype: torch.dtype):
-        from fftorch.graph_derived import adjacency_csr
+        from fftorch.graph_derived import adjacency_csr, connection_csr
 
         g = self.graph
         i, j = g.edge_index
@@ -90,14 +95,24 @@ class _FreeObjective:
         local[free] = torch.arange(n, device=i.device)
         fi, fj = local[i] >= 0, local[j] >= 0
         ff, fb, bf, bb = fi & fj, fi & ~fj, ~fi & fj, ~fi & ~fj
-        adjacency = adjacency_csr(torch.stack([local[i[ff]], local[j[ff]]]), n, dtype)
+        ff_edges = torch.stack([local[i[ff]], local[j[ff]]])
+        if g.is_surface:  # the connection W on the free-free edges: P + iQ = W z
+            rho = g.transport.detach().to(torch.float64)
+            adjacency = connection_csr(ff_edges, rho[ff], n, dtype)
+            # (free end, fixed end, the fixed end's phase seen from the free one: phi_b + rho_ab)
+            ends = ((i[fb], phi[j[fb]] + rho[fb]), (j[bf], phi[i[bf]] - rho[bf]))
+            fixed_pairs = phi[i[bb]] - phi[j[bb]] - rho[bb]
+        else:
+            adjacency = adjacency_csr(ff_edges, n, dtype)
+            ends = ((i[fb], phi[j[fb]]), (j[bf], phi[i[bf]]))
+            fixed_pairs = phi[i[bb]] - phi[j[bb]]
         # sums over each free node's fixed neighbours, in float64, then in the field's dtype
         bc = torch.zeros(n, dtype=torch.float64, device=i.device)
         bs = torch.zeros(n, dtype=torch.float64, device=i.device)
-        for a, b in ((i[fb], j[fb]), (j[bf], i[bf])):  # (free end, fixed end): two edge sets
-            bc.index_add_(0, local[a], torch.cos(4.0 * phi[b]))
-            bs.index_add_(0, local[a], torch.sin(4.0 * phi[b]))
-        const = float(2.0 * (1.0 - torch.cos(4.0 * (phi[i[bb]] - phi[j[bb]]))).sum()) if bool(bb.any()) else 0.0
+        for a, phase in ends:  # (free end, fixed end): two edge sets
+            bc.index_add_(0, local[a], torch.cos(4.0 * phase))
+            bs.index_add_(0, local[a], torch.sin(4.0 * phase))
+        const = float(2.0 * (1.0 - torch.cos(4.0 * fixed_pairs)).sum()) if bool(bb.any()) else 0.0
         k = torch.zeros(n, dtype=torch.float64, device=i.device)  # free neighbours + 2 fixed ones
         for ends, weight in ((local[i[ff]], 1.0), (local[j[ff]], 1.0), (local[i[fb]], 2.0), (local[j[bf]], 2.0)):
             k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
@@ -111,8 +126,12 @@ class _FreeObjective:
         w = x.shape[0]
         x4 = 4.0 * x
         c, s = torch.cos(x4), torch.sin(x4)
-        sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T  # [2W, n]: A c and A s per row
-        ac, as_ = sums[:w], sums[w:]
+        if self.graph.is_surface:  # [W, 2n]: P and Q per row
+            sums = (adjacency @ torch.cat([c, s], dim=1).T.contiguous()).T
+            ac, as_ = sums[:, : x.shape[1]], sums[:, x.shape[1] :]
+        else:
+            sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T  # [2W, n]: A c and A s per row
+            ac, as_ = sums[:w], sums[w:]
         e = rowsum(k - c * (ac + 2.0 * bc) - s * (as_ + 2.0 * bs)) + const
         grad = 8.0 * (s * (ac + bc) - c * (as_ + bs))
         return e, grad

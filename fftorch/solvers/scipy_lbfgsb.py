@@ -33,17 +33,19 @@ def numpy_objective(graph: Graph):
     """``fg(x) -> (fun, grad)`` of the free angles ``x [n_free]``, NumPy float64, for one seed.
 
     The boundary is held at ``graph.boundary_angle``; the values equal :func:`fftorch.energy_and_grad`'s
-    (``4 sin^2(2 d)`` per edge, gradient ``8 sin(4 d)`` scattered with ``np.bincount``).
+    (``4 sin^2(2 d)`` per edge, gradient ``8 sin(4 d)`` scattered with ``np.bincount``; ``d`` less
+    the transport on a surface).
     """
     i, j = graph.edge_index.cpu().numpy()
     free = graph.free_index.cpu().numpy()
     n = graph.n_nodes
     base = graph.boundary_angle.detach().cpu().double().numpy().copy()
+    rho = None if graph.transport is None else graph.transport.detach().cpu().double().numpy()
 
     def fg(x):
         theta = base.copy()
         theta[free] = x
-        d4 = 4.0 * (theta[i] - theta[j])
+        d4 = 4.0 * (theta[i] - theta[j] if rho is None else theta[i] - theta[j] - rho)
         e = 4.0 * np.sum(np.sin(0.5 * d4) ** 2)
         ge = 8.0 * np.sin(d4)
         grad = np.bincount(i, ge, n) - np.bincount(j, ge, n)

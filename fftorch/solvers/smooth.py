@@ -82,6 +82,7 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     eps = torch.finfo(x0.dtype).eps
     deg = torch.bincount(graph.edge_index.reshape(-1), minlength=graph.n_nodes).to(x0.dtype)  # [N]
     guards = [(64 * eps * deg[nodes]).square() for nodes, _, _ in classes]  # [k] per class, on |z|^2
+    turns = [_class_transport(graph, nodes, src, dst, x0.dtype) for nodes, src, dst in classes]
     out = Outputs(x0)
     seeds = torch.arange(x0.shape[0], device=x0.device)
     theta = to_full(x0.detach())  # [W, N] the working set
@@ -91,10 +92,13 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     while seeds.numel():
         nit += 1
         change = torch.zeros(seeds.numel(), dtype=x0.dtype, device=x0.device)
-        for (nodes, src, dst), guard in zip(classes, guards):  # loop over colour classes
+        for (nodes, src, dst), guard, turn in zip(classes, guards, turns):  # loop over colour classes
             w, k = theta.shape[0], nodes.numel()
-            zc = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, c[:, src])  # [W, k]
-            zs = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, s[:, src])
+            cj, sj = c[:, src], s[:, src]
+            if turn is not None:  # a surface: the neighbours' crosses carried over, exp(4i (theta_j + rho_ij))
+                cj, sj = cj * turn[0] - sj * turn[1], sj * turn[0] + cj * turn[1]
+            zc = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, cj)  # [W, k]
+            zs = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, sj)
             # z rotated by the old angle: w = z exp(-4i theta_i); its argument / 4 is the step in
             # (-pi/4, pi/4], and Im w = sum_j sin(4 theta_j - 4 theta_i) = -grad_i / 8
             ci, si = c[:, nodes], s[:, nodes]
@@ -120,6 +124,17 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
             keep = torch.nonzero(~fin).reshape(-1)
             seeds, theta, c, s = seeds[keep], theta[keep], c[keep], s[keep]
     return out.result()
+
+
+def _class_transport(graph, nodes, src, dst, dtype):
+    """On a surface, ``(cos 4 rho_ij, sin 4 rho_ij)`` ``[m]`` for the class's directed edges
+    ``j = src -> i = nodes[dst]`` (``rho_ji = -rho_ij``); None on a planar graph."""
+    if not graph.is_surface:
+        return None
+    i = nodes[dst]
+    rho = graph.transport[graph.edge_ids(i, src)].to(torch.float64)
+    rho = torch.where(i < src, rho, -rho)
+    return torch.cos(4.0 * rho).to(dtype), torch.sin(4.0 * rho).to(dtype)
 
 
 def _atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -224,6 +224,8 @@ def _prepared(graph, dtype: torch.dtype) -> _Prepared:
 
 
 def _check(graph, x: torch.Tensor) -> None:
+    if graph.is_surface:
+        raise ValueError("the native backend runs planar graphs only; a surface's graph (with transport) takes the torch path (backend 'torch' or 'auto')")
     if graph.device.type != "cpu":
         raise ValueError(f"the native backend runs on the CPU; the graph is on {graph.device}")
     if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.dtype not in DTYPES:
@@ -244,13 +246,13 @@ def _ptr(t: torch.Tensor) -> int:
 def auto_backend(graph, dtype: torch.dtype) -> str:
     """The backend ``solve(..., "lbfgs", backend="auto")`` runs: ``"native"`` or ``"torch"``.
 
-    ``"native"`` where it applies (a CPU graph, a float64/float32 field) and its library is present
+    ``"native"`` where it applies (a CPU graph of a planar mesh, a float64/float32 field) and its library is present
     or builds now (the first native solve of a machine compiles it, a few seconds, once; see
     :mod:`fftorch.solvers.native.library`); else ``"torch"``. Where it applies but cannot run (no
     compiler, a build error), the first such call of the process says so on stderr, once; a CUDA
     graph, a float16 field or ``FFTORCH_NATIVE=0`` take the torch path silently (nothing to fix).
     """
-    if graph.device.type != "cpu" or dtype not in DTYPES:
+    if graph.device.type != "cpu" or dtype not in DTYPES or graph.is_surface:
         return "torch"
     try:
         ensure_built()
