@@ -152,7 +152,21 @@ def test_energy_matches_torch(name, kind):
     assert torch.isnan(f[3]) and torch.isfinite(f[:3]).all()
 
 
-@pytest.mark.parametrize("name,kind,iterations,seeds", [(n, k, 30 if n.startswith("duck") else 20, 8 if n.startswith("duck") else 4) for n, k in MESH_KINDS + SHARED_KINDS])
+#: curved surfaces: the edge terms turned by the transport (lbfgs.c's edge_lanes_turned)
+SURFACE_KINDS = [("bumps_coarse", "primal"), ("genus2_coarse", "dual"), ("tube_coarse", "dual"), ("sphere_coarse", "primal")]
+
+
+@pytest.mark.parametrize("name,kind", SURFACE_KINDS)
+def test_surface_energy_matches_torch(name, kind):
+    g, objective, _, x = problem(name, kind, range(4))
+    f_ref, g_ref = objective(x)
+    for xx, tol in ((x, 1e-14), (x.float(), 1e-6)):
+        f, grad = _native.energy_and_grad_free(g, xx)
+        assert ((f - f_ref).abs() / f_ref).max() < tol
+        assert ((grad.double() - g_ref).abs().amax(1) / g_ref.abs().amax(1)).max() < tol
+
+
+@pytest.mark.parametrize("name,kind,iterations,seeds", [(n, k, 30 if n.startswith("duck") else 20, 8 if n.startswith("duck") else 4) for n, k in MESH_KINDS + SHARED_KINDS + SURFACE_KINDS])
 def test_short_runs_follow_torch_path(name, kind, iterations, seeds):
     """Same iterations, evaluations and statuses as fftorch.lbfgs, iterates within 1e-10."""
     g, objective, _, x0 = problem(name, kind, range(seeds))

@@ -139,18 +139,26 @@ def test_a_planar_mesh_stays_planar_unless_asked():
     assert forced.is_surface and np.array_equal(forced.vertices[:, :2], m.vertices)
 
 
-def test_cli_solves_a_surface_and_refuses_native(tmp_path):
+def test_cli_solves_surfaces_and_refuses_a_bad_one(tmp_path):
     out = tmp_path / "d.npz"
     run = subprocess.run([sys.executable, "-m", "fftorch", "solve", "sphere_coarse", "--method", "dedicated", "--out", str(out)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "singularities: 8 x1" in run.stdout
     with np.load(out) as z:
         assert z["theta"].shape[-1] == 162
-    bad = subprocess.run(
-        [sys.executable, "-m", "fftorch", "solve", "sphere_coarse", "--backend", "native", "--out", str(tmp_path / "n.npz")], capture_output=True, text=True
+    run = subprocess.run(
+        [sys.executable, "-m", "fftorch", "solve", "torus_coarse", "--graph", "dual", "--batch", "3", "--out", str(tmp_path / "l.npz")], capture_output=True, text=True
     )
-    assert bad.returncode != 0 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-    assert "native backend runs planar graphs only" in bad.stderr
+    assert run.returncode == 0, run.stderr
+    with np.load(tmp_path / "l.npz") as z:
+        assert z["theta"].shape == (3, 480)
+    v, f = tetrahedron()
+    f[0] = f[0, [0, 2, 1]]  # one face turned the other way
+    bad = tmp_path / "turned.obj"
+    fftorch.mesh.write_obj(bad, v, f)
+    run = subprocess.run([sys.executable, "-m", "fftorch", "solve", str(bad), "--out", str(tmp_path / "n.npz")], capture_output=True, text=True)
+    assert run.returncode != 0 and "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert str(bad) in run.stderr and "inconsistent orientation" in run.stderr
     assert not (tmp_path / "n.npz").exists()
 
 
@@ -302,7 +310,7 @@ def test_a_seed_alone_equals_the_seed_in_a_batch_on_a_surface():
     batch = fftorch.solve(g, "lbfgs", "random", seeds=range(5), backend="torch")
     alone = fftorch.solve(g, "lbfgs", "random", seeds=[3], backend="torch")
     assert torch.equal(batch.theta[3], alone.theta[0]) and batch.iterations[3] == alone.iterations[0]
-    assert batch.backend == "torch" and fftorch.solve(g, "lbfgs", "random", seeds=[0]).backend == "torch"
+    assert batch.backend == "torch"
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "gd", "adam", "smooth", "newton", "scipy-lbfgsb"])

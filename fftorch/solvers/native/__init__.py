@@ -92,6 +92,8 @@ class _Graph(ctypes.Structure):
         ("class_oth", ctypes.c_void_p),
         ("nbr", ctypes.c_void_p),
         ("other", ctypes.c_void_p),
+        ("rot_c", ctypes.c_void_p),
+        ("rot_s", ctypes.c_void_p),
     ]
 
 
@@ -124,10 +126,14 @@ class _Prepared:
         i, j = graph.edge_index.cpu().numpy().astype(np.int64)
         # the torch path computes with the boundary angles in the field's dtype
         theta_fixed = graph.boundary_angle.detach().cpu().to(dtype).double().numpy()[fixed]
+        rho = None if graph.transport is None else graph.transport.detach().cpu().double().numpy()
         both = fixed_mask[i] & fixed_mask[j]
         rank = np.empty(n_nodes, dtype=np.int64)
         rank[fixed] = np.arange(fixed.size)
-        self.e_fixed = float(4.0 * np.sum(np.sin(2.0 * (theta_fixed[rank[i[both]]] - theta_fixed[rank[j[both]]])) ** 2))
+        fixed_delta = theta_fixed[rank[i[both]]] - theta_fixed[rank[j[both]]]
+        if rho is not None:
+            fixed_delta = fixed_delta - rho[both]
+        self.e_fixed = float(4.0 * np.sum(np.sin(2.0 * fixed_delta) ** 2))
         # ownership: a free end owns each listed edge; between two free ends, the one owning less so far
         owner = np.where(fixed_mask[j], i, j)
         load = np.bincount(owner[fixed_mask[i] ^ fixed_mask[j]], minlength=n_nodes).tolist()
@@ -143,6 +149,8 @@ class _Prepared:
         owner[two_free] = chosen
         listed = ~both
         own, nbr = owner[listed], np.where(owner[listed] == i[listed], j[listed], i[listed])
+        # a surface: each listed edge's transport, oriented from its owner (delta = theta_own - theta_nbr - rho)
+        turn = None if rho is None else np.where(owner[listed] == i[listed], rho[listed], -rho[listed])
         is_free_nbr = ~fixed_mask[nbr]
         n_owned = np.bincount(own, minlength=n_nodes)[free]
         n_other = np.bincount(nbr[is_free_nbr], minlength=n_nodes)[free]
@@ -169,12 +177,18 @@ class _Prepared:
         # owned edges: row r = rank within the owner's list (sorted by neighbour), position in the class block
         srt = np.lexsort((nbr, own))
         own, nbr = own[srt], nbr[srt]
+        if turn is not None:
+            turn = turn[srt]
         first = np.searchsorted(own, own, "left")
         row = np.arange(own.size) - first
         c = cls_of[own]
         pos = c_nbr[c] + row * padded[c] + (own - lo[c])
         nbr_arr = np.zeros(n_terms, dtype=np.int32)  # padding lanes read theta[0]
         nbr_arr[pos] = nbr
+        self.rot_c = self.rot_s = None
+        if turn is not None:  # padding lanes: no turn
+            self.rot_c, self.rot_s = np.ones(n_terms), np.zeros(n_terms)
+            self.rot_c[pos], self.rot_s[pos] = np.cos(2.0 * turn), np.sin(2.0 * turn)
         # edges seen from the other (free) end: the positions of their terms
         m = nbr < nf
         oth_node, oth_pos = nbr[m], pos[m]
@@ -208,6 +222,8 @@ class _Prepared:
             self.class_oth.ctypes.data,
             self.nbr.ctypes.data,
             self.other.ctypes.data,
+            None if self.rot_c is None else self.rot_c.ctypes.data,
+            None if self.rot_s is None else self.rot_s.ctypes.data,
         )
 
 
@@ -224,8 +240,6 @@ def _prepared(graph, dtype: torch.dtype) -> _Prepared:
 
 
 def _check(graph, x: torch.Tensor) -> None:
-    if graph.is_surface:
-        raise ValueError("the native backend runs planar graphs only; a surface's graph (with transport) takes the torch path (backend 'torch' or 'auto')")
     if graph.device.type != "cpu":
         raise ValueError(f"the native backend runs on the CPU; the graph is on {graph.device}")
     if not isinstance(x, torch.Tensor) or x.dim() != 2 or x.dtype not in DTYPES:
@@ -246,13 +260,13 @@ def _ptr(t: torch.Tensor) -> int:
 def auto_backend(graph, dtype: torch.dtype) -> str:
     """The backend ``solve(..., "lbfgs", backend="auto")`` runs: ``"native"`` or ``"torch"``.
 
-    ``"native"`` where it applies (a CPU graph of a planar mesh, a float64/float32 field) and its library is present
+    ``"native"`` where it applies (a CPU graph, a float64/float32 field) and its library is present
     or builds now (the first native solve of a machine compiles it, a few seconds, once; see
     :mod:`fftorch.solvers.native.library`); else ``"torch"``. Where it applies but cannot run (no
     compiler, a build error), the first such call of the process says so on stderr, once; a CUDA
     graph, a float16 field or ``FFTORCH_NATIVE=0`` take the torch path silently (nothing to fix).
     """
-    if graph.device.type != "cpu" or dtype not in DTYPES or graph.is_surface:
+    if graph.device.type != "cpu" or dtype not in DTYPES:
         return "torch"
     try:
         ensure_built()

@@ -44,7 +44,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define FF_ABI_VERSION 2 /* 2: ff_status_codes */
+#define FF_ABI_VERSION 3 /* 2: ff_status_codes; 3: a surface's transport (rot_c, rot_s) */
 
 enum { ST_RUNNING = -1, ST_GRAD = 0, ST_CHANGE = 1, ST_MAX_ITER = 2, ST_MAX_EVAL = 3, ST_LS_FAILED = 4, ST_NON_FINITE = 5 };
 enum { FF_OK = 0, FF_NO_MEMORY = 1, FF_CANCELLED = 2 };
@@ -74,6 +74,10 @@ typedef struct {
   const int32_t *class_oth;    /* [n_classes] */
   const int32_t *nbr;          /* [n_terms] internal id of the other end */
   const int32_t *other;        /* term positions of edges owned by the other end */
+  /* A surface's transport (NULL on a planar graph): cos and sin of 2 rho of the edge at each term
+   * position, rho oriented from the owner, so that delta = theta_own - theta_nbr - rho. */
+  const double *rot_c;         /* [n_terms] */
+  const double *rot_s;         /* [n_terms] */
 } ff_graph;
 
 typedef struct {
@@ -174,12 +178,35 @@ static inline void edge_lanes(const double *restrict co, const double *restrict 
   }
 }
 
+/* edge_lanes on a surface: sin and cos of 2 delta turned by the edge's -2 rho (rc, rs: its cos, sin). */
+static inline void edge_lanes_turned(const double *restrict co, const double *restrict so, const double *restrict cs,
+                                     const double *restrict sn, const int32_t *restrict row, const double *restrict rc,
+                                     const double *restrict rs, double *restrict trow, double *restrict out, int first, int len,
+                                     int i0, int m, double *restrict part) {
+#pragma omp simd
+  for (int l = 0; l < m; l++) {
+    const int i = i0 + l, j = row[i];
+    const double s0 = so[i] * cs[j] - co[i] * sn[j], c0 = co[i] * cs[j] + so[i] * sn[j];
+    const double s = s0 * rc[i] - c0 * rs[i], c = c0 * rc[i] + s0 * rs[i];
+    part[l] += i < len ? s * s : 0.0;
+    const double v = 16.0 * (s * c);
+    trow[i] = v;
+    out[i] = first ? v : out[i] + v;
+  }
+}
+
 static inline double edge_row(const double *restrict co, const double *restrict so, const double *restrict cs, const double *restrict sn,
-                              const int32_t *restrict row, double *restrict trow, double *restrict out, int first, int len, int lp) {
+                              const int32_t *restrict row, const double *restrict rc, const double *restrict rs, double *restrict trow,
+                              double *restrict out, int first, int len, int lp) {
   double part[RLANES] = {0};
   int i0 = 0;
-  for (; i0 + RLANES <= lp; i0 += RLANES) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, RLANES, part);
-  if (i0 < lp) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, lp - i0, part);
+  if (rc) {
+    for (; i0 + RLANES <= lp; i0 += RLANES) edge_lanes_turned(co, so, cs, sn, row, rc, rs, trow, out, first, len, i0, RLANES, part);
+    if (i0 < lp) edge_lanes_turned(co, so, cs, sn, row, rc, rs, trow, out, first, len, i0, lp - i0, part);
+  } else {
+    for (; i0 + RLANES <= lp; i0 += RLANES) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, RLANES, part);
+    if (i0 < lp) edge_lanes(co, so, cs, sn, row, trow, out, first, len, i0, lp - i0, part);
+  }
   return ((part[0] + part[4]) + (part[2] + part[6])) + ((part[1] + part[5]) + (part[3] + part[7]));
 }
 
@@ -214,8 +241,11 @@ static double edge_terms(const ff_graph *G, const double *restrict th, double *r
     }
     /* padding lanes i >= len write junk to out[] of the next class, which its own first row (or
      * zero fill) overwrites; their energy is masked */
+    const double *rc = G->rot_c ? G->rot_c + G->class_nbr[c] : NULL, *rs = G->rot_s ? G->rot_s + G->class_nbr[c] : NULL;
     for (int r = 0; r < rows; r++)
-      neumaier(&acc, &comp, edge_row(cs + lo, sn + lo, cs, sn, nb + (size_t)r * lp, tc + (size_t)r * lp, out, r == 0, len, lp));
+      neumaier(&acc, &comp,
+               edge_row(cs + lo, sn + lo, cs, sn, nb + (size_t)r * lp, rc ? rc + (size_t)r * lp : NULL, rs ? rs + (size_t)r * lp : NULL,
+                        tc + (size_t)r * lp, out, r == 0, len, lp));
   }
   return acc + comp;
 }

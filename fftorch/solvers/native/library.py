@@ -60,7 +60,7 @@ from fftorch._io import atomic_json
 __all__ = ["available", "unavailable_reason", "status", "build", "ensure_built", "build_log", "library_path", "disabled", "SOURCE", "ABI_VERSION"]
 
 SOURCE = Path(__file__).with_name("lbfgs.c")
-ABI_VERSION = 2  # lbfgs.c's FF_ABI_VERSION
+ABI_VERSION = 3  # lbfgs.c's FF_ABI_VERSION
 #: The status codes of :mod:`fftorch.solvers.base`, in the order ``lbfgs.c``'s
 #: ``ff_status_codes`` reports its own: a library whose codes differ is refused.
 STATUS_NAMES = ("RUNNING", "GRAD", "CHANGE", "MAX_ITER", "MAX_EVAL", "LS_FAILED", "NON_FINITE")
