@@ -33,7 +33,7 @@ LINE_SEARCHES = ("strong_wolfe", "none")  # values of LBFGSOptions.line_search
 FORMATS = ("png", "pdf", "svg")  # fftorch.experiments.figures.FORMATS
 MAX_CROSSES = 700  # fftorch.experiments.figures.MAX_CROSSES
 DEFAULT_RUNS = ("dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:zero")  # fftorch sweep --runs: the study's own runs, a subset of fftorch.experiments.reproduce.RUNS
-STUDIES = ("history", "optimizers", "resolution")  # fftorch.experiments.study.STUDIES
+STUDIES = ("history", "optimizers", "resolution", "surfaces")  # fftorch.experiments.study.STUDIES
 #: the pairs study (fftorch.experiments.pairs), run by ``fftorch study pairs`` beside STUDIES
 PAIRS_DISTANCES = "1,2,3,4,6,8,12,16,24"  # fftorch.experiments.pairs.DISTANCES
 PAIRS_PLACEMENTS = 48  # fftorch.experiments.pairs.PLACEMENTS
@@ -121,9 +121,9 @@ def _build_parser() -> argparse.ArgumentParser:
     fg.add_argument("--max-crosses", type=_pos_int, default=MAX_CROSSES, help=f"thin crosses to about this many per panel (default {MAX_CROSSES})")
 
     names = STUDIES + ("pairs",)
-    sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution) or the planted-pair test (pairs) and write its report")
+    sy = sub.add_parser("study", help="run an ablation (history, optimizers, resolution), the study on curved surfaces (surfaces) or the planted-pair test (pairs) and write its report")
     sy.add_argument("name", choices=names, metavar="{" + ",".join(names) + "}", help="the study to run")
-    sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, or 16 for resolution; not for pairs)")
+    sy.add_argument("--seeds", type=_pos_int, default=None, help="random seeds per run (default: 32, 16 for resolution, 64 for surfaces; not for pairs)")
     sy.add_argument("--placements", type=_pos_int, default=None, help=f"pairs: placements per distance (default {PAIRS_PLACEMENTS})")
     sy.add_argument("--distances", default=None, help=f"pairs: comma-separated pair distances in mean edge lengths (default {PAIRS_DISTANCES})")
     sy.add_argument("--batch", type=_pos_int, default=64, help="seeds per solve call (default 64)")
@@ -368,10 +368,19 @@ def _cmd_info(args) -> None:
 
     from fftorch.graph import build_graph
 
-    print(
-        f"{mesh.source}: {_plural(mesh.n_vertices, 'vertex', 'vertices')}, {_plural(mesh.n_faces, 'triangle')} "
-        f"({int(mesh.flipped.sum())} re-oriented), size {mesh.size:.4g}"
-    )
+    if mesh.is_surface:
+        import numpy as np
+
+        from fftorch.mesh import boundary_loops
+
+        f = mesh.faces
+        n_edges = len(np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0))
+        loops = len(boundary_loops(f, mesh.n_vertices, mesh.vertices)[2])
+        chi = mesh.n_vertices - n_edges + mesh.n_faces
+        what = f"a curved surface, {'closed' if not loops else _plural(loops, 'boundary loop')}, Euler characteristic {chi}"
+    else:
+        what = f"{int(mesh.flipped.sum())} re-oriented"
+    print(f"{mesh.source}: {_plural(mesh.n_vertices, 'vertex', 'vertices')}, {_plural(mesh.n_faces, 'triangle')} ({what}), size {mesh.size:.4g}")
     for kind in GRAPH_KINDS:
         g = build_graph(mesh, kind)
         print(

@@ -405,3 +405,71 @@ def test_a_rotated_planar_mesh_on_the_surface_path_gives_the_planar_rows(make, k
         assert abs(a.energy.item() - b.energy.item()) <= tol * max(1.0, a.energy.item()), (method, init)
         assert torch.equal(a.singularities.index, b.singularities.index)
         assert torch.equal(a.twist, b.twist)
+
+
+# -- sweeps, figures and the surfaces study ------------------------------------------------------
+
+
+def test_sweeps_plan_no_front_on_a_closed_surface():
+    from fftorch.data import model_path
+    from fftorch.experiments.config import SweepConfig
+    from fftorch.experiments.plan import plan
+
+    config = SweepConfig(meshes=[model_path("sphere_coarse"), model_path("tube_coarse")], runs=("dedicated", "lbfgs:front", "lbfgs:front-seq", "lbfgs:zero"), seeds=2)
+    planned = {(u.mesh, u.run.text) for u in plan(config)}
+    assert ("sphere_coarse", "lbfgs:front") not in planned and ("sphere_coarse", "lbfgs:front-seq") not in planned
+    assert {("sphere_coarse", "lbfgs:zero"), ("tube_coarse", "lbfgs:front"), ("tube_coarse", "lbfgs:front-seq")} <= planned
+
+
+def test_visibility_hides_what_the_surface_covers():
+    from fftorch.experiments.figures3d import _visible, view_direction
+
+    m = surface("sphere", "fine")
+    points = np.array([[1.001, 0.0, 0.0], [-1.001, 0.0, 0.0], [0.0, 0.0, 1.001]])
+    seen = _visible(points, view_direction(0.0, 0.0), m.vertices, m.faces, 1e-6)  # looking from +x
+    assert seen.tolist() == [True, False, True]
+
+
+def test_a_surface_sweep_draws_in_3d_and_the_study_judges_the_contrast(tmp_path):
+    from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.figures import field_panel, fields_figure, new_figure
+    from fftorch.experiments.figures3d import VIEWS
+    from fftorch.experiments.study import run_study
+
+    report = run_study("surfaces", tmp_path / "st", seeds=4, meshes=["tube_coarse"], log=lambda *a: None)
+    text = report.read_text()
+    assert "| tube_coarse |" in text and "The contrast holds on" in text
+    import json
+
+    summary = json.loads((tmp_path / "st" / "summary.json").read_text())
+    (c,) = summary["contrast"]
+    assert c["holds"] == (c["primal_held"] and c["dual_held"])
+    entries = json.loads((tmp_path / "st" / "observations.json").read_text())
+    zero = [e for e in entries if e["observation"] == 4 and e["variant"] == "zero"]
+    assert zero and all(e["numbers"]["holes"] == 1 for e in zero)  # the tube's twist stands for its turning
+    sweep_dir = tmp_path / "st" / "sweep"
+    fig = fields_figure(sweep_dir, "tube_coarse", columns=["dedicated", "lbfgs:random"])
+    assert sum(ax.name == "3d" for ax in fig.axes) == 2 * len(VIEWS) * 2
+    _, ax = new_figure(figsize=(3, 3))
+    with pytest.raises(SweepError, match="tube_coarse is a curved surface: draw it into a 3D axes"):
+        field_panel(ax, sweep_dir, "tube_coarse", "dual", "dedicated")
+    assert (sweep_dir / "figures" / "fields_tube_coarse.png").stat().st_size > 10000
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_surfaces_on_cuda_match_the_cpu():
+    """The torch path on a GPU: the same energy and gradient as on the CPU, and L-BFGS ends with
+    the same topology (atomics may change the last bits, so not bit for bit)."""
+    for kind in KINDS:
+        g = fftorch.build_graph(surface("genus2"), kind)
+        gc = g.to("cuda")
+        theta = random_field(g, range(4))
+        assert torch.allclose(fftorch.energy(theta.cuda(), gc).cpu(), fftorch.energy(theta, g), rtol=1e-12)
+        for form in ("gather", "free"):
+            x = theta[:, g.free_index]
+            _, a = field_objective(g, form)[0](x)
+            _, b = field_objective(gc, form)[0](x.cuda())
+            assert torch.allclose(b.cpu(), a, atol=1e-10), form
+        cpu = fftorch.solve(g, "lbfgs", "dedicated", backend="torch")
+        gpu = fftorch.solve(gc, "lbfgs", "dedicated")
+        assert torch.equal(gpu.singularities.index.cpu(), cpu.singularities.index)

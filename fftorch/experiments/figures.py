@@ -4,7 +4,8 @@
   per run (dedicated, L-BFGS from a random start, from the front, and for a ring also from zero):
   a cross at every node (thinned to about ``max_crosses`` on dense meshes, one per grid cell),
   singularities as markers by sign (+1/4 red discs, -1/4 blue squares, larger for |index| > 1/4),
-  the mesh boundary outlined, and a caption with the energy and the singularity count.
+  the mesh boundary outlined, and a caption with the energy and the singularity count. A curved
+  surface is drawn in 3D, from three views (:mod:`fftorch.experiments.figures3d`).
 * :func:`draw_histograms` draws, per mesh, the distribution of singularity counts of every seeded
   run side by side, primal and dual, with the seedless runs (dedicated, front, zero) as lines.
 
@@ -52,12 +53,12 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True)
     return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
 
 
-def default_columns(mesh: str, runs: list[str], holes: int | None = None) -> list[str]:
+def default_columns(mesh: str, runs: list[str], holes: int | None = None, closed: bool = False) -> list[str]:
     """The study's columns present in ``runs``: dedicated, the polished dedicated field
-    (``lbfgs:dedicated``), lbfgs:random, both fronts, and on a mesh with a hole (the study's third
-    figure) also lbfgs:zero. ``holes``: the mesh's number of holes; ``None`` judges by the name
-    (a ring or an annulus)."""
-    wanted = ["dedicated", "lbfgs:dedicated", "lbfgs:random", "lbfgs:front", "lbfgs:front-seq"]
+    (``lbfgs:dedicated``), lbfgs:random, both fronts (not on a ``closed`` surface: a sweep plans
+    none there), and on a mesh with a hole (the study's third figure) also lbfgs:zero. ``holes``:
+    the mesh's number of holes; ``None`` judges by the name (a ring or an annulus)."""
+    wanted = ["dedicated", "lbfgs:dedicated", "lbfgs:random"] + ([] if closed else ["lbfgs:front", "lbfgs:front-seq"])
     has_hole = ("ring" in mesh.lower() or "annulus" in mesh.lower()) if holes is None else holes > 0
     if has_hole:
         wanted.append("lbfgs:zero")
@@ -174,10 +175,13 @@ def _panel_data(out_dir: Path, mesh: str, kind: str, run: str, seed: int | None)
     return f["theta"][k], f["sing_cycle"][sel], idx, caption
 
 
-def field_panel(ax, out_dir, mesh: str, graph: str, run: str, *, seed: int | None = None, max_crosses: int = MAX_CROSSES):
+def field_panel(ax, out_dir, mesh: str, graph: str, run: str, *, seed: int | None = None, max_crosses: int = MAX_CROSSES, view=None):
     """Draw one field of the finished sweep in ``out_dir`` into the axes ``ax``: the run ``run``
     (any spelling of its text) on graph ``graph`` of ``mesh``, seed ``seed`` (default: the
-    median-count seed; seedless runs have one field). Returns ``ax``."""
+    median-count seed; seedless runs have one field). Returns ``ax``.
+
+    On a curved surface ``ax`` must be a 3D axes (``projection="3d"``), and ``view`` is its
+    ``(elevation, azimuth)`` (default the first of :data:`fftorch.experiments.figures3d.VIEWS`)."""
     from fftorch.experiments.errors import SweepError
     from fftorch.experiments.folder import config_from_folder, load_mesh_copy
     from fftorch.experiments.runs import parse_run
@@ -190,6 +194,13 @@ def field_panel(ax, out_dir, mesh: str, graph: str, run: str, *, seed: int | Non
     if run not in [r.text for r in config.runs] or graph not in config.graphs:
         raise SweepError(f"{out_dir}: no run {run} on the {graph} graph in this sweep")
     m = load_mesh_copy(out_dir, mesh)
+    if m.is_surface:
+        from fftorch.experiments.figures3d import VIEWS, surface_layout, surface_panel
+
+        if getattr(ax, "name", "") != "3d":
+            raise SweepError(f'{out_dir}: {mesh} is a curved surface: draw it into a 3D axes (projection="3d")')
+        surface_panel(ax, surface_layout(build_graph(m, graph), m, max_crosses), *_panel_data(out_dir, mesh, graph, run, seed), view=view or VIEWS[0])
+        return ax
     layout = _layout(build_graph(m, graph), m, max_crosses)
     _panel(ax, layout, *_panel_data(out_dir, mesh, graph, run, seed))
     return ax
@@ -215,10 +226,12 @@ def fields_figure(out_dir, mesh: str, *, columns: list[str] | None = None, seed:
         from fftorch.mesh.validate import boundary_loops
 
         _, loop = boundary_loops(np.asarray(m.faces), len(m.vertices))
-        columns = default_columns(mesh, runs, holes=int(loop.max()) if loop.size else 0)
+        columns = default_columns(mesh, runs, holes=int(loop.max()) if loop.size else 0, closed=loop.size == 0)
     missing = [c for c in columns if c not in runs]
     if missing or not columns:
         raise SweepError(f"{out_dir}: runs {', '.join(missing) or '(none)'} not in this sweep (runs: {', '.join(runs)})")
+    if m.is_surface:
+        return _surface_figure(out_dir, mesh, m, config, columns, seed, max_crosses)
     rows = list(config.graphs)
     extent = m.vertices[:, :2].max(0) - m.vertices[:, :2].min(0)
     aspect = float(np.clip(extent[1] / max(extent[0], 1e-12), 0.3, 2.0))
@@ -232,8 +245,14 @@ def fields_figure(out_dir, mesh: str, *, columns: list[str] | None = None, seed:
                 axes[i, j].set_title(_column_title(col), fontsize=10)
             if j == 0:
                 axes[i, j].set_ylabel(f"{kind} graph", fontsize=10)
+    _legend_and_title(fig, axes.flat, mesh)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return fig
+
+
+def _legend_and_title(fig, axes, mesh: str) -> None:
     handles, labels = [], []
-    for ax in axes.flat:
+    for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             if lab not in labels:
                 handles.append(h)
@@ -242,7 +261,34 @@ def fields_figure(out_dir, mesh: str, *, columns: list[str] | None = None, seed:
         order = sorted(range(len(labels)), key=lambda k: labels[k] != "+1/4")
         fig.legend([handles[k] for k in order], [labels[k] for k in order], loc="upper right", fontsize=8, frameon=False)
     fig.suptitle(f"{mesh}: cross fields and singularities", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+
+
+def _surface_figure(out_dir, mesh: str, m, config, columns: list[str], seed, max_crosses: int):
+    """The grid of a curved surface: one row per graph and view (:data:`figures3d.VIEWS`), one
+    column per run, 3D axes."""
+    from fftorch.experiments.figures3d import VIEWS, surface_layout, surface_panel
+    from fftorch.graph import build_graph
+
+    kinds = list(config.graphs)
+    n_rows = len(kinds) * len(VIEWS)
+    fig, _ = new_figure(1, 1, figsize=(3.3 * len(columns), 3.1 * n_rows + 0.5))
+    fig.clear()
+    axes = []
+    for i, kind in enumerate(kinds):
+        layout = surface_layout(build_graph(m, kind), m, max_crosses)
+        for j, col in enumerate(columns):
+            data = _panel_data(out_dir, mesh, kind, col, seed)
+            for k, view in enumerate(VIEWS):
+                row = i * len(VIEWS) + k
+                ax = fig.add_subplot(n_rows, len(columns), row * len(columns) + j + 1, projection="3d")
+                surface_panel(ax, layout, *data, view=view)
+                if row == 0:
+                    ax.text2D(0.5, 1.02, _column_title(col), transform=ax.transAxes, ha="center", fontsize=10)
+                if j == 0:
+                    ax.text2D(-0.05, 0.5, f"{kind} graph, view {k + 1}", transform=ax.transAxes, rotation=90, va="center", ha="right", fontsize=9)
+                axes.append(ax)
+    _legend_and_title(fig, axes, mesh)
+    fig.subplots_adjust(left=0.04, right=0.98, top=0.95, bottom=0.01, wspace=0.02, hspace=0.08)
     return fig
 
 

@@ -27,6 +27,10 @@ meshes were chosen without saying so. ``docs/reproduce.md`` gives every criterio
    start's turning around every hole (:func:`fftorch.hole_turning`). Applicable where the start's
    turning differs from the yardstick's, i.e. where there is a wrong rotation to undo.
 
+On a curved surface the turning around a hole is not defined (``docs/surfaces.md``): there the
+twists (:func:`fftorch.twist`, one per hole, along fixed paths) stand for it in observations 1
+and 4.
+
 Observations 2 and 3 are statistical: all their tests form one family, Holm-adjusted
 (:func:`fftorch.experiments.stats.holm`), and ``held`` is the adjusted p-value below 5%
 (``False`` means "not shown at that level", the numbers give the interval). Random starts of two
@@ -103,13 +107,23 @@ def margin(count: int) -> float:
     return max(2.0, 0.25 * count)
 
 
+def _around_holes(row):
+    """The topology around the holes a row records: its turning around every hole, or on a curved
+    surface, where the turning is not defined (the cell is empty but the mesh has holes), its
+    twists; None where the file did not record the turning."""
+    turning = row.get("hole_turning")
+    if turning is None:
+        return None
+    return list(turning) if turning or not row.get("twist") else list(row["twist"])
+
+
 def _field(row) -> dict:
     """The topology and energy of one seedless row."""
     return {
         "count": int(row["n_singularities"]),
         "positive": int(row["n_positive"]),
         "negative": int(row["n_negative"]),
-        "hole_turning": None if row.get("hole_turning") is None else list(row["hole_turning"]),
+        "hole_turning": _around_holes(row),
         "energy": float(row["energy"]),
     }
 

@@ -1,8 +1,13 @@
 """A sweep cut into independent work units, in a fixed order (:func:`plan`), and the row keys
-that say which rows are done (:func:`row_key`, :func:`pending`)."""
+that say which rows are done (:func:`row_key`, :func:`pending`).
+
+A run that does not apply to a mesh is not planned: the advancing fronts (``front``,
+``front-seq``) grow from the boundary, and a closed surface has none (:func:`front_applies`)."""
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 
 from fftorch.experiments.config import SweepConfig
@@ -37,17 +42,41 @@ def row_key(mesh: str, graph: str, run: RunSpec, seed) -> tuple:
     return (mesh, graph, run.label, run.init or "", "" if seed is None else str(seed))
 
 
+FRONT_INITS = ("front", "front-seq")
+
+
+def front_applies(path: str) -> bool:
+    """Whether the mesh file at ``path`` has a boundary for a front to grow from (False for a
+    closed surface); read once per file version (path, size, modification time)."""
+    try:
+        st = os.stat(path)
+        return _has_boundary(os.fspath(path), st.st_size, st.st_mtime_ns)
+    except (OSError, ValueError):  # unreadable or invalid: the sweep's own validation says why
+        return True
+
+
+@functools.lru_cache(maxsize=256)
+def _has_boundary(path: str, size: int, mtime: int) -> bool:
+    from fftorch.mesh import boundary_loops, load_mesh
+
+    mesh = load_mesh(path)
+    return len(boundary_loops(mesh.faces, mesh.n_vertices)[0]) > 0
+
+
 def plan(config: SweepConfig) -> list[WorkUnit]:
     """Work units in their fixed order: mesh, graph, run, then blocks of seeds.
 
     Seeded runs are cut into blocks of :data:`UNIT_SEEDS` seeds (``torch-lbfgs``: of ``stack``
-    seeds, its coupling group).
+    seeds, its coupling group). Front runs are left out on closed surfaces (:func:`front_applies`).
     """
     units = []
     seeds = list(config.seed_range())
+    paths = dict(zip(config.mesh_names, config.meshes))
     for mesh in config.mesh_names:
         for kind in config.graphs:
             for run in config.runs:
+                if run.init in FRONT_INITS and not front_applies(paths[mesh]):
+                    continue
                 if not run.seeded:
                     blocks = [(None,)]
                 else:

@@ -16,7 +16,7 @@ from pathlib import Path
 from fftorch.experiments.observations import RUNS, observations, verdict_summary
 from fftorch.experiments.stats import summarize, summary_markdown, write_summary
 
-__all__ = ["MESHES", "RUNS", "reproduce", "observations", "report_markdown"]
+__all__ = ["MESHES", "RUNS", "reproduce", "observations", "observation_lines", "report_markdown"]
 
 #: The default meshes: the shipped models of the study's figures (rocker, Fig. 1; duck coarse and
 #: fine, Fig. 2; ring coarse and fine, Fig. 3) and the project's domains with holes, each at two
@@ -43,6 +43,24 @@ def _held(h) -> str:
     return "n/a" if h is None else ("✔" if h else "✘")
 
 
+def observation_lines(entries: list[dict], level: str = "###") -> list[str]:
+    """The verdicts of :func:`observations` as markdown: the table counted per observation, then
+    every case with its numbers (sections of ``level``)."""
+    lines = ["| # | observation | criterion | holds on |", "|---|---|---|---|"]
+    verdicts = verdict_summary(entries)
+    for v in verdicts:
+        na = f" ({v['not_applicable']} n/a)" if v["not_applicable"] else ""
+        holds = f"{v['held']} of {v['cases']}{na}" if v["cases"] else f"not measured{na}"
+        lines.append(f"| {v['observation']} ({v['variant']}) | {v['claim']} | {v['criterion']} | **{holds}** |")
+    for v in verdicts:
+        mine = [e for e in entries if (e["observation"], e["variant"]) == (v["observation"], v["variant"])]
+        if not mine:
+            continue
+        lines += ["", f"{level} {v['observation']} ({v['variant']}): {v['claim']}", "", "| mesh | graph | held | measured |", "|---|---|---|---|"]
+        lines += [f"| {e['mesh']} | {e['graph']} | {_held(e['held'])} | {e['text']} |" for e in mine]
+    return lines
+
+
 def report_markdown(summary: dict, entries: list[dict], figures: dict, meta: dict) -> str:
     """``report.md``: header, the verdicts counted per observation, every case, figures, then the
     summary tables."""
@@ -61,20 +79,8 @@ def report_markdown(summary: dict, entries: list[dict], figures: dict, meta: dic
         "not applicable where the mesh lacks what the observation needs (a hole). Observations 2 and 3 "
         "are one family of tests, Holm-adjusted. Every verdict is also in `observations.json`.",
         "",
-        "| # | observation | criterion | holds on |",
-        "|---|---|---|---|",
     ]
-    verdicts = verdict_summary(entries)
-    for v in verdicts:
-        na = f" ({v['not_applicable']} n/a)" if v["not_applicable"] else ""
-        holds = f"{v['held']} of {v['cases']}{na}" if v["cases"] else f"not measured{na}"
-        lines.append(f"| {v['observation']} ({v['variant']}) | {v['claim']} | {v['criterion']} | **{holds}** |")
-    for v in verdicts:
-        mine = [e for e in entries if (e["observation"], e["variant"]) == (v["observation"], v["variant"])]
-        if not mine:
-            continue
-        lines += ["", f"### {v['observation']} ({v['variant']}): {v['claim']}", "", "| mesh | graph | held | measured |", "|---|---|---|---|"]
-        lines += [f"| {e['mesh']} | {e['graph']} | {_held(e['held'])} | {e['text']} |" for e in mine]
+    lines += observation_lines(entries)
     lines += ["", "## Figures", ""]
     for mesh, files in figures.items():
         lines += [f"### {mesh}", ""]

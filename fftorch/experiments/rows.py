@@ -30,8 +30,8 @@ twist              text       per-hole twists (integers) joined by ``;``; ``none
                               integers, and pandas reads the column as integers
 hole_turning       text       per-hole turning around each hole, in quarter turns
                               (:func:`fftorch.topology.hole_turning`), joined by ``;``; ``none`` for a
-                              mesh without holes, ``missing`` on rows upgraded from a file written
-                              before rows recorded it
+                              mesh without holes and on a curved surface (where it is not defined),
+                              ``missing`` on rows upgraded from a file written before rows recorded it
 n_nodes            integer    nodes of the graph
 n_free             integer    free (non-boundary) nodes
 backend            text       the backend the row was solved with: ``native`` (the C backend) or
@@ -124,7 +124,8 @@ def result_rows(result, mesh: str, graph, run, seeds: list, seconds: float, back
         "n_negative": sing.n_negative.cpu().tolist(),
         "index_sum": sing.index_sum.cpu().tolist(),
         "twist": [";".join(str(t) for t in row) for row in result.twist.cpu().tolist()],
-        "hole_turning": [";".join(str(t) for t in row) for row in result.hole_turning.cpu().tolist()],
+        # a surface has no hole turning (fftorch.topology.hole_turning): the cell says none
+        "hole_turning": [""] * len(seeds) if result.hole_turning is None else [";".join(str(t) for t in row) for row in result.hole_turning.cpu().tolist()],
     }
     per_row = seconds / len(seeds)
     rows = []

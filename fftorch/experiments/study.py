@@ -15,6 +15,8 @@ statistics, plots and ``OUT/report.md`` with one paragraph per finding, written 
 * ``resolution``: the disk, the duck and the rocker at four resolutions (about 1k to 25k vertices,
   2k to 50k triangles), both graphs: how the count from random starts grows with resolution, and
   the distances between nearest opposite-sign singularities at the end.
+* ``surfaces``: the study's observations (:mod:`fftorch.experiments.observations`) on the shipped
+  curved surfaces, both graphs, with a table of whether the primal/dual contrast holds per surface.
 
 The history and optimizers reports compare runs seed by seed (:func:`fftorch.experiments.stats.compare_paired`),
 Holm-correct the family of tests each report makes, and say "no difference" only where an
@@ -36,9 +38,9 @@ from fftorch.experiments.stats import paired_verdict
 
 __all__ = ["STUDIES", "run_study"]
 
-STUDIES = ("history", "optimizers", "resolution")
+STUDIES = ("history", "optimizers", "resolution", "surfaces")
 HISTORY_SIZES = (1, 2, 5, 10, 20, 50, 100)
-DEFAULT_SEEDS = {"history": 32, "optimizers": 32, "resolution": 16}
+DEFAULT_SEEDS = {"history": 32, "optimizers": 32, "resolution": 16, "surfaces": 64}
 DESCRIPTIONS = {
     "history": "L-BFGS with history m in {1, 2, 5, 10, 20, 50, 100} and gradient descent with the same line search "
     "(m = 0), from the same random starts on the shipped rocker and duck. If L-BFGS escapes local minima because "
@@ -50,6 +52,11 @@ DESCRIPTIONS = {
     "resolution": "The disk, the duck and the rocker at four resolutions (about 1k to 25k vertices, 2k to 50k "
     "triangles), both graphs, L-BFGS from random starts: how the singularity count grows with resolution, and how "
     "far (in edges) each singularity ends from the nearest one of opposite sign, which could cancel it.",
+    "surfaces": "The study's observations on the shipped curved surfaces (sphere, torus, genus-2, a bumpy disk, a "
+    "tube; two resolutions each), both graphs: the dedicated solver and its polished field, L-BFGS from random "
+    "starts, from both advancing fronts and from zero (no front on a closed surface: it has no boundary to grow "
+    "from). Per surface: does the primal/dual contrast of the plane hold, random starts close to the dedicated "
+    "topology on the primal graph and far from it on the dual one?",
 }
 #: The resolution study's meshes: shape -> edge length giving about 1000 vertices; the levels
 #: divide it by sqrt(VERTEX_FACTORS) (about 1k, 3k, 9k and 25k vertices).
@@ -484,6 +491,85 @@ def _resolution(out, seeds, batch, device, dtype, progress, log, shapes=None, fa
     return summary, body
 
 
+# ----------------------------------------------------------------------------------------------
+# surfaces
+
+
+def _surfaces(out, seeds, batch, device, dtype, progress, log, meshes=None, backend="auto"):
+    from fftorch.data import resolve_mesh_path, surface_models
+    from fftorch.experiments.config import SweepConfig
+    from fftorch.experiments.figures import draw_fields, draw_histograms
+    from fftorch.experiments.observations import RUNS, observations
+    from fftorch.experiments.reproduce import observation_lines
+    from fftorch.experiments.stats import summarize
+
+    meshes = list(meshes or surface_models())
+    config = SweepConfig(meshes=[resolve_mesh_path(m) for m in meshes], runs=RUNS, seeds=seeds, dtype=dtype, device_type=device.type)
+    rows = _sweep(config, out, batch=batch, device=device, progress=progress, log=log, backend=backend)
+    summary = summarize(rows)
+    entries = observations(rows)
+    atomic_json(out / "observations.json", entries)
+    contrast = surface_contrast(entries)
+    summary["contrast"] = contrast
+    hists = {p.stem[len("hist_") :]: p for p in draw_histograms(summary, out / "sweep")}
+    lines = [
+        "## The primal/dual contrast per surface",
+        "",
+        "The contrast holds on a surface when both verdicts hold there: observation 2 (primal graph: the random "
+        "starts' mean count within max(2, 25%) of the polished dedicated count, TOST) and observation 3 (dual graph: "
+        "above it by more than that margin, and by more than the primal graph's excess). The tests are one "
+        "Holm family over every surface (the criteria: `docs/reproduce.md`). Counts are means over the seeds, "
+        "with 95% bootstrap intervals of the excess over the yardstick.",
+        "",
+        "| surface | primal: random vs yardstick (excess) | close (obs. 2) | dual: random vs yardstick (excess) | far (obs. 3) | dual - primal excess | contrast holds |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in contrast:
+        lines.append(
+            f"| {c['mesh']} | {c['primal']} | {_mark(c['primal_held'])} | {c['dual']} | {_mark(c['dual_held'])} | {c['dual_minus_primal']} | **{_mark(c['holds'])}** |"
+        )
+    held = sum(1 for c in contrast if c["holds"])
+    lines += ["", f"The contrast holds on {held} of {len(contrast)} surfaces.", "", "## Every observation", ""]
+    lines += observation_lines(entries, level="###")
+    lines += ["", "## Figures", ""]
+    for mesh in config.mesh_names:
+        fig = draw_fields(out / "sweep", mesh)
+        lines += [f"### {mesh}", "", f"![{fig.stem}]({fig.relative_to(out).as_posix()})", f"![{hists[mesh].stem}]({hists[mesh].relative_to(out).as_posix()})", ""]
+    return summary, lines
+
+
+def _mark(h) -> str:
+    return "n/a" if h is None else ("yes" if h else "no")
+
+
+def surface_contrast(entries: list[dict]) -> list[dict]:
+    """Per mesh of :func:`fftorch.experiments.observations.observations`' entries: the primal
+    verdict (observation 2), the dual one (observation 3, ``far``) and whether both hold."""
+    primal = {e["mesh"]: e for e in entries if (e["observation"], e["variant"]) == (2, "random")}
+    dual = {e["mesh"]: e for e in entries if (e["observation"], e["variant"]) == (3, "far")}
+    out = []
+    for mesh in dict.fromkeys(e["mesh"] for e in entries):
+        p, d = primal.get(mesh), dual.get(mesh)
+        if p is None and d is None:
+            continue
+
+        def side(e):
+            if e is None:
+                return "-"
+            n = e["numbers"]
+            lo, hi = n["ci_excess"]
+            return f"{n['mean_excess'] + n['yardstick']:.2f} vs {n['yardstick']} ({n['mean_excess']:+.2f} [{lo:+.2f}, {hi:+.2f}])"
+
+        gap = "-"
+        if d is not None and "dual_minus_primal" in d["numbers"]:
+            lo, hi = d["numbers"]["ci_dual_minus_primal"]
+            gap = f"{d['numbers']['dual_minus_primal']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+        ph, dh = (None if p is None else p["held"]), (None if d is None else d["held"])
+        out.append({"mesh": mesh, "primal": side(p), "dual": side(d), "primal_held": ph, "dual_held": dh, "dual_minus_primal": gap,
+                    "holds": None if ph is None or dh is None else bool(ph and dh)})
+    return out
+
+
 def solving_seconds(summary: dict) -> dict:
     """``{run: seconds}``: the solve time of each run of a summary, summed over its meshes and graphs."""
     out = {}
@@ -508,8 +594,8 @@ def run_study(
     """Run the named study into ``out`` and return the path of its ``report.md``.
 
     ``backend``: the L-BFGS backend of its ``lbfgs`` runs (:func:`fftorch.experiments.sweep.sweep`);
-    ``kw``: the study's own inputs (``meshes`` for ``history`` and ``optimizers``; ``shapes`` and
-    ``factors`` for ``resolution``).
+    ``kw``: the study's own inputs (``meshes`` for ``history``, ``optimizers`` and ``surfaces``;
+    ``shapes`` and ``factors`` for ``resolution``).
     """
     import torch
 
@@ -522,7 +608,7 @@ def run_study(
     seeds = seeds or DEFAULT_SEEDS[name]
     device = torch.device(device)
     t0 = time.perf_counter()
-    fn = {"history": _history, "optimizers": _optimizers, "resolution": _resolution}[name]
+    fn = {"history": _history, "optimizers": _optimizers, "resolution": _resolution, "surfaces": _surfaces}[name]
     summary, body = fn(out, seeds, batch, device, dtype, progress, log, backend=backend, **kw)
     seconds = time.perf_counter() - t0
     atomic_json(out / "summary.json", summary)

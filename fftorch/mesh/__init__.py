@@ -1,8 +1,12 @@
-"""Planar triangle meshes, one job per module (``docs/conventions.md`` has the conventions).
+"""Triangle meshes, planar or curved, one job per module (``docs/conventions.md`` and
+``docs/surfaces.md`` have the conventions).
 
 * :mod:`fftorch.mesh.validate`: the :class:`Mesh` record and its one validator,
   :func:`mesh_from_arrays`, with the primitives it uses (areas, angles, boundary loops, components,
   boundary crossings).
+* :mod:`fftorch.mesh.surface`: curved surfaces: their checks, and the frames, transport and
+  curvature of both graphs.
+* :mod:`fftorch.mesh.surface_models`: the shipped surfaces (sphere, torus, genus 2, bumps, tube).
 * :mod:`fftorch.mesh.io`: reading files (:func:`load_mesh`, :func:`read_obj`) and writing OBJ.
 * :mod:`fftorch.mesh.outlines`: the outlines of the shipped models (ring, rocker, duck, disk).
 * :mod:`fftorch.mesh.generate`: meshing an outline (:func:`generate_mesh`), and :func:`subdivide`.

@@ -140,6 +140,7 @@ class SurfaceFrames:
             boundary half-edge (``Theta_v``); NaN elsewhere.
         face_angle: ``[3F]`` direction of each half-edge in its triangle's frame (half-edge 0 at 0).
         length: ``[3F]`` half-edge lengths.
+        reference: ``[V]`` the corner whose half-edge gives each vertex its direction 0.
     """
 
     def __init__(self, mesh: Mesh):
@@ -162,6 +163,7 @@ class SurfaceFrames:
         np.minimum.at(start, src, np.arange(n_corners))  # the lowest corner
         bstart = np.flatnonzero(open_)  # a boundary vertex starts its walk at its outgoing boundary half-edge
         start[src[bstart]] = bstart
+        self.reference = start  # [V]: the corner whose half-edge is each vertex's direction 0
         valence = np.bincount(src, minlength=nv)
         cum = np.zeros(nv)
         cur = start.copy()
