@@ -1,4 +1,4 @@
-"""Primal and dual graphs of a planar triangle mesh, as index tensors.
+"""Primal and dual graphs of a triangle mesh (planar, or a curved surface), as index tensors.
 
 Build once, solve many: everything topological is computed here, once; energies, solvers and
 topology functions take the graph as an argument.
@@ -41,7 +41,18 @@ cycle_loop        long ``[C]``        the boundary loop each cycle is assigned t
 hole_src/dst      long ``[L]``        the directed edges of the canonical loops around the holes,
                                       flattened (see :func:`fftorch.hole_turning`)
 hole_of           long ``[L]``        the hole (``0 .. H - 1``) each of those edges goes around
+transport         float ``[E]``       on a curved surface, ``rho_ij`` of each edge (the energy
+                                      term is ``2 (1 - cos 4 (theta_i - theta_j - rho_ij))``);
+                                      None on a planar mesh (``docs/surfaces.md``)
+edge_angle        float ``[E]``       on a surface, each edge's direction in its low end's frame
+                                      (the index tie rule); None on a planar mesh
+cycle_curvature   float ``[C]``       on a surface, the angle transport turns a vector by around
+                                      each cycle (added to its index); None on a planar mesh
 ================  ==================  =========================================================
+
+On a surface ``pos`` and ``cycle_pos`` are ``[., 3]``, angles are measured in each node's own
+frame (``docs/surfaces.md`` section 2), the loop called outer is the longest, and there are no
+canonical hole loops (``hole_src`` empty: ``hole_turning`` is not defined there).
 
 Tensors live on one device; float tensors share one dtype (``graph.to(device, dtype)``).
 

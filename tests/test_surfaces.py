@@ -398,13 +398,18 @@ def test_a_rotated_planar_mesh_on_the_surface_path_gives_the_planar_rows(make, k
     mapped[:, curved.boundary] = curved.boundary_angle[curved.boundary]
     assert torch.allclose(fftorch.energy(mapped, curved), fftorch.energy(theta, flat), rtol=1e-12, atol=1e-12)
     assert torch.equal(fftorch.singularities(mapped, curved).index, fftorch.singularities(theta, flat).index)
+    # the default path projects the turned mesh back to a plane (another in-plane frame): the
+    # frame-free runs give the same rows there too
+    projected = fftorch.build_graph(mesh_from_arrays(np.c_[m.vertices, np.zeros(m.n_vertices)] @ r.T, m.faces), kind)
+    assert not projected.is_surface
     runs = [("dedicated", None, 1e-12), ("lbfgs", "dedicated", 1e-12), ("lbfgs", "front", 1e-8)]
     for method, init, tol in runs:
         a = fftorch.solve(flat, method, init, backend="torch") if init else fftorch.solve(flat, method)
-        b = fftorch.solve(curved, method, init, backend="torch") if init else fftorch.solve(curved, method)
-        assert abs(a.energy.item() - b.energy.item()) <= tol * max(1.0, a.energy.item()), (method, init)
-        assert torch.equal(a.singularities.index, b.singularities.index)
-        assert torch.equal(a.twist, b.twist)
+        for g in (curved, projected) if tol <= 1e-12 else (curved,):
+            b = fftorch.solve(g, method, init, backend="torch") if init else fftorch.solve(g, method)
+            assert abs(a.energy.item() - b.energy.item()) <= tol * max(1.0, a.energy.item()), (method, init)
+            assert torch.equal(a.singularities.index, b.singularities.index)
+            assert torch.equal(a.twist, b.twist)
 
 
 # -- sweeps, figures and the surfaces study ------------------------------------------------------

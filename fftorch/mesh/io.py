@@ -27,7 +27,7 @@ __all__ = ["SUPPORTED_SUFFIXES", "load_mesh", "read_obj", "read_off", "write_obj
 
 SUPPORTED_SUFFIXES = (".obj", ".off", ".ply", ".stl")
 
-# OBJ statements that carry nothing a planar triangle mesh uses: skipped wherever they are.
+# OBJ statements that carry nothing a triangle mesh uses here: skipped wherever they are.
 _OBJ_IGNORED = frozenset(
     b"vt vn vp s o g l p usemtl mtllib mg lod usemap maplib bevel c_interp d_interp shadow_obj trace_obj".split()
 )
@@ -38,7 +38,8 @@ _NUMBER = re.compile(rb"[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|[-
 
 
 def load_mesh(path: str | os.PathLike) -> Mesh:
-    """Read a planar triangle mesh (OBJ, OFF, PLY or STL), or a shipped model by name, and validate it.
+    """Read a triangle mesh (OBJ, OFF, PLY or STL), or a shipped model by name, and validate it:
+    a planar mesh, or a curved surface where the coordinates are not planar (``docs/surfaces.md``).
 
     ``path`` is a file, or the bare name of a shipped model (``"duck_coarse"``, see
     :func:`fftorch.data.shipped_models`); a bare name that is neither gets an error suggesting the
