@@ -57,10 +57,17 @@ def front_applies(path: str) -> bool:
 
 @functools.lru_cache(maxsize=256)
 def _has_boundary(path: str, size: int, mtime: int) -> bool:
+    """A half-edge without its twin, on the faces as read (an OBJ file is only parsed: the
+    sweep validates every mesh itself; the other formats are loaded)."""
     from fftorch.mesh import boundary_loops, load_mesh
+    from fftorch.mesh.io import read_obj
 
-    mesh = load_mesh(path)
-    return len(boundary_loops(mesh.faces, mesh.n_vertices)[0]) > 0
+    if path.lower().endswith(".obj"):
+        vertices, faces = read_obj(path)
+    else:
+        mesh = load_mesh(path)
+        vertices, faces = mesh.vertices, mesh.faces
+    return len(boundary_loops(faces, len(vertices))[0]) > 0
 
 
 def plan(config: SweepConfig) -> list[WorkUnit]:
