@@ -303,14 +303,16 @@ class FrameFieldEnergy(torch.nn.Module):
     def n_nodes(self) -> int:
         return int(self.boundary.shape[0])
 
-    def _derived(self, key, source: torch.Tensor, make):
-        """``make(source)``, memoised while ``source`` is the same tensor at the same version."""
-        version = _version(source)
+    def _derived(self, key, source, make):
+        """``make(source)``, memoised while ``source`` (a tensor, or a tuple of tensors) is the same
+        tensor(s) at the same version(s)."""
+        sources = source if isinstance(source, tuple) else (source,)
+        versions = tuple(_version(t) for t in sources)
         hit = self._memo.get(key)
-        if hit is not None and hit[0] is source and version is not None and hit[1] == version:
+        if hit is not None and all(a is b for a, b in zip(hit[0], sources)) and None not in versions and hit[1] == versions:
             return hit[2]
         value = make(source)
-        self._memo[key] = (source, version, value)
+        self._memo[key] = (sources, versions, value)
         return value
 
     def free_index(self) -> torch.Tensor:
@@ -348,7 +350,7 @@ class FrameFieldEnergy(torch.nn.Module):
             a = self._derived(("adjacency", t.dtype), self.edge_index, lambda ei: adjacency_csr(ei, self.n_nodes, t.dtype))
             e = _sparse_energy(t, a, int(self.edge_index.shape[1]))
         else:
-            a = self._derived(("connection", t.dtype), self.transport, lambda r: connection_csr(self.edge_index, r, self.n_nodes, t.dtype))
+            a = self._derived(("connection", t.dtype), (self.edge_index, self.transport), lambda src: connection_csr(src[0], src[1], self.n_nodes, t.dtype))
             e = _sparse_energy(t, a, int(self.edge_index.shape[1]), True)
         if self.reduction == "sum":
             return e.sum()

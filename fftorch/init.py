@@ -80,7 +80,8 @@ def initial_field(graph: Graph, init: str, seeds: int | Iterable[int] = 0) -> to
     seeds = _seeds_list(seeds)
     b = len(seeds)
     if init in ("front", "front-seq") and not bool(graph.boundary.any()):
-        raise ValueError(f"init {init!r}: the {graph.kind} graph of a closed surface has no boundary to grow a front from (use random, zero or dedicated)")
+        where = f"{graph.mesh.source}: " if graph.mesh is not None else ""
+        raise ValueError(f"{where}init {init!r}: the {graph.kind} graph of a closed surface has no boundary to grow a front from (use random, zero or dedicated)")
     # imported here: fftorch.solvers imports this module
     from fftorch.solvers._common import check_memory, init_bytes, seeds_text
 

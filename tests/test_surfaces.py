@@ -478,3 +478,41 @@ def test_surfaces_on_cuda_match_the_cpu():
         cpu = fftorch.solve(g, "lbfgs", "dedicated", backend="torch")
         gpu = fftorch.solve(gc, "lbfgs", "dedicated")
         assert torch.equal(gpu.singularities.index.cpu(), cpu.singularities.index)
+
+
+def test_repeated_smallest_eigenvalues_give_the_lowest_member_in_any_dtype():
+    """The sphere's smallest connection-Laplacian eigenvalue is fourfold, the torus's twofold,
+    genus 2's simple: the dedicated field is the eigenspace's lowest-energy normalised member, the
+    same from a float32 graph, and on the torus the same under a renumbering of the faces."""
+    from fftorch.solvers.dedicated import solve_dedicated
+
+    for name, d in (("sphere", 4), ("torus", 2), ("genus2", 1)):
+        g = fftorch.build_graph(surface(name), "dual")
+        r, r32 = solve_dedicated(g), solve_dedicated(g.to(dtype=torch.float32))
+        assert r.multiplicity == r32.multiplicity == d, name
+        assert torch.allclose(r32.theta.double(), r.theta, atol=1e-5)
+    m = surface("torus")
+    perm = np.random.default_rng(1).permutation(m.n_faces)
+    shuffled = mesh_from_arrays(m.vertices, m.faces[perm])
+    for kind in KINDS:
+        a, b = (solve_dedicated(fftorch.build_graph(x, kind)) for x in (m, shuffled))
+        ea = fftorch.energy(a.theta, fftorch.build_graph(m, kind)).item()
+        eb = fftorch.energy(b.theta, fftorch.build_graph(shuffled, kind)).item()
+        assert abs(ea - eb) < 1e-9 * ea
+
+
+def test_the_sparse_loss_follows_edits_of_either_buffer():
+    from fftorch.energy import FrameFieldEnergy
+
+    g = fftorch.build_graph(surface("bumps"), "primal")
+    theta = random_field(g, range(2))
+    loss = FrameFieldEnergy(g, "sparse")
+    before = loss(theta)
+    perm = torch.randperm(g.n_edges, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        loss.edge_index.copy_(loss.edge_index[:, perm])  # the edges shuffled, their transport not
+    gather = FrameFieldEnergy(g)
+    with torch.no_grad():
+        gather.edge_index.copy_(gather.edge_index[:, perm])
+    assert torch.allclose(loss(theta), gather(theta), rtol=1e-12)
+    assert not torch.allclose(loss(theta), before)

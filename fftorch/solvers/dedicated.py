@@ -12,7 +12,9 @@ connection Laplacian ``L = D - W``, ``W_ij = exp(4i rho_ij)`` (Hermitian): with 
 complex system ``L_II z_I = W_IB z_B``; on a closed surface, with nothing fixed, the smoothest
 unit field of Knoppel et al. 2013 ("Globally optimal direction fields"): the eigenvector of the
 smallest eigenvalue of ``L`` (SciPy's ``eigsh``, shift-invert just below 0, a fixed start vector),
-its phase fixed so that its largest entry is real and positive.
+its phase fixed so that its largest entry is real and positive. Where that eigenvalue repeats (a
+symmetric surface), the member of its eigenspace of lowest normalised energy
+(:func:`_smallest_eigenvector`; ``DedicatedResult.multiplicity`` says how often it repeats).
 
 It takes no start and no seed: ``SOLVERS["dedicated"]`` is registered with ``seeded=False``, and
 :func:`fftorch.solve` repeats its one field for every seed asked.
@@ -39,13 +41,17 @@ class DedicatedResult:
         theta: ``[N]`` angles in the graph's dtype and device (boundary nodes at their fixed angle).
         vector: ``[N, 2]`` the relaxed (non-unit) vectors ``v`` (boundary rows are unit vectors).
         norm: ``[N]`` ``|v|``; near 0 at singularities.
-        residual: relative residual ``|L_II v_I + L_IB v_B| / |L_IB v_B|`` of the solve (float64).
+        residual: relative residual ``|L_II v_I + L_IB v_B| / |L_IB v_B|`` of the solve (float64);
+            on a closed surface ``|L z - lambda z| / |z|``.
+        multiplicity: on a closed surface, how often the smallest eigenvalue repeats (1 elsewhere;
+            see :func:`_smallest_eigenvector`).
     """
 
     theta: torch.Tensor
     vector: torch.Tensor
     norm: torch.Tensor
     residual: float
+    multiplicity: int = 1
 
 
 def _laplacian_blocks(graph: Graph):
@@ -118,20 +124,83 @@ def solve_dedicated(graph: Graph) -> DedicatedResult:
 
 
 def _connection(graph: Graph):
-    """``(W, deg)``: the Hermitian connection (SciPy CSR, complex) and the node degrees."""
+    """``(W, deg)``: the Hermitian connection (SciPy CSR, complex) and the node degrees. The
+    transport is the float64 one of the graph's mesh where the graph has a mesh (a float32 graph's
+    rounded transport would split the repeated eigenvalues of a symmetric surface)."""
     from scipy.sparse import coo_matrix
 
     n = graph.n_nodes
     i, j = graph.edge_index.cpu().numpy()
-    w = np.exp(4j * graph.transport.detach().cpu().double().numpy())  # W_ij, i < j
+    rho = graph.transport
+    if graph.mesh is not None and graph.dtype != torch.float64:
+        from fftorch.graph import build_graph
+
+        rho = build_graph(graph.mesh, graph.kind).transport
+    w = np.exp(4j * rho.detach().cpu().double().numpy())  # W_ij, i < j
     wmat = coo_matrix((np.concatenate([w, np.conj(w)]), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n)).tocsr()
     deg = np.bincount(np.concatenate([i, j]), minlength=n).astype(np.float64)
     return wmat, deg
 
 
+#: Eigenpairs computed on a closed surface, to see how often the smallest eigenvalue repeats.
+EIGENPAIRS = 6
+#: Eigenvalues within this relative distance of the smallest are the same eigenvalue.
+REPEATED_RTOL = 1e-6
+
+
+def _normalised_energy(z: np.ndarray, i: np.ndarray, j: np.ndarray, w: np.ndarray) -> float:
+    u = z / np.maximum(np.abs(z), 1e-300)
+    return float(np.sum(np.abs(u[i] - w * u[j]) ** 2))
+
+
+def _smallest_eigenvector(graph: Graph, lap, wmat, deg) -> tuple[np.ndarray, float, int]:
+    """``(z, eigenvalue, multiplicity)`` of the smallest eigenvalue of ``lap``.
+
+    Where it repeats (a symmetric surface: the sphere's is fourfold, a torus of revolution's
+    twofold), every unit vector of its eigenspace is an equally smooth relaxed field, but their
+    normalised fields differ, in energy and even in topology. The one returned is then the
+    eigenspace's field of lowest normalised energy, by a local search (SciPy's L-BFGS-B over the
+    eigenspace's coordinates) from each eigenvector ARPACK returned; it depends on the mesh as
+    numbered (another numbering can give another, equally low, member).
+    """
+    from scipy.optimize import minimize
+    from scipy.sparse.linalg import ArpackNoConvergence, eigsh
+
+    n = lap.shape[0]
+    k = min(EIGENPAIRS, n - 2)
+    sigma = -1e-8 * float(deg.max())
+    try:
+        values, vectors = eigsh(lap, k=k, sigma=sigma, which="LM", v0=np.ones(n, dtype=np.complex128), ncv=min(n, max(2 * k + 1, 40)))
+    except ArpackNoConvergence as exc:
+        raise ValueError(f"{graph.kind} graph: the eigensolver did not converge on the connection Laplacian ({exc})") from None
+    order = np.argsort(values)
+    values, vectors = values[order], vectors[:, order]
+    same = np.abs(values - values[0]) <= REPEATED_RTOL * max(abs(values[0]), 1e-12)
+    d = int(same.sum())
+    basis = vectors[:, :d]
+    if d == 1:
+        return basis[:, 0], float(values[0]), 1
+    coo = wmat.tocoo()
+    upper = coo.row < coo.col
+    i, j, w = coo.row[upper], coo.col[upper], coo.data[upper]
+
+    def f(c):
+        return _normalised_energy(basis @ (c[:d] + 1j * c[d:]), i, j, w)
+
+    best = None
+    for start in range(d):  # a local search from each eigenvector
+        c0 = np.zeros(2 * d)
+        c0[start] = 1.0
+        res = minimize(f, c0, method="L-BFGS-B", options=dict(maxiter=200))
+        if best is None or res.fun < best.fun - 1e-12:
+            best = res
+    z = basis @ (best.x[:d] + 1j * best.x[d:])
+    return z / np.linalg.norm(z), float(values[0]), d
+
+
 def _solve_surface(graph: Graph) -> DedicatedResult:
     from scipy.sparse import diags
-    from scipy.sparse.linalg import eigsh, splu
+    from scipy.sparse.linalg import splu
 
     wmat, deg = _connection(graph)
     lap = (diags(deg) - wmat).tocsc()  # Hermitian, positive semi-definite
@@ -141,7 +210,7 @@ def _solve_surface(graph: Graph) -> DedicatedResult:
     n = graph.n_nodes
     z = np.zeros(n, dtype=np.complex128)
     z[bnd] = np.exp(4j * theta_b)
-    residual = 0.0
+    residual, multiplicity = 0.0, 1
     if bnd.size and free.size:
         l_ii = lap[free][:, free].tocsc()
         rhs = -(lap[free][:, bnd] @ z[bnd])
@@ -151,15 +220,13 @@ def _solve_surface(graph: Graph) -> DedicatedResult:
         residual = float(np.linalg.norm(l_ii @ z_i - rhs) / scale) if scale > 0 else float(np.linalg.norm(l_ii @ z_i))
         z[free] = z_i
     elif not bnd.size:  # a closed surface: the smallest eigenvector
-        if n < 3:
+        if n < 4:
             raise ValueError(f"{graph.kind} graph: {n} nodes, too few for the eigensolver")
-        sigma = -1e-8 * float(deg.max())
-        value, vector = eigsh(lap, k=1, sigma=sigma, which="LM", v0=np.ones(n, dtype=np.complex128))
-        z = vector[:, 0]
+        z, value, multiplicity = _smallest_eigenvector(graph, lap, wmat, deg)
         top = int(np.argmax(np.abs(z)))
         z = z * (np.abs(z[top]) / z[top])  # the largest entry real and positive
         z = z / np.abs(z).max()
-        residual = float(np.linalg.norm(lap @ z - value[0] * z) / np.linalg.norm(z))
+        residual = float(np.linalg.norm(lap @ z - value * z) / np.linalg.norm(z))
     theta = np.angle(z) / 4.0
     theta[bnd] = theta_b
     vec = np.stack([z.real, z.imag], axis=1)
@@ -169,4 +236,5 @@ def _solve_surface(graph: Graph) -> DedicatedResult:
         vector=torch.from_numpy(vec).to(**to),
         norm=torch.from_numpy(np.abs(z)).to(**to),
         residual=residual,
+        multiplicity=multiplicity,
     )
