@@ -463,7 +463,7 @@ def _dual(mesh: Mesh, topo: _HalfEdges) -> dict:
     if mesh.is_surface:
         frames = surface.SurfaceFrames(mesh)
         corner_of = np.flatnonzero(interior)[order]
-        extra = surface.face_frames(mesh, frames, edge_index, corner_of, topo.twin[corner_of], centre)
+        extra = surface.face_frames(frames, edge_index, corner_of, topo.twin[corner_of], centre)
         normals = (surface.dual_boundary_normals(frames, np.flatnonzero(topo.is_boundary)),)
     boundary, angle = _constrained_angles(mesh, topo, (topo.face,), nf, normals)
     valid = cycles >= 0

@@ -239,9 +239,8 @@ def test_dedicated_on_closed_surfaces(resolution, kind):
         if name == "sphere":
             assert s.count.item() == 8 and s.n_positive.item() == 8 and (s.index[s.index != 0] == 1).all()
         # the eigenvector minimises the relaxed energy: no random unit field does better
-        z = torch.polar(torch.ones_like(r.theta), 4 * r.theta)
         assert fftorch.energy(r.theta, g).item() <= fftorch.energy(random_field(g, range(8)), g).min().item()
-        assert torch.isfinite(z).all()
+        assert torch.isfinite(r.theta).all() and (r.norm > 0).all()
 
 
 def test_dedicated_on_open_surfaces_solves_the_connection_laplacian():
@@ -499,6 +498,19 @@ def test_repeated_smallest_eigenvalues_give_the_lowest_member_in_any_dtype():
         ea = fftorch.energy(a.theta, fftorch.build_graph(m, kind)).item()
         eb = fftorch.energy(b.theta, fftorch.build_graph(shuffled, kind)).item()
         assert abs(ea - eb) < 1e-9 * ea
+    # the fine sphere: a rotation or a renumbering may land the search in another member, within
+    # a few percent of the energy (docs/surfaces.md section 6), always eight +1/4 singularities
+    m = surface("sphere", "fine")
+    variants = [mesh_from_arrays(m.vertices @ rotation((1, 2, 3), 0.7).T, m.faces), mesh_from_arrays(m.vertices, m.faces[np.random.default_rng(0).permutation(m.n_faces)])]
+    for kind in KINDS:
+        ref = fftorch.build_graph(m, kind)
+        e0 = fftorch.energy(solve_dedicated(ref).theta, ref).item()
+        for x in variants:
+            g = fftorch.build_graph(x, kind)
+            r = solve_dedicated(g)
+            s = fftorch.singularities(r.theta, g)
+            assert s.count.item() == s.n_positive.item() == 8
+            assert abs(fftorch.energy(r.theta, g).item() - e0) < 0.025 * e0
 
 
 def test_the_sparse_loss_follows_edits_of_either_buffer():

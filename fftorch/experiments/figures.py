@@ -45,12 +45,18 @@ POSITIVE, NEGATIVE = "#d62728", "#1f77b4"
 def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True):
     """``(figure, axes)`` like ``pyplot.subplots``, but a :class:`~matplotlib.figure.Figure` that
     pyplot does not manage (no backend is selected, nothing to close) on an Agg canvas."""
+    fig = _blank_figure(figsize)
+    return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
+
+
+def _blank_figure(figsize):
+    """A :class:`~matplotlib.figure.Figure` without axes, on an Agg canvas, that pyplot does not manage."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize)
     FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, squeeze=squeeze)
+    return fig
 
 
 def default_columns(mesh: str, runs: list[str], holes: int | None = None, closed: bool = False) -> list[str]:
@@ -271,8 +277,7 @@ def _surface_figure(out_dir, mesh: str, m, config, columns: list[str], seed, max
 
     kinds = list(config.graphs)
     n_rows = len(kinds) * len(VIEWS)
-    fig, _ = new_figure(1, 1, figsize=(3.3 * len(columns), 3.1 * n_rows + 0.5))
-    fig.clear()
+    fig = _blank_figure((3.3 * len(columns), 3.1 * n_rows + 0.5))
     axes = []
     for i, kind in enumerate(kinds):
         layout = surface_layout(build_graph(m, kind), m, max_crosses)

@@ -15,7 +15,7 @@ intrinsic (corner angles and edge lengths), computed here with NumPy in float64 
   curvature in any triangle), as the plane should.
 * **Dual graph** (:func:`face_frames`): each triangle's own plane, its reference direction along
   its first edge ``faces[f, 0] -> faces[f, 1]``.
-* **Transport** (:func:`edge_transport`): per graph edge ``(i, j)``, ``i < j``, the angle
+* **Transport** (both functions above): per graph edge ``(i, j)``, ``i < j``, the angle
   ``rho_ij`` with which the energy compares the two crosses, ``2 (1 - cos 4 (theta_i - theta_j -
   rho_ij))``: a smooth field has ``theta_i = theta_j + rho_ij``. It is the difference of the
   edge's direction in the two frames, reduced modulo ``pi / 2`` into ``[-pi/4, pi/4)`` (only
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fftorch.mesh.validate import AREA_RTOL, Mesh, MeshError, _bbox_diagonal, _normalised, _open_half_edges, corner_angles, count_components
+from fftorch.mesh.validate import AREA_RTOL, Mesh, MeshError, _normalised, _open_half_edges, corner_angles, count_components, edge_multiplicities
 
 __all__ = ["check_surface", "vertex_frames", "face_frames", "reduce_quarter", "SurfaceFrames"]
 
@@ -57,7 +57,6 @@ def check_surface(v: np.ndarray, f: np.ndarray, source: str) -> Mesh:
     connected component. Closed surfaces are accepted. The faces are kept as given (no flipping:
     on a surface a triangle's winding is its side).
     """
-    size = _bbox_diagonal(v)
     u = _normalised(v)
     nv = v.shape[0]
     a_, b_, c_ = (u[f[:, k]] for k in range(3))
@@ -67,12 +66,7 @@ def check_surface(v: np.ndarray, f: np.ndarray, source: str) -> Mesh:
         raise MeshError(f"{source}: {int(degenerate.sum())} degenerate (zero-area) triangles (first: face {int(np.flatnonzero(degenerate)[0])})")
     a = f.reshape(-1)
     b = f[:, [1, 2, 0]].reshape(-1)
-    undirected = np.minimum(a, b) * nv + np.maximum(a, b)
-    ukeys, ucount = np.unique(undirected, return_counts=True)
-    if (ucount > 2).any():
-        k = int(ukeys[np.argmax(ucount > 2)])
-        raise MeshError(f"{source}: {int((ucount > 2).sum())} non-manifold edges (first: {k // nv}-{k % nv}, in {int(ucount.max())} triangles)")
-    dkeys, dcount = np.unique(a * nv + b, return_counts=True)
+    dkeys, dcount = edge_multiplicities(a, b, nv, source)
     if (dcount > 1).any():
         k = int(dkeys[np.argmax(dcount > 1)])
         raise MeshError(
@@ -85,8 +79,6 @@ def check_surface(v: np.ndarray, f: np.ndarray, source: str) -> Mesh:
     n_comp = count_components(nv, a, b)
     if n_comp > 1:
         raise MeshError(f"{source}: mesh has {n_comp} connected components, expected one")
-    if not np.isfinite(size) or size == 0:  # mesh_from_arrays refused these already
-        raise MeshError(f"{source}: degenerate coordinates")
     return Mesh(vertices=np.ascontiguousarray(v, dtype=np.float64), faces=f.copy(), source=source, flipped=np.zeros(len(f), dtype=bool))
 
 
@@ -188,9 +180,8 @@ def vertex_frames(mesh: Mesh, frames: SurfaceFrames, edge_index: np.ndarray, fin
 
     Returns:
         dict with ``transport [E]`` (``rho_ij``), ``edge_angle [E]`` (direction of ``i -> j`` in
-        ``i``'s plane), ``cycle_curvature [F]`` (the triangles' ``K_f``), and the boundary normals
-        per boundary half-edge in the frames of its two ends (``normal_src``, ``normal_dst``, unit
-        complex).
+        ``i``'s plane) and ``cycle_curvature [F]`` (the triangles' ``K_f``); the boundary normals
+        come from :func:`primal_boundary_normals`.
     """
     i, j = edge_index
     ang_ij = _direction(frames, find, i, j)
@@ -218,7 +209,7 @@ def primal_boundary_normals(frames: SurfaceFrames, corners: np.ndarray, dst: np.
     return _unit(at_src), _unit(at_dst)
 
 
-def face_frames(mesh: Mesh, frames: SurfaceFrames, edge_index: np.ndarray, corner_of: np.ndarray, twin_of: np.ndarray, vertex_centre: np.ndarray) -> dict:
+def face_frames(frames: SurfaceFrames, edge_index: np.ndarray, corner_of: np.ndarray, twin_of: np.ndarray, vertex_centre: np.ndarray) -> dict:
     """The dual graph's surface data.
 
     Args:

@@ -29,6 +29,7 @@ __all__ = [
     "boundary_loops",
     "count_components",
     "boundary_crossings",
+    "edge_multiplicities",
 ]
 
 # Tolerances relative to the mesh size (bounding-box diagonal L).
@@ -231,6 +232,19 @@ def count_components(n: int, i: np.ndarray, j: np.ndarray) -> int:
     return int(_components(n, np.asarray(i), np.asarray(j))[0])
 
 
+def edge_multiplicities(a: np.ndarray, b: np.ndarray, n_vertices: int, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """The half-edges ``a -> b`` ``[3F]`` checked for non-manifold edges (an edge in three
+    triangles or more: a MeshError naming the first), then ``(keys, counts)`` of the directed
+    half-edges (``a * V + b``): a count above 1 is an edge two triangles walk the same way, which
+    each validator reports in its own terms (a fold on a plane, a bad orientation on a surface)."""
+    nv = n_vertices
+    ukeys, ucount = np.unique(np.minimum(a, b) * nv + np.maximum(a, b), return_counts=True)
+    if (ucount > 2).any():
+        k = int(ukeys[np.argmax(ucount > 2)])
+        raise MeshError(f"{source}: {int((ucount > 2).sum())} non-manifold edges (first: {k // nv}-{k % nv}, in {int(ucount.max())} triangles)")
+    return np.unique(a * nv + b, return_counts=True)
+
+
 # ----------------------------------------------------------------------------------------------
 # The validator
 
@@ -361,12 +375,7 @@ def mesh_from_arrays(vertices, faces, source: str = "<arrays>", *, surface: bool
     # Half-edges a -> b of every CCW triangle; undirected and directed multiplicities.
     a = f.reshape(-1)  # [3F]
     b = f[:, [1, 2, 0]].reshape(-1)  # [3F]
-    undirected = np.minimum(a, b) * nv + np.maximum(a, b)
-    ukeys, ucount = np.unique(undirected, return_counts=True)
-    if (ucount > 2).any():
-        k = int(ukeys[np.argmax(ucount > 2)])
-        raise MeshError(f"{source}: {int((ucount > 2).sum())} non-manifold edges (first: {k // nv}-{k % nv}, in {int(ucount.max())} triangles)")
-    _, dcount = np.unique(a * nv + b, return_counts=True)
+    _, dcount = edge_multiplicities(a, b, nv, source)
     if (dcount > 1).any():
         raise MeshError(
             f"{source}: folded mesh, {int((dcount > 1).sum())} edges have both triangles on the same side "
