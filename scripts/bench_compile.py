@@ -1,12 +1,12 @@
-"""torch.compile on the torch path's L-BFGS two-loop recursion: what it gains, what it costs, and
-whether its results stay bitwise independent of the batch (issue 13's "torch.compile where it pays").
+"""torch.compile on the torch path's L-BFGS direction: what it gains, what it costs, and whether its
+results stay bitwise independent of the batch (issue 13's "torch.compile where it pays").
 
     python scripts/bench_compile.py [--n 2506] [--rows 40] [--history 10] [--repeat 20]
 
-The function compiled is the package's own recursion (`fftorch.solvers.lbfgs._Run._two_loop`, per-row
-history positions, every position masked: what the masked schedule runs each step) on random
-positive pairs of the size of the 2.7k-vertex duck's primal graph and the CPU's default working
-set, float64. For each mode (eager; compiled with static shapes; compiled with dynamic shapes):
+The function compiled is the package's own direction (`fftorch.solvers.lbfgs`: `pair_dots`, the
+`m x m` algebra of `compact_direction` and `combine`, what every iteration runs) on random pairs
+with `y.s > 0`, per-row counts and spare slots, of the size of the 2.7k-vertex duck's primal graph,
+float64. For each mode (eager; compiled with static shapes; compiled with dynamic shapes):
 
 - the first call's time (tracing and code generation; the inductor cache lives in a fresh
   temporary folder, so it is a cold compile, and a second process with a warm cache is shown too);
@@ -24,34 +24,37 @@ import subprocess
 import sys
 import tempfile
 import time
-from types import SimpleNamespace
 
 import torch
 
-from fftorch.solvers.lbfgs import _Run
+from fftorch.solvers.lbfgs import combine, compact_direction, padded, pair_dots
 
 
 def problem(rows: int, n: int, m: int, seed: int = 0):
     gen = torch.Generator().manual_seed(seed)
-    s = torch.randn(m, rows, n, generator=gen, dtype=torch.float64) / n**0.5
-    y = s + 0.1 * torch.randn(m, rows, n, generator=gen, dtype=torch.float64) / n**0.5  # y.s > 0
-    rho = 1.0 / (s * y).sum(-1)
+    k1, n_pad = m + 1, padded(n, 8)
+    s = torch.randn(rows, k1, n, generator=gen, dtype=torch.float64) / n**0.5
+    y = s + 0.1 * torch.randn(rows, k1, n, generator=gen, dtype=torch.float64) / n**0.5  # y.s > 0
+    hist = torch.zeros(rows, 2 * k1, n_pad, dtype=torch.float64)
+    hist[:, :k1, :n], hist[:, k1:, :n] = s, y
+    g = torch.randn(rows, n, generator=gen, dtype=torch.float64)
+    pair = torch.zeros(rows, 2, n_pad, dtype=torch.float64)
+    pair[:, 0, :n], pair[:, 1, :n] = y[:, 0], g
+    sy, yy = s @ y.mT, y @ y.mT
     count = torch.randint(1, m + 1, (rows,), generator=gen)
-    head = torch.randint(0, m, (rows,), generator=gen)
+    head = torch.randint(0, k1, (rows,), generator=gen)
     gamma = torch.rand(rows, generator=gen, dtype=torch.float64) + 0.5
-    q = torch.randn(rows, n, generator=gen, dtype=torch.float64)
-    return q, s, y, rho, count, head, gamma
+    return g, hist, pair, sy, yy, count, head, gamma
 
 
-def two_loop(q, S, Y, rho, count, head, gamma):
-    m = S.shape[0]
-    run = SimpleNamespace(S=S, Y=Y, rho=rho, count=count, head=head, gamma=gamma, rows=count, device=q.device, m=m, uniform=False, head0=0)
-    return _Run._two_loop(run, q, 0, m)
+def direction(g, hist, pair, sy, yy, count, head, gamma):
+    dots = pair_dots(pair, hist)
+    coef, c_g = compact_direction(sy, yy, dots[:, 1], count, head, gamma, sy.shape[1] - 1)
+    return combine(hist, coef, c_g, g)
 
 
 def rows_of(args, k):
-    q, S, Y, rho, count, head, gamma = args
-    return q[:k], S[:, :k], Y[:, :k], rho[:, :k], count[:k], head[:k], gamma[:k]
+    return tuple(a[:k].clone() for a in args)
 
 
 def measure(fn, args, repeat: int):
@@ -87,7 +90,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.mode is None:
         cache = tempfile.mkdtemp(prefix="fftorch-inductor-")
-        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; two-loop recursion, m = {args.history}, {args.rows} rows x {args.n}, float64")
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; direction, m = {args.history}, {args.rows} rows x {args.n}, float64")
         print("| mode | first call s | us per row | max rel. difference to eager | row 0 bitwise the same with 1, 2, 3, 7 and all rows (all threads / one thread) |")
         print("|---|---|---|---|---|")
         for mode, label in (("eager", "eager"), ("static", "compiled, static shapes (cold cache)"), ("static", "compiled, static shapes (warm cache)"), ("dynamic", "compiled, dynamic shapes (cold cache)")):
@@ -100,11 +103,11 @@ def main() -> None:
             print(f"| {label} | {line} |")
         return
     data = problem(args.rows, args.n, args.history)
-    ref_first, ref_best, ref = measure(two_loop, data, args.repeat)
+    ref_first, ref_best, ref = measure(direction, data, args.repeat)
     if args.mode == "eager":
-        fn, first, best, out = two_loop, ref_first, ref_best, ref
+        fn, first, best, out = direction, ref_first, ref_best, ref
     else:
-        fn = torch.compile(two_loop, dynamic=args.mode == "dynamic")
+        fn = torch.compile(direction, dynamic=args.mode == "dynamic")
         first, best, out = measure(fn, data, args.repeat)
     diff = float((out - ref).abs().max() / ref.abs().max())
     sizes = (1, 2, 3, 7, args.rows)

@@ -25,9 +25,11 @@ Sections:
   process     whole processes (imports, mesh load, solve, write): `fftorch solve --batch B
               --backend torch` (the batched torch path; section native has the C backend) against
               `scripts/scipy_baseline.py --seeds B` on the 2k-node mesh, side by side.
-  profile     where the time goes (objective, two-loop recursion, line search, the rest), time per
+  profile     where the time goes (objective, direction (pair update and compact direction), line search, the rest), time per
               iteration, and peak memory against the history size B*m*n*2*8 bytes (subprocess RSS).
-  chunks      seeds/s against the number of seeds in flight (--chunk-size).
+  chunks      the torch path's seeds/s against the history kept in flight (--history-mib, MiB of
+              S and Y; the seeds in flight follow from it), B = the largest of --batches, best of
+              --repeat interleaved runs: how CACHE_BYTES, the default working set, was chosen.
   evals       cost of one objective evaluation per seed: batched torch against the NumPy baseline.
   native      the native C backend (fftorch.solvers.native) in one run: whole processes side by side
               (scripts/scipy_baseline.py; `fftorch solve --backend native --batch B`; a python
@@ -230,7 +232,7 @@ print(before, peak[0], g.n_free)
 def section_profile(args):
     print("\n## Where the time goes (2k-node mesh, B = 256, all seeds in flight and cache-sized)\n")
     mesh = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
-    print("| graph | seeds in flight | total s | iterations (working-set steps) | ms per step | objective | two-loop | line search (excl. objective) | rest |")
+    print("| graph | seeds in flight | total s | iterations (working-set steps) | ms per step | objective | direction | line search (excl. objective) | rest |")
     print("|---|---|---|---|---|---|---|---|---|")
     for kind in ("primal", "dual"):
         g, objective, x0 = problem(mesh, kind, 256)
@@ -255,7 +257,7 @@ def section_profile(args):
             for (file, _, name), (_, _, _, ct, _) in st.stats.items():
                 if file.endswith("objective.py") and name == "objective":
                     cum["objective"] = cum.get("objective", 0) + ct
-                if name == "_two_loop":
+                if name == "_direction":
                     cum["two_loop"] = ct
                 if file.endswith("line_search.py") and name == "strong_wolfe":
                     cum["line_search"] = ct
@@ -299,15 +301,30 @@ def section_evals(args):
 
 
 def section_chunks(args):
-    print("\n## Seeds in flight (2k-node mesh, B = 256)\n")
-    print("| graph | seeds in flight | s | seeds/s |")
-    print("|---|---|---|---|")
+    """The torch path's working set: seeds in flight sized by their history, interleaved repeats."""
+    from fftorch.solvers.lbfgs import CACHE_BYTES, lbfgs_field
+
+    b = max(args.batches)
+    sizes = [int(v) for v in args.history_mib.split(",")]
+    print(f"\n## Seeds in flight: the torch path (lbfgs_field, compact schedule), rocker profile, B = {b}, float64, default options\n")
+    print(f"{torch.get_num_threads()} threads; the default keeps {CACHE_BYTES / 2**20:.0f} MiB of history in flight; best of {args.repeat} interleaved runs\n")
+    print("| graph | free | history in flight MiB | seeds in flight | s | seeds/s | us per seed-iteration |")
+    print("|---|---|---|---|---|---|---|")
     mesh = fftorch.load_mesh(SHARED / "rocker_arm_profile.obj")
     for kind in ("primal", "dual"):
-        _, objective, x0 = problem(mesh, kind, 256)
-        for chunk in (8, 32, 64, 128, 256):
-            t, _ = timed(lambda: fftorch.lbfgs(objective, x0, chunk_size=chunk))
-            print(f"| {kind} | {chunk} | {t:.2f} | {256 / t:.2f} |")
+        g, _, x0 = problem(mesh, kind, b, args.device)
+        lbfgs_field(g, x0[:2], fftorch.LBFGSOptions(max_iter=3))  # warm
+        per_seed = 2 * 10 * g.n_free * 8
+        chunks = {mib: max(1, mib * 2**20 // per_seed) for mib in sizes}
+        best = {}
+        for _ in range(args.repeat):
+            for mib, chunk in chunks.items():
+                t, res = timed(lambda: lbfgs_field(g, x0, chunk_size=chunk))
+                if mib not in best or t < best[mib][0]:
+                    best[mib] = (t, int(res.nit.sum()))
+        for mib, chunk in chunks.items():
+            t, its = best[mib]
+            print(f"| {kind} | {g.n_free} | {mib} | {chunk} | {t:.2f} | {b / t:.2f} | {1e6 * t / its:.0f} |")
             sys.stdout.flush()
 
 
@@ -552,7 +569,8 @@ def main(argv=None) -> int:
     p.add_argument("--process-batches", default="256")
     p.add_argument("--baseline-seeds", type=int, default=8)
     p.add_argument("--max-work", type=float, default=3e6)
-    p.add_argument("--repeat", type=int, default=2, help="schedules section: alternating runs of each schedule")
+    p.add_argument("--repeat", type=int, default=2, help="schedules and chunks sections: alternating runs of each variant")
+    p.add_argument("--history-mib", default="8,16,32,48,64,96", help="chunks section: MiB of history in flight to try")
     p.add_argument("--process-repeat", type=int, default=3, help="native section: runs of the SciPy and command-line processes (medians)")
     p.add_argument("--baseline-source", help="sources section: another lbfgs.c to time against this one")
     p.add_argument("--agreement-seeds", type=int, default=32, help="agreement section: seeds per mesh and graph")

@@ -1,4 +1,4 @@
-"""Where a torch-path L-BFGS iteration goes: energy, two-loop, line search, bookkeeping, and the
+"""Where a torch-path L-BFGS iteration goes: energy, direction, line search, bookkeeping, and the
 bytes it moves against the machine's memory bandwidth.
 
     python scripts/bench_torch_path.py [--vertices 2700] [--seeds 256] [--max-iter 50]
@@ -6,8 +6,8 @@ bytes it moves against the machine's memory bandwidth.
 Mesh: the duck outline generated with about --vertices vertices (cached in results/bench_torch/),
 both graphs. The batched L-BFGS of the torch path (`fftorch.solve(..., "lbfgs", backend="torch")`,
 default options but --max-iter, the default working set) from seeds 0..B-1, float64. Times come
-from wrapping the objective (energy and gradient), the direction update (pair update and two-loop
-recursion) and the line search (less the objective calls inside it); bookkeeping is the rest.
+from wrapping the objective (energy and gradient), the direction update (pair update and compact
+direction) and the line search (less the objective calls inside it); bookkeeping is the rest.
 Bytes are those of every ATen op's tensor inputs and outputs (fftorch.solvers._sync.OpCounter), a
 second run; bandwidth is that of a large tensor copy (read + write), the best of 5.
 """
@@ -44,10 +44,10 @@ class Timers:
     """Wraps the parts of the torch path with timers (restored by ``close``)."""
 
     def __init__(self):
-        self.t = {"energy": 0.0, "two-loop": 0.0, "line search": 0.0}
+        self.t = {"energy": 0.0, "direction": 0.0, "line search": 0.0}
         self._saved = []
         run = lbfgs_module._Run
-        self._wrap(run, "_direction", "two-loop")
+        self._wrap(run, "_direction", "direction")
         self._wrap(lbfgs_module, "strong_wolfe", "line search")
         original = run._evaluate
 
@@ -90,7 +90,7 @@ def main() -> None:
     bw = bandwidth()
     options = fftorch.LBFGSOptions(max_iter=args.max_iter)
     print(f"duck, {len(mesh.vertices)} vertices; {args.seeds} seeds, max_iter {args.max_iter}; float64, {torch.get_num_threads()} threads; copy bandwidth {bw / 1e9:.1f} GB/s")
-    print("| graph | free nodes | us per seed-iteration | energy | two-loop | line search | bookkeeping | bytes per seed-iteration | achieved GB/s | share of copy bandwidth |")
+    print("| graph | free nodes | us per seed-iteration | energy | direction | line search | bookkeeping | bytes per seed-iteration | achieved GB/s | share of copy bandwidth |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for kind in ("primal", "dual"):
         g = fftorch.build_graph(mesh, kind)
@@ -111,7 +111,7 @@ def main() -> None:
         per = c.bytes / its
         rate = c.bytes / total
         print(
-            f"| {kind} | {g.n_free} | {1e6 * total / its:.0f} | {us['energy']:.0f} | {us['two-loop']:.0f} | {us['line search']:.0f} | "
+            f"| {kind} | {g.n_free} | {1e6 * total / its:.0f} | {us['energy']:.0f} | {us['direction']:.0f} | {us['line search']:.0f} | "
             f"{us['bookkeeping']:.0f} | {per / 1e6:.2f} MB | {rate / 1e9:.1f} | {rate / bw:.0%} |"
         )
 

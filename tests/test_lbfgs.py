@@ -239,3 +239,53 @@ def test_no_line_search_reports_fun_of_final_x():
     res = fftorch.lbfgs(rosenbrock, x0, LBFGSOptions(max_iter=5, line_search="none", lr=0.01))
     fun, grad = rosenbrock(res.x)
     assert torch.equal(res.fun, fun) and torch.equal(res.grad_norm, grad.abs().amax(1))
+
+
+def _two_loop_reference(g, pairs, gamma):
+    """The two-loop recursion written out for one row (pairs oldest first), in Python floats."""
+    q = [-v for v in g]
+    alphas = []
+    for s, y in reversed(pairs):
+        rho = 1.0 / sum(a * b for a, b in zip(y, s))
+        a = rho * sum(a * b for a, b in zip(s, q))
+        q = [qi - a * yi for qi, yi in zip(q, y)]
+        alphas.append((a, rho))
+    r = [gamma * v for v in q]
+    for (s, y), (a, rho) in zip(pairs, reversed(alphas)):
+        b = rho * sum(u * v for u, v in zip(y, r))
+        r = [ri + (a - b) * si for ri, si in zip(r, s)]
+    return r
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compact_direction_is_the_two_loop_recursion(dtype):
+    """The direction of every row, from its spare slot, count and dot products, equals the
+    two-loop recursion written out in Python on the same pairs: rows with no pair (-gamma g), a
+    full history, and positions that wrap around the circular buffer."""
+    from fftorch.solvers.lbfgs import combine, compact_direction, padded, pair_dots
+
+    m, n, w = 4, 13, 7
+    gen = torch.Generator().manual_seed(3)
+    k1, n_pad = m + 1, padded(n, torch.tensor([], dtype=dtype).element_size())
+    hist = torch.zeros(w, 2 * k1, n_pad, dtype=dtype)
+    s = torch.randn(w, k1, n, generator=gen, dtype=torch.float64)
+    y = s + 0.3 * torch.randn(w, k1, n, generator=gen, dtype=torch.float64)  # y.s > 0
+    hist[:, :k1, :n], hist[:, k1:, :n] = s.to(dtype), y.to(dtype)
+    g = torch.randn(w, n, generator=gen, dtype=torch.float64).to(dtype)
+    pair = torch.zeros(w, 2, n_pad, dtype=dtype)
+    pair[:, 1, :n] = g
+    s64, y64 = hist[:, :k1, :n].double(), hist[:, k1:, :n].double()
+    sy, yy = s64 @ y64.mT, y64 @ y64.mT
+    count = torch.tensor([0, 1, 2, 4, 4, 3, 4])
+    head = torch.tensor([0, 3, 1, 0, 4, 2, 1])  # the spare slot; the pairs are the count slots before it
+    gamma = torch.rand(w, generator=gen, dtype=torch.float64) + 0.5
+    coef, c_g = compact_direction(sy, yy, pair_dots(pair, hist)[:, 1], count, head, gamma, m)
+    d = combine(hist, coef, c_g, g)
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    for r in range(w):
+        slots = [(int(head[r]) - count[r].item() + k) % k1 for k in range(int(count[r]))]  # oldest first
+        pairs = [(s64[r, i].tolist(), y64[r, i].tolist()) for i in slots]
+        want = torch.tensor(_two_loop_reference(g[r].double().tolist(), pairs, float(gamma[r])), dtype=torch.float64)
+        assert torch.allclose(d[r].double(), want, rtol=0, atol=tol * want.abs().max().item()), r
+        unused = [i for i in range(k1) if i not in slots]
+        assert (coef[r, unused] == 0).all() and (coef[r, [i + k1 for i in unused]] == 0).all()

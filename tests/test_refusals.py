@@ -240,16 +240,21 @@ def test_wrong_types_name_the_parameter(duck):
 # 5. memory: the history cap
 
 
-def test_history_cap_is_bitwise_identical_torch_path(duck):
+def test_history_cap_gives_the_same_run_torch_path(duck):
     """A history above max_iter only allocates slots no run writes: the uncapped run (the class
-    that runs it, called directly) equals the capped one bit for bit, with refills (chunk 3 of 7)."""
+    that runs it, called directly) is the capped one, with refills (chunk 3 of 7): the same
+    counters and statuses, iterates within rounding (the direction's m x m solves are sized by the
+    history, so their last bits may differ)."""
     objective, _ = field_objective(duck)
     x0 = fftorch.initial_field(duck, "random", range(7))[:, duck.free_index]
     for max_iter in (12, 40):
         limits = dict(max_iter=max_iter, max_eval=10 * max_iter)
         uncapped = lbfgs_module._Run(objective, x0, fftorch.LBFGSOptions(history_size=5 * max_iter, **limits), 3, None).result()
         capped = fftorch.lbfgs(objective, x0, fftorch.LBFGSOptions(history_size=max_iter, **limits), chunk_size=3)
-        assert_bitwise(uncapped, capped)
+        for name in ("nit", "nfev", "status"):
+            assert torch.equal(getattr(uncapped, name), getattr(capped, name)), name
+        torch.testing.assert_close(uncapped.x, capped.x, rtol=0, atol=1e-10)
+        torch.testing.assert_close(uncapped.fun, capped.fun, rtol=1e-12, atol=0)
         assert int(capped.nit.max()) == max_iter  # the cap binds: some seed ran every iteration
 
 

@@ -77,10 +77,13 @@ def _read(path: Path) -> list[dict]:
 
 
 #: Columns that may move on the torch path's L-BFGS rows (``lbfgs`` and ``gd``, backend torch),
-#: whose objective is the per-node form since issue 13 (``fftorch.solvers.lbfgs.LBFGS_FORM``): the
-#: same function up to rounding, so the runs end in the same topology and status with energies a
-#: few ulps of the sum apart (measured: 6e-10 relative at most) and iteration counts a few apart.
+#: whose objective is the per-node form since issue 13 (``fftorch.solvers.lbfgs.LBFGS_FORM``) and
+#: whose direction is the compact representation of the same matrix: the same runs up to rounding,
+#: so they end in the same topology and status with iteration counts a few apart and energies
+#: close. Measured against the reference: 1.4e-11 relative at most on converged runs, 1.5e-9 on
+#: runs cut by ``max_iter`` while still descending (their point moves with the rounding).
 ROUNDING_COLUMNS = ("energy", "iterations", "evaluations")
+ENERGY_RTOL = {"true": 1e-9, "false": 1e-8}  # by the row's ``converged``
 
 
 def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False) -> None:
@@ -89,7 +92,7 @@ def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False)
     for g, w in zip(got, want):
         g = _normalise(g)
         if rounding(g):
-            assert float(g["energy"]) == pytest.approx(float(w["energy"]), rel=1e-9, abs=0), (g, w)
+            assert float(g["energy"]) == pytest.approx(float(w["energy"]), rel=ENERGY_RTOL[g["converged"]], abs=0), (g, w)
             for k in ("iterations", "evaluations"):
                 assert abs(int(g[k]) - int(w[k])) <= max(3, 0.1 * int(w[k])), (k, g, w)
             g = {k: v for k, v in g.items() if k not in ROUNDING_COLUMNS}

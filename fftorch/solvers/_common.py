@@ -106,7 +106,8 @@ def check_options(options) -> LBFGSOptions:
 def capped_history(options: LBFGSOptions) -> LBFGSOptions:
     """``options`` with ``history_size`` at most ``max_iter``. Iteration ``k`` stores at most one
     pair, so a run keeps fewer than ``max_iter`` pairs: a longer history only allocates slots that
-    are never written, and the cap leaves every result bitwise unchanged (tested)."""
+    are never written, and the cap leaves every run the same (on the torch path up to the last
+    bits of the direction's ``m x m`` solves, whose size is the history's; tested)."""
     if options.history_size > options.max_iter:
         from dataclasses import replace
 
@@ -344,10 +345,10 @@ def field_eval_bytes(graph: Graph, itemsize: int) -> int:
 
 
 def lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:
-    """:func:`fftorch.lbfgs`'s working set per seed in flight: the history ``S, Y`` (``2 m n``),
-    the copies the two-loop recursion gathers once seeds hold different positions (``2 m n``),
-    and about 16 ``[n]`` state and line-search buffers."""
-    return ((4 * m + 16) * n + 4 * m) * itemsize + 16 * 8
+    """:func:`fftorch.lbfgs`'s working set per seed in flight: the history's ``m + 1`` slots of
+    ``S`` and ``Y`` and the new ``y, g`` (``2 m + 4`` padded rows), about 16 ``[n]`` state and
+    line-search buffers, and the float64 dot products of the pairs."""
+    return (2 * m + 20) * (n + 16) * itemsize + (2 * (m + 1) ** 2 + 16) * 8
 
 
 def torch_lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:

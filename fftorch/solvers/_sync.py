@@ -89,7 +89,7 @@ class OpCounter(TorchDispatchMode):
         super().__init__()
         self.ops: Counter = Counter()
         self.syncs: Counter = Counter()
-        self.bytes = 0  # bytes of every op's tensor inputs and outputs, views left out: an estimate of memory traffic
+        self.bytes = 0  # bytes of every op's tensor inputs and outputs, views left out (an in-place indexed write: its values and indices): an estimate of memory traffic
 
     #: Tensor methods that read to the host without an ATen op on the CPU (``tolist`` reads the
     #: memory directly; ``cpu`` and ``numpy`` are no-ops there): counted where they are called.
@@ -124,7 +124,9 @@ class OpCounter(TorchDispatchMode):
         if _is_sync(name, args, kwargs):
             self.syncs[name] += 1
         out = func(*args, **kwargs)
-        if name not in VIEW_OPS:
+        if name in ("aten.index_put_", "aten._index_put_impl_"):  # writes the values' elements only
+            self.bytes += 2 * _nbytes(args[2]) + _nbytes(args[1])
+        elif name not in VIEW_OPS:
             self.bytes += _nbytes(args) + _nbytes(tuple(kwargs.values())) + _nbytes(out)
         return out
 

@@ -5,10 +5,16 @@ The algorithm is torch.optim.LBFGS's (two-loop recursion, pair acceptance ``y.s 
 interpolation, bracketing and zoom, the same stopping tests in the same order), but every quantity
 is per seed (``docs/lbfgs.md`` sections 3 and 4):
 
-* history ``S, Y [m, W, n]`` as per-seed circular buffers (``count [W]``, ``head [W]``: a seed that
-  skips a pair keeps its older pairs), ``rho [m, W]``, ``gamma [W]``; ``m = 0`` keeps no pair and
-  is gradient descent ``-gamma g`` with the same first step, line search and tests (:func:`gd`,
-  ``SOLVERS["gd"]``);
+* history as per-seed circular buffers of ``m + 1`` slots (``count [W]`` pairs, the spare slot
+  ``head [W]`` where the next pair is written: a seed that skips a pair keeps its older pairs),
+  ``gamma [W]``; ``m = 0`` keeps no pair and is gradient descent ``-gamma g`` with the same first
+  step, line search and tests (:func:`gd`, ``SOLVERS["gd"]``);
+* the direction ``-H g`` by the compact representation of the same inverse Hessian (Byrd,
+  Nocedal and Schnabel 1994, the form L-BFGS-B uses), not by the two-loop recursion: one batched
+  product gives ``y`` and ``g`` against every stored pair, the ``m x m`` algebra (two triangular
+  solves) runs on the pairs' dot products kept from earlier iterations, and a second batched
+  product combines the pairs. Two passes over the history instead of ``4 m`` dependent ones
+  (:func:`compact_direction`);
 * the line search (:mod:`fftorch.solvers.line_search`) evaluates every seed's first trial at
   once; the seeds that need more trials go through a masked state machine where each round
   evaluates only the seeds needing a trial point and each seed takes its own branch;
@@ -17,8 +23,10 @@ is per seed (``docs/lbfgs.md`` sections 3 and 4):
   the next queued seed takes its row, so ``chunk_size`` seeds are in flight until the queue is
   empty.
 
-No arithmetic on a row reads another row (reductions go through :func:`fftorch._rows.rowsum`), so
-on the CPU a seed gives bitwise the same run alone as inside any batch, and the result does not
+No arithmetic on a row reads another row (reductions go through :func:`fftorch._rows.rowsum`; the
+batched products run one matrix per row, on rows padded to 64 bytes so that every row's
+alignment, and with it the BLAS kernel's order of summation, is the same in any batch), so on
+the CPU a seed gives bitwise the same run alone as inside any batch, and the result does not
 depend on ``chunk_size``. Line-search scalars (energies, ``g.d``, steps) are float64 whatever the
 field dtype.
 
@@ -51,16 +59,86 @@ from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NO
 from fftorch.solvers.line_search import Search, strong_wolfe, where_rows
 from fftorch.solvers.objective import field_objective
 
-__all__ = ["lbfgs", "auto_chunk_size", "lbfgs_field", "gd", "LBFGS_PARAMS", "GD_PARAMS"]
+__all__ = ["lbfgs", "auto_chunk_size", "compact_direction", "lbfgs_field", "gd", "LBFGS_PARAMS", "GD_PARAMS"]
 
 #: Steps between the fixed-shape schedule's reads from the device (finished rows wait that long).
 CHECK_EVERY = 16
-CACHE_BYTES = 16 * 2**20  # history budget of the CPU working set (scripts/bench_lbfgs.py --section chunks)
+CACHE_BYTES = 64 * 2**20  # history budget of the CPU working set, chosen by scripts/bench_lbfgs.py --section chunks
+ALIGN_BYTES = 64  # every row of the history buffers starts on this boundary (module docstring)
+
+
+def padded(n: int, itemsize: int) -> int:
+    """``n`` rounded up to a multiple of ``ALIGN_BYTES / itemsize``: the row length of the history."""
+    per = max(ALIGN_BYTES // itemsize, 1)
+    return -(-max(n, 1) // per) * per
+
+
+def pair_dots(pair: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
+    """float64 ``[W, 2, 2 (m + 1)]``: the rows of ``pair [W, 2, n_pad]`` against every slot of
+    ``hist [W, 2 (m + 1), n_pad]``, one batched product (one matrix per row)."""
+    return torch.matmul(pair, hist.mT).double()
+
+
+def combine(hist: torch.Tensor, coef: torch.Tensor, c_g: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """``[W, n]``: ``sum_i coef_i h_i + c_g g`` over the slots of ``hist`` (:func:`compact_direction`'s
+    coefficients), one batched product."""
+    combined = torch.bmm(coef.to(hist.dtype)[:, None, :], hist)[:, 0, : g.shape[1]]
+    return torch.addcmul(combined, g, c_g.to(g.dtype)[:, None])
+
+
+def compact_direction(SY, YY, gdots, count, head, gamma, m: int):
+    """The coefficients of ``d = -H g`` over a row's stored pairs, from dot products only.
+
+    ``H`` is the L-BFGS inverse Hessian of a row's last ``count`` pairs with ``H0 = gamma I``, the
+    matrix the two-loop recursion applies. In the compact representation (Byrd, Nocedal and
+    Schnabel 1994, eq. 3.2), with the pairs in chronological order, ``R`` the upper triangle of
+    ``S^T Y`` and ``D`` its diagonal::
+
+        H g = gamma g + S v - gamma Y u,   R u = S^T g,   R^T v = (D + gamma Y^T Y) u - gamma Y^T g
+
+    Args:
+        SY, YY: float64 ``[W, m + 1, m + 1]`` by slot: ``SY[i, j] = s_i . y_j`` (needed where pair
+            ``i`` is not newer than ``j``) and ``YY[i, j] = y_i . y_j``.
+        gdots: float64 ``[W, 2 (m + 1)]``: ``g . s_i`` then ``g . y_i`` by slot.
+        count, head: long ``[W]``: the stored pairs and the spare slot; the pairs are the ``count``
+            slots before ``head`` (circularly, newest first).
+        gamma: float64 ``[W]``.
+
+    Returns:
+        float64 ``(coef [W, 2 (m + 1)], c_g [W])``: ``d = sum_i coef_i h_i + c_g g`` over the
+        slots ``h`` of ``S`` then ``Y``; a slot that holds no pair of the row gets 0.
+    """
+    w, k1 = SY.shape[0], m + 1
+    pos = torch.arange(m, device=SY.device)  # chronological position, 0 the oldest
+    slots = (head[:, None] - m + pos) % k1  # [W, m]
+    valid = pos >= (m - count)[:, None]  # [W, m]
+    both = valid[:, :, None] & valid[:, None, :]
+
+    def chrono(a):  # [W, k1, k1] by slot -> [W, m, m] by chronological position
+        a = a.gather(1, slots[:, :, None].expand(-1, -1, k1))
+        return a.gather(2, slots[:, None, :].expand(-1, m, -1))
+
+    upper = pos[:, None] <= pos[None, :]
+    r = torch.where(both & upper, chrono(SY), 0.0)
+    r = r + torch.diag_embed((~valid).to(r.dtype))  # a position without a pair: the identity's row
+    yy = torch.where(both, chrono(YY), 0.0)
+    diag = r.diagonal(dim1=1, dim2=2) * valid
+    p = torch.where(valid, gdots[:, :k1].gather(1, slots), 0.0)[:, :, None]
+    q = torch.where(valid, gdots[:, k1:].gather(1, slots), 0.0)[:, :, None]
+    u = torch.linalg.solve_triangular(r, p, upper=True)
+    gam = gamma[:, None, None]
+    rhs = diag[:, :, None] * u + gam * torch.bmm(yy, u) - gam * q
+    v = torch.linalg.solve_triangular(r.mT, rhs, upper=False)
+    coef = torch.zeros(w, 2 * k1, dtype=torch.float64, device=SY.device)
+    coef.scatter_(1, slots, -v[:, :, 0])
+    coef.scatter_(1, slots + k1, (gam * u)[:, :, 0])
+    return coef, -gamma
 
 
 def auto_chunk_size(n: int, history_size: int, itemsize: int, device: torch.device) -> int | None:
     """Seeds in flight on the CPU: as many as keep the working set's history ``2 m n`` values
-    within ``CACHE_BYTES`` (at least 16). ``None`` (all seeds) on GPUs, where one launch for all
+    within ``CACHE_BYTES`` (at least 16; enough rows that the per-operation cost is shared, few
+    enough that the history streams from the caches: measured, see the constant). ``None`` (all seeds) on GPUs, where one launch for all
     seeds is what pays.
     """
     if device.type != "cpu":
@@ -194,15 +272,15 @@ class _Run:
     """A working set of at most ``capacity`` seeds, refilled from the queue as seeds finish.
 
     Physical rows of the working set hold independent seeds at different iterations. History is
-    stored as ``S, Y [m, W, n]``. While no seed has skipped a pair, all rows share one circular
-    write position ``head0`` (``self.uniform``) and the two-loop recursion reads plain slices
-    (a seed's valid pairs are the ``count`` slots before ``head0``); after a skip, per-row
-    positions ``head`` are gathered. Both paths do the same arithmetic on each row, so a row's
-    result never depends on the other rows, on the capacity, or on which path its batch took.
+    stored as ``hist [W, 2 (m + 1), n_pad]`` (the ``m + 1`` slots of ``S``, then of ``Y``, rows
+    padded with zeros to ``n_pad``), with the pairs' dot products ``SY, YY [W, m + 1, m + 1]``
+    (float64) and ``pair [W, 2, n_pad]``, the new ``y`` and ``g`` (:meth:`_direction`). Every
+    row's arithmetic is its own, so a row's result never depends on the other rows or on the
+    capacity.
     """
 
-    STATE = ("rows", "x", "f", "g", "d", "t", "prev_g", "prev_f", "nfev", "nit", "count", "head", "gamma", "first")
-    HISTORY = ("S", "Y", "rho")
+    STATE = ("rows", "x", "f", "g", "d", "t", "t_first", "prev_g", "prev_f", "nfev", "nit", "count", "head", "gamma", "first", "hist", "SY", "YY", "pair")
+    HISTORY = ("hist", "SY", "YY", "pair")
 
     def __init__(self, objective, x0: torch.Tensor, opt: LBFGSOptions, capacity: int, bar: _Progress | None):
         self.objective = objective
@@ -222,7 +300,6 @@ class _Run:
         self.out_nfev = torch.zeros(b, **i64)
         self.out_status = torch.full((b,), RUNNING, **i64)
         self.next_seed = 0  # seeds next_seed.. are still queued
-        self.uniform, self.head0 = True, 0
         w = min(capacity, b)
         z = dict(dtype=self.dtype, device=self.device)
         self.rows = torch.full((w,), -1, **i64)  # original row of each physical row
@@ -231,17 +308,20 @@ class _Run:
         self.g = torch.zeros(w, n, **z)
         self.d = torch.zeros(w, n, **z)
         self.t = torch.zeros(w, **f64)
+        self.t_first = torch.zeros(w, **f64)  # each seed's first trial step, set when it is admitted
         self.prev_g = torch.zeros(w, n, **z)
         self.prev_f = torch.zeros(w, **f64)
         self.nfev = torch.zeros(w, **i64)
         self.nit = torch.zeros(w, **i64)
         self.count = torch.zeros(w, **i64)
         self.head = torch.zeros(w, **i64)
-        self.gamma = torch.ones(w, **z)
+        self.gamma = torch.ones(w, **(f64 if self.m else z))  # m = 0: gd's own scaling in the field dtype
         self.first = torch.ones(w, dtype=torch.bool, device=self.device)
-        self.S = torch.zeros(self.m, w, n, **z)
-        self.Y = torch.zeros(self.m, w, n, **z)
-        self.rho = torch.zeros(self.m, w, **z)
+        k1, n_pad = self.m + 1, padded(n, self.x0.element_size())
+        self.hist = torch.zeros(w, 2 * k1 if self.m else 0, n_pad, **z)
+        self.pair = torch.zeros(w, 2 if self.m else 0, n_pad, **z)
+        self.SY = torch.zeros(w, k1, k1, **f64)
+        self.YY = torch.zeros(w, k1, k1, **f64)
         self._admit(torch.arange(w, device=self.device))
 
     # -- evaluation ---------------------------------------------------------------------------
@@ -257,21 +337,19 @@ class _Run:
                 f, g = objective_output(out, x)
         return f.detach().to(torch.float64), g.detach().to(self.dtype)
 
-    def _evaluate_rows(self, mask: torch.Tensor, x_trial: torch.Tensor, f_buf, g_buf) -> int:
-        """Evaluate rows where ``mask``; write fun/grad into ``f_buf, g_buf`` there."""
+    def _evaluate_rows(self, mask: torch.Tensor, x_trial: torch.Tensor, f_buf, g_buf):
+        """Evaluate the rows where ``mask``; ``(k, f, g)``: how many were evaluated, and
+        ``f_buf, g_buf`` with those rows replaced (new tensors; the whole evaluation when every
+        row is evaluated, the buffers themselves when none is)."""
         idx = torch.nonzero(mask).reshape(-1)  # one host sync per round
         k = idx.numel()
         if k == 0:
-            return 0
+            return 0, f_buf, g_buf
         if k == mask.numel():
             f, g = self._evaluate(x_trial)
-            f_buf.copy_(f)
-            g_buf.copy_(g)
-        else:
-            f, g = self._evaluate(x_trial.index_select(0, idx))
-            f_buf.index_copy_(0, idx, f)
-            g_buf.index_copy_(0, idx, g)
-        return k
+            return k, f, g
+        f, g = self._evaluate(x_trial.index_select(0, idx))
+        return k, f_buf.index_copy(0, idx, f), g_buf.index_copy(0, idx, g)
 
     # -- working set ------------------------------------------------------------------------------
     def _admit(self, slots: torch.Tensor) -> None:
@@ -286,14 +364,16 @@ class _Run:
             self.next_seed += k
             x = self.x0.index_select(0, seeds)
             f, g = self._evaluate(x)
-            for name, value in (("rows", seeds), ("x", x), ("f", f), ("g", g), ("prev_g", g), ("prev_f", f)):
+            inv = 1.0 / rowsum(g.abs()).double()  # torch's first step: min(1, 1 / |g|_1) * lr
+            t_first = torch.where(inv < 1.0, inv, torch.ones_like(inv)) * self.opt.lr
+            for name, value in (("rows", seeds), ("x", x), ("f", f), ("g", g), ("prev_g", g), ("prev_f", f), ("t_first", t_first)):
                 getattr(self, name).index_copy_(0, use, value)
             for name, value in (("nfev", 1), ("nit", 0), ("count", 0), ("gamma", 1), ("first", True), ("t", 0)):
                 getattr(self, name).index_fill_(0, use, value)
-            self.head.index_fill_(0, use, self.head0 if self.uniform else 0)
+            self.head.index_fill_(0, use, 0)
             self.d.index_fill_(0, use, 0)
             for name in self.HISTORY:  # no stale pair of an earlier seed (a zero coefficient times inf is NaN)
-                getattr(self, name).index_fill_(1, use, 0)
+                getattr(self, name).index_fill_(0, use, 0)
             self._admitted(use)
             # torch.optim.LBFGS returns at once when the start is already optimal
             gmax = rowamax(g)
@@ -329,8 +409,6 @@ class _Run:
         keep = torch.nonzero(keep).reshape(-1)
         for name in self.STATE:
             setattr(self, name, getattr(self, name).index_select(0, keep))
-        for name in self.HISTORY:
-            setattr(self, name, getattr(self, name).index_select(1, keep))
         self._kept(keep)
 
     def _kept(self, keep: torch.Tensor) -> None:
@@ -343,10 +421,6 @@ class _Run:
             free = self._finish(status)
             if free.numel():
                 self._admit(free)
-                if not self.uniform and self.rows.numel():  # the rows may share one position again
-                    h0, h1 = torch.stack([self.head.min(), self.head.max()]).tolist()
-                    if h0 == h1:
-                        self.uniform, self.head0 = True, h0
         return OptimizeResult(
             x=self.out_x, fun=self.out_f, grad_norm=self.out_gnorm, nit=self.out_nit, nfev=self.out_nfev, status=self.out_status
         )
@@ -354,86 +428,56 @@ class _Run:
     def _direction(self, start: torch.Tensor | None = None) -> None:
         """Pair update and L-BFGS direction per row (``-g`` on a row's first iteration).
 
+        The pair ``s = t d``, ``y = g - g_prev`` goes into the row's spare slot and ``y, g`` into
+        ``pair``; one batched product gives both against every slot (``y . s`` and ``y . y`` of
+        the new pair among them). A pair passes torch's test ``y . s > 1e-10`` and is kept (the
+        spare slot moves on), or not (the slot stays spare: its products are never read). The
+        new pair's column of ``SY`` and row and column of ``YY`` are written either way, then
+        :func:`compact_direction` gives the coefficients and a second batched product the
+        direction.
+
         With ``m = 0`` no pair is stored: the direction is ``-gamma g``, with ``gamma = s.y / y.y``
         of the last pair that passed the acceptance test (1 before the first), i.e. gradient
         descent with L-BFGS's scaling, first step and line search.
 
-        ``start [W]``: only these rows begin an iteration (the fixed-shape schedule, which reads
-        no count from the device: the recursion runs to ``self.kbound`` with per-row positions);
-        the others keep their history and direction. ``None``: every row does.
+        ``start [W]``: only these rows begin an iteration (the fixed-shape schedule); the others
+        keep their history and direction (their spare slot is written, which changes nothing).
+        ``None``: every row does.
         """
-        m = self.m
-        y = self.g - self.prev_g  # [W, n]
-        s = self.d * self.t.to(self.dtype)[:, None]  # [W, n]
-        ys = rowdot(y, s)  # [W]
+        m, n = self.m, self.n
+        keep = (lambda new, old: new) if start is None else (lambda new, old: where_rows(start, new, old))  # noqa: E731
+        t = self.t.to(self.dtype)[:, None]
+        if m == 0:  # the two-loop recursion with no pair: r = q * gamma, q = -g
+            y = self.g - self.prev_g
+            ys = rowdot(y, self.d * t)
+            accept = (ys > 1e-10) & ~self.first
+            if start is not None:
+                accept = accept & start
+            self.gamma = torch.where(accept, ys / rowdot(y, y), self.gamma)
+            self.d = keep(-self.g * self.gamma[:, None], self.d)
+            return
+        k1 = m + 1
+        ar = torch.arange(self.rows.numel(), device=self.device)
+        spare = self.head
+        self.hist[ar, spare, :n] = self.d * t
+        y = self.pair[:, 0, :n]
+        torch.sub(self.g, self.prev_g, out=y)
+        self.hist[ar, spare + k1, :n] = y
+        self.pair[:, 1, :n] = self.g
+        dots = pair_dots(self.pair, self.hist)  # [W, 2, 2 k1]: y and g against every slot
+        ys, yy = dots[ar, 0, spare], dots[ar, 0, spare + k1]
         accept = (ys > 1e-10) & ~self.first
         if start is not None:
             accept = accept & start
-        gamma_new = ys / rowdot(y, y)
-        keep = (lambda new, old: new) if start is None else (lambda new, old: where_rows(start, new, old))  # noqa: E731
-        if m == 0:  # the two-loop recursion with no pair: r = q * gamma, q = -g
-            self.gamma = torch.where(accept, gamma_new, self.gamma)
-            self.d = keep(-self.g * self.gamma[:, None], self.d)
-            return
+        self.SY[ar, :, spare] = dots[:, 0, :k1]
+        self.YY[ar, :, spare] = dots[:, 0, k1:]
+        self.YY[ar, spare, :] = dots[:, 0, k1:]
         step = accept.to(torch.int64)
-        count = torch.clamp(self.count + step, max=m)
-        if start is None:
-            fast, kmin, kmax = torch.stack([(accept | self.first).all().to(torch.int64), count.min(), count.max()]).tolist()
-        else:
-            self.kbound = min(m, self.kbound + 1)
-            fast, kmin, kmax = False, 0, self.kbound
-        if self.uniform and fast:  # every row that had a pair to store stored it: shared slot
-            slot = self.head0
-            self.S[slot] = s
-            self.Y[slot] = y
-            self.rho[slot] = 1.0 / ys
-            self.head0 = (slot + 1) % m
-            self.head = (self.head + 1) % m
-        else:
-            ar = torch.arange(self.rows.numel(), device=self.device)
-            slot = self.head  # [W] where each row's new pair goes (its oldest slot when full)
-            self.S[slot, ar] = where_rows(accept, s, self.S[slot, ar])
-            self.Y[slot, ar] = where_rows(accept, y, self.Y[slot, ar])
-            self.rho[slot, ar] = torch.where(accept, 1.0 / ys, self.rho[slot, ar])
-            self.head = (self.head + step) % m
-            self.uniform = False
-        self.gamma = torch.where(accept, gamma_new, self.gamma)
-        self.count = count
-        self.d = keep(self._two_loop(-self.g, kmin, kmax), self.d)
-
-    def _two_loop(self, q: torch.Tensor, kmin: int, kmax: int) -> torch.Tensor:
-        """``H q`` for each row with its own history (newest pair first, then back).
-
-        Positions ``k < kmin`` hold a pair on every row; from ``kmin`` on, a row with fewer than
-        ``k + 1`` pairs takes the position with coefficient 0, which leaves ``q``/``r`` unchanged
-        (the stored pairs are finite; only a zero's sign may differ). A row with no pair returns
-        ``q * gamma``, i.e. ``-g`` on its first iteration.
-        """
-        m = self.m
-        ar = torch.arange(self.rows.numel(), device=self.device)
-        pairs = []
-        for k in range(kmax):  # loop over history positions, vectorised over rows
-            valid = None if k < kmin else k < self.count  # [W] or None when every row has it
-            if self.uniform:
-                sl = (self.head0 - 1 - k) % m
-                pairs.append((self.S[sl], self.Y[sl], self.rho[sl], valid))
-            else:
-                sl = (self.head - 1 - k) % m  # [W]
-                pairs.append((self.S[sl, ar], self.Y[sl, ar], self.rho[sl, ar], valid))
-        al = []
-        for s_k, y_k, rho_k, valid in pairs:
-            a_k = rowdot(s_k, q) * rho_k
-            if valid is not None:
-                a_k = torch.where(valid, a_k, 0.0)
-            q = torch.addcmul(q, a_k[:, None], y_k, value=-1)
-            al.append(a_k)
-        r = q * self.gamma[:, None]
-        for (s_k, y_k, rho_k, valid), a_k in zip(reversed(pairs), reversed(al)):
-            c_k = a_k - rowdot(y_k, r) * rho_k
-            if valid is not None:
-                c_k = torch.where(valid, c_k, 0.0)
-            r = torch.addcmul(r, c_k[:, None], s_k)
-        return r
+        self.head = (self.head + step) % k1
+        self.count = torch.clamp(self.count + step, max=m)
+        self.gamma = torch.where(accept, ys / yy, self.gamma)
+        coef, c_g = compact_direction(self.SY, self.YY, dots[:, 1], self.count, self.head, self.gamma, m)
+        self.d = keep(combine(self.hist, coef, c_g, self.g), self.d)
 
     def _iterate(self) -> torch.Tensor:
         opt = self.opt
@@ -443,9 +487,7 @@ class _Run:
         self._direction()
         self.prev_g = self.g
         self.prev_f = self.f
-        inv = 1.0 / rowsum(self.g.abs()).double()
-        t_first = torch.where(inv < 1.0, inv, torch.ones_like(inv)) * opt.lr
-        self.t = torch.where(self.first, t_first, torch.full_like(t_first, float(opt.lr)))
+        self.t = torch.where(self.first, self.t_first, float(opt.lr))
         self.first = torch.zeros_like(self.first)
         gtd = rowdot(self.g, self.d).double()  # [W]
         no_descent = gtd > -opt.tolerance_change
@@ -454,17 +496,17 @@ class _Run:
         ls_failed = torch.zeros_like(live)
         if opt.line_search == "strong_wolfe":
             max_ls = opt.eval_limit - self.nfev
-            t, f_new, g_new, evals, ls_failed = strong_wolfe(self._evaluate_rows, self.x, self.d, self.f, self.g, self.t, gtd, live, max_ls)
+            t, f_new, g_new, evals, ls_failed, x_new = strong_wolfe(self._evaluate_rows, self.x, self.d, self.f, self.g, self.t, gtd, live, max_ls)
             self.t = torch.where(live, t, self.t)
             self.nfev = self.nfev + evals
         else:
-            f_new, g_new = self.f.clone(), self.g.clone()
             # torch skips the evaluation on the last iteration; we evaluate there too, so that the
             # reported fun/grad belong to the reported x, but count it as torch does
-            self._evaluate_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, f_new, g_new)
+            x_new = self.x + self.t.to(self.dtype)[:, None] * self.d
+            _, f_new, g_new = self._evaluate_rows(live, x_new, self.f, self.g)
             self.nfev = self.nfev + (live & (self.nit != opt.max_iter)).to(torch.int64)
-        # rows that did not step keep x exactly (even where d is not finite)
-        self.x = where_rows(live, self.x + self.t.to(self.dtype)[:, None] * self.d, self.x)
+        # x + t d on the rows that stepped; the others keep x exactly (even where d is not finite)
+        self.x = where_rows(live, x_new, self.x)
         self.f = torch.where(live, f_new, self.f)
         self.g = g_new  # equals the old g on rows that were not evaluated
         return self._stopping(status, ~live, ls_failed)
@@ -484,10 +526,10 @@ class _Run:
             (step <= opt.tolerance_change, CHANGE),
             ((self.f - self.prev_f).abs() < opt.tolerance_change, CHANGE),
         ]
-        for cond, code in tests:
-            hit = ~decided & cond
-            status = torch.where(hit, code, status)
-            decided = decided | hit
+        tested = torch.full_like(status, RUNNING)
+        for cond, code in reversed(tests):  # the first test that holds sets the status
+            tested = torch.where(cond, code, tested)
+        status = torch.where(decided, status, tested)
         status = torch.where(ls_failed & (status == CHANGE), LS_FAILED, status)  # ls_failed only on rows that searched
         finite = torch.isfinite(self.f) & torch.isfinite(gmax)  # amax propagates NaN and inf
         return torch.where(finite, status, NON_FINITE)
@@ -513,8 +555,6 @@ class _MaskedRun(_Run):
         self.status = self.start = None  # set per admitted row by _admitted
         self.search = None
         super().__init__(*args)
-        self.uniform = False  # rows begin iterations at different steps: per-row history positions
-        self.kbound = 0  # an upper bound of count (it grows by at most one per step), known on the host
 
     def _admitted(self, use: torch.Tensor) -> None:
         if self.status is None:  # the first admission (drops then select these rows with the rest of STATE)
@@ -544,9 +584,7 @@ class _MaskedRun(_Run):
 
     def _check(self) -> None:
         """The one read from the device: write out finished rows, refill them from the queue."""
-        done, cmax = torch.stack([(self.status != RUNNING).sum(), self.count.max()]).tolist()
-        self.kbound = min(self.kbound, cmax)
-        if done:
+        if int((self.status != RUNNING).sum()):
             free = self._finish(self.status)
             self._admit(free)
 
@@ -558,9 +596,7 @@ class _MaskedRun(_Run):
         self._direction(start)
         self.prev_g = self.g  # rows that do not begin one kept g since they began theirs
         self.prev_f = self.f
-        inv = 1.0 / rowsum(self.g.abs()).double()
-        t_first = torch.where(inv < 1.0, inv, torch.ones_like(inv)) * opt.lr
-        t0 = torch.where(self.first, t_first, torch.full_like(t_first, float(opt.lr)))
+        t0 = torch.where(self.first, self.t_first, float(opt.lr))
         self.first = self.first & ~start
         gtd = rowdot(self.g, self.d).double()
         no_descent = start & (gtd > -opt.tolerance_change)

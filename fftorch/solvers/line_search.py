@@ -6,9 +6,10 @@ the rows that need a new trial point are evaluated together. No arithmetic on a 
 row (reductions go through :func:`fftorch._rows.rowdot`/:func:`~fftorch._rows.rowamax`). Line-search
 scalars (energies, ``g.d``, steps) are float64 whatever the field dtype.
 
-``evaluate_rows(mask [W], x_trial [W, n], f_buf [W], g_buf [W, n]) -> int`` is the caller's
-evaluator: it evaluates the rows where ``mask`` holds, writes their energy and gradient into the
-buffers, and returns how many rows it evaluated.
+``evaluate_rows(mask [W], x_trial [W, n], f_buf [W], g_buf [W, n]) -> (k, f, g)`` is the caller's
+evaluator: it evaluates the rows where ``mask`` holds and returns how many it evaluated and the
+buffers with those rows' energy and gradient in place of theirs (as new tensors: the buffers
+themselves are not written).
 """
 
 from __future__ import annotations
@@ -46,7 +47,9 @@ def where_rows(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Te
 
 
 def strong_wolfe(evaluate_rows, x, d, f, g, t, gtd, live, max_ls):
-    """Strong Wolfe line search for every live row; returns ``(t, f, g, evaluations, failed)``.
+    """Strong Wolfe line search for every live row; returns ``(t, f, g, evaluations, failed, x_t)``,
+    with ``x_t = x + t d`` on the live rows (computed as the trial points are, so a row's bits do
+    not depend on whether its search went past the first trial).
 
     Args:
         evaluate_rows: the evaluator (module docstring).
@@ -61,8 +64,8 @@ def strong_wolfe(evaluate_rows, x, d, f, g, t, gtd, live, max_ls):
     that need a trial point at a time.
     """
     dtype = x.dtype
-    f_new, g_new = f.clone(), g.clone()
-    evaluate_rows(live, x + t.to(dtype)[:, None] * d, f_new, g_new)
+    x_t = x + t.to(dtype)[:, None] * d
+    _, f_new, g_new = evaluate_rows(live, x_t, f, g)
     gtd_new = rowdot(g_new, d).double()
     done = (max_ls > 0) & ~(f_new > (f + C1 * t * gtd)) & (gtd_new.abs() <= -C2 * gtd)
     evals = live.to(torch.int64)
@@ -75,19 +78,21 @@ def strong_wolfe(evaluate_rows, x, d, f, g, t, gtd, live, max_ls):
         search.f_new, search.g_new, search.gtd_new = sel(f_new), sel(g_new), sel(gtd_new)
         fresh = torch.ones(rest.numel(), dtype=torch.bool, device=x.device)
         while True:
-            need = search.round(fresh, gr)
-            if evaluate_rows(need, xr + search.t.to(dtype)[:, None] * dr, search.f_new, search.g_new) == 0:
+            need = search.round(fresh, gr, skip_empty=True)
+            k, search.f_new, search.g_new = evaluate_rows(need, xr + search.t.to(dtype)[:, None] * dr, search.f_new, search.g_new)
+            if k == 0:
                 break
             search.gtd_new = torch.where(need, rowdot(search.g_new, dr).double(), search.gtd_new)
             search.ls_iter = search.ls_iter + need.to(torch.int64)
             fresh = need
         t_r, f_r, g_r, ev_r, fail_r = search.result()
         t = t.index_copy(0, rest, t_r)
+        x_t = x_t.index_copy(0, rest, xr + t_r.to(dtype)[:, None] * dr)
         f_new = f_new.index_copy(0, rest, f_r)
         g_new = g_new.index_copy(0, rest, g_r)
         evals = evals.index_add(0, rest, ev_r - 1)  # the first trial is counted above
         failed = failed.index_copy(0, rest, fail_r)
-    return t, f_new, g_new, evals, failed
+    return t, f_new, g_new, evals, failed, x_t
 
 
 class Search:
@@ -149,12 +154,14 @@ class Search:
         t_out = self.br_t[ar, self.low]
         return t_out, self.br_f[ar, self.low], self.br_g[ar, self.low], self.ls_iter + 1, ~self.quick & (t_out == 0)
 
-    def round(self, fresh: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    def round(self, fresh: torch.Tensor, g: torch.Tensor, skip_empty: bool = False) -> torch.Tensor:
         """Take the rows where ``fresh`` holds an unprocessed evaluation of their trial through
         one pass of torch's loop (bracketing, then zoom): each row ends its search (``phase``
         FINISHED) or sets its next trial step ``t``. Returns the rows that need an evaluation at
         ``x + t d``; the caller evaluates them and adds 1 to their ``ls_iter``. ``g [W, n]`` is the
-        gradient at each row's start point.
+        gradient at each row's start point. ``skip_empty``: skip each of the three phases (a read
+        from the device each) when no row is in it, which changes nothing but the number of
+        operations (the CPU's compacted schedule; a GPU's fixed-shape one runs them all).
         """
         f, gtd, t, f_new, gtd_new = self.f, self.gtd, self.t, self.f_new, self.gtd_new
         ls_iter, max_ls, t_prev, f_prev, gtd_prev, g_prev = self.ls_iter, self.max_ls, self.t_prev, self.f_prev, self.gtd_prev, self.g_prev
@@ -163,72 +170,76 @@ class Search:
 
         # ---- bracketing phase, rows with a fresh evaluation ------------------------------------
         br = fresh & (phase == BRACKET)
-        exhausted = br & (ls_iter >= max_ls)
-        armijo_fail = (f_new > (f + C1 * t * gtd)) | ((ls_iter > 1) & (f_new >= f_prev))
-        to_zoom_a = br & ~exhausted & armijo_fail
-        wolfe = br & ~exhausted & ~armijo_fail & (gtd_new.abs() <= -C2 * gtd)
-        to_zoom_c = br & ~exhausted & ~armijo_fail & ~wolfe & (gtd_new >= 0)
-        extrapolate = br & ~exhausted & ~armijo_fail & ~wolfe & ~to_zoom_c
-        to_zoom = to_zoom_a | to_zoom_c
-        self.quick = self.quick | (wolfe & (ls_iter == 0))
-        # bracket [t_prev, t] for zoom; [t] for Wolfe; [0, t] when exhausted
-        set_pair = to_zoom | exhausted
-        b0_t = torch.where(exhausted, torch.zeros_like(t), t_prev)
-        b0_f = torch.where(exhausted, f, f_prev)
-        b0_g = where_rows(exhausted, g, g_prev)
-        br_t = torch.where(set_pair[:, None], torch.stack([b0_t, t], 1), torch.where(wolfe[:, None], t[:, None].expand(-1, 2), br_t))
-        br_f = torch.where(set_pair[:, None], torch.stack([b0_f, f_new], 1), torch.where(wolfe[:, None], f_new[:, None].expand(-1, 2), br_f))
-        br_gtd = torch.where(to_zoom[:, None], torch.stack([gtd_prev, gtd_new], 1), br_gtd)
-        br_g = torch.where(
-            set_pair[:, None, None],
-            torch.stack([b0_g, self.g_new], 1),
-            torch.where(wolfe[:, None, None], self.g_new[:, None, :].expand(-1, 2, -1), br_g),
-        )
-        low = torch.where(set_pair, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), torch.where(wolfe, 0, low))
-        phase = torch.where(to_zoom, ZOOM, torch.where(wolfe | exhausted, FINISHED, phase))
-        # extrapolation: a new trial step
-        min_step = t + 0.01 * (t - t_prev)
-        max_step = t * 10
-        t_ext = cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
-        t_prev = torch.where(extrapolate, t, t_prev)
-        f_prev = torch.where(extrapolate, f_new, f_prev)
-        g_prev = where_rows(extrapolate, self.g_new, g_prev)
-        gtd_prev = torch.where(extrapolate, gtd_new, gtd_prev)
-        t = torch.where(extrapolate, t_ext, t)
+        to_zoom = extrapolate = torch.zeros_like(fresh)
+        if not skip_empty or bool(br.any()):
+            exhausted = br & (ls_iter >= max_ls)
+            armijo_fail = (f_new > (f + C1 * t * gtd)) | ((ls_iter > 1) & (f_new >= f_prev))
+            to_zoom_a = br & ~exhausted & armijo_fail
+            wolfe = br & ~exhausted & ~armijo_fail & (gtd_new.abs() <= -C2 * gtd)
+            to_zoom_c = br & ~exhausted & ~armijo_fail & ~wolfe & (gtd_new >= 0)
+            extrapolate = br & ~exhausted & ~armijo_fail & ~wolfe & ~to_zoom_c
+            to_zoom = to_zoom_a | to_zoom_c
+            self.quick = self.quick | (wolfe & (ls_iter == 0))
+            # bracket [t_prev, t] for zoom; [t] for Wolfe; [0, t] when exhausted
+            set_pair = to_zoom | exhausted
+            b0_t = torch.where(exhausted, torch.zeros_like(t), t_prev)
+            b0_f = torch.where(exhausted, f, f_prev)
+            b0_g = where_rows(exhausted, g, g_prev)
+            br_t = torch.where(set_pair[:, None], torch.stack([b0_t, t], 1), torch.where(wolfe[:, None], t[:, None].expand(-1, 2), br_t))
+            br_f = torch.where(set_pair[:, None], torch.stack([b0_f, f_new], 1), torch.where(wolfe[:, None], f_new[:, None].expand(-1, 2), br_f))
+            br_gtd = torch.where(to_zoom[:, None], torch.stack([gtd_prev, gtd_new], 1), br_gtd)
+            br_g = torch.where(
+                set_pair[:, None, None],
+                torch.stack([b0_g, self.g_new], 1),
+                torch.where(wolfe[:, None, None], self.g_new[:, None, :].expand(-1, 2, -1), br_g),
+            )
+            low = torch.where(set_pair, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), torch.where(wolfe, 0, low))
+            phase = torch.where(to_zoom, ZOOM, torch.where(wolfe | exhausted, FINISHED, phase))
+        if not skip_empty or bool(extrapolate.any()):  # extrapolation: a new trial step
+            min_step = t + 0.01 * (t - t_prev)
+            max_step = t * 10
+            t_ext = cubic_interpolate(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, min_step, max_step)
+            t_prev = torch.where(extrapolate, t, t_prev)
+            f_prev = torch.where(extrapolate, f_new, f_prev)
+            g_prev = where_rows(extrapolate, self.g_new, g_prev)
+            gtd_prev = torch.where(extrapolate, gtd_new, gtd_prev)
+            t = torch.where(extrapolate, t_ext, t)
 
         # ---- zoom phase, rows with a fresh evaluation of a zoom trial --------------------------
         zr = fresh & (phase == ZOOM) & ~to_zoom  # rows that were already zooming
-        high = 1 - low
-        worse = zr & ((f_new > (f + C1 * t * gtd)) | (f_new >= br_f[ar, low]))
-        better = zr & ~worse
-        wolfe_z = better & (gtd_new.abs() <= -C2 * gtd)
-        swap = better & ~wolfe_z & (gtd_new * (br_t[ar, high] - br_t[ar, low]) >= 0)
-        # worse: the trial replaces the high end; better: the trial becomes the low end, and with
-        # swap the old low end first moves to the high end
-        hsel = torch.stack([high == 0, high == 1], 1)  # [W, 2] the high slot
-        from_low = swap[:, None] & hsel
-        from_trial = (worse[:, None] & hsel) | (better[:, None] & ~hsel)
-        br_t = torch.where(from_low, br_t[ar, low][:, None], torch.where(from_trial, t[:, None], br_t))
-        br_f = torch.where(from_low, br_f[ar, low][:, None], torch.where(from_trial, f_new[:, None], br_f))
-        br_gtd = torch.where(from_low, br_gtd[ar, low][:, None], torch.where(from_trial, gtd_new[:, None], br_gtd))
-        br_g = torch.where(from_low[..., None], br_g[ar, low][:, None, :], torch.where(from_trial[..., None], self.g_new[:, None, :], br_g))
-        low = torch.where(worse, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), low)
-        phase = torch.where(wolfe_z, FINISHED, phase)
+        if not skip_empty or bool(zr.any()):
+            high = 1 - low
+            worse = zr & ((f_new > (f + C1 * t * gtd)) | (f_new >= br_f[ar, low]))
+            better = zr & ~worse
+            wolfe_z = better & (gtd_new.abs() <= -C2 * gtd)
+            swap = better & ~wolfe_z & (gtd_new * (br_t[ar, high] - br_t[ar, low]) >= 0)
+            # worse: the trial replaces the high end; better: the trial becomes the low end, and with
+            # swap the old low end first moves to the high end
+            hsel = torch.stack([high == 0, high == 1], 1)  # [W, 2] the high slot
+            from_low = swap[:, None] & hsel
+            from_trial = (worse[:, None] & hsel) | (better[:, None] & ~hsel)
+            br_t = torch.where(from_low, br_t[ar, low][:, None], torch.where(from_trial, t[:, None], br_t))
+            br_f = torch.where(from_low, br_f[ar, low][:, None], torch.where(from_trial, f_new[:, None], br_f))
+            br_gtd = torch.where(from_low, br_gtd[ar, low][:, None], torch.where(from_trial, gtd_new[:, None], br_gtd))
+            br_g = torch.where(from_low[..., None], br_g[ar, low][:, None, :], torch.where(from_trial[..., None], self.g_new[:, None, :], br_g))
+            low = torch.where(worse, torch.where(br_f[:, 0] <= br_f[:, 1], 0, 1), low)
+            phase = torch.where(wolfe_z, FINISHED, phase)
 
         # ---- zoom loop head: next trial point or stop ------------------------------------------
         zoom = phase == ZOOM
-        stop = zoom & ((ls_iter >= max_ls) | ((br_t[:, 1] - br_t[:, 0]).abs() * self.d_norm < LS_TOLERANCE_CHANGE))
-        phase = torch.where(stop, FINISHED, phase)
-        zoom = zoom & ~stop
-        lo_t, hi_t = br_t.amin(dim=1), br_t.amax(dim=1)
-        t_z = cubic_interpolate(br_t[:, 0], br_f[:, 0], br_gtd[:, 0], br_t[:, 1], br_f[:, 1], br_gtd[:, 1], lo_t, hi_t)
-        eps = 0.1 * (hi_t - lo_t)
-        near = torch.minimum(hi_t - t_z, t_z - lo_t) < eps
-        jump = near & (insuf | (t_z >= hi_t) | (t_z <= lo_t))
-        t_j = torch.where((t_z - hi_t).abs() < (t_z - lo_t).abs(), hi_t - eps, lo_t + eps)
-        t_z = torch.where(jump, t_j, t_z)
-        insuf = torch.where(zoom, near & ~jump, insuf)
-        t = torch.where(zoom, t_z, t)
+        if not skip_empty or bool(zoom.any()):
+            stop = zoom & ((ls_iter >= max_ls) | ((br_t[:, 1] - br_t[:, 0]).abs() * self.d_norm < LS_TOLERANCE_CHANGE))
+            phase = torch.where(stop, FINISHED, phase)
+            zoom = zoom & ~stop
+            lo_t, hi_t = br_t.amin(dim=1), br_t.amax(dim=1)
+            t_z = cubic_interpolate(br_t[:, 0], br_f[:, 0], br_gtd[:, 0], br_t[:, 1], br_f[:, 1], br_gtd[:, 1], lo_t, hi_t)
+            eps = 0.1 * (hi_t - lo_t)
+            near = torch.minimum(hi_t - t_z, t_z - lo_t) < eps
+            jump = near & (insuf | (t_z >= hi_t) | (t_z <= lo_t))
+            t_j = torch.where((t_z - hi_t).abs() < (t_z - lo_t).abs(), hi_t - eps, lo_t + eps)
+            t_z = torch.where(jump, t_j, t_z)
+            insuf = torch.where(zoom, near & ~jump, insuf)
+            t = torch.where(zoom, t_z, t)
 
         self.t, self.t_prev, self.f_prev, self.gtd_prev, self.g_prev = t, t_prev, f_prev, gtd_prev, g_prev
         self.br_t, self.br_f, self.br_gtd, self.br_g, self.low, self.phase, self.insuf = br_t, br_f, br_gtd, br_g, low, phase, insuf
