@@ -212,3 +212,18 @@ def test_newton_no_descent_and_failed_searches(monkeypatch):
     assert_bitwise(res, newton_module.newton(g, x0, None, schedule="masked"))
     assert res.status_names() == ["line_search_failed"] * 3
     assert res.nfev.tolist() == [1 + newton_module.MAX_BACKTRACK] * 3
+
+
+@pytest.mark.parametrize("history", [1, 7, 11, 21, 33])
+def test_any_history_size_is_batch_independent(history):
+    """Histories that are not a multiple of 8 (the small algebra's padding) and above 20 (where a
+    batched product of one matrix takes another kernel): a seed alone, in a batch with refills,
+    and on either schedule give the same bits."""
+    objective, x0 = field_problem(fftorch.load_mesh("duck_coarse"), "dual", range(6))
+    options = LBFGSOptions(history_size=history, max_iter=60)
+    batch = both(objective, x0, options, chunk_size=4)
+    for k in (0, 5):
+        alone = fftorch.lbfgs(objective, x0[k : k + 1], options)
+        for name in ("x", "fun", "grad_norm", "nit", "nfev", "status"):
+            assert torch.equal(_bits(getattr(alone, name))[0], _bits(getattr(batch, name))[k]), (history, k, name)
+    assert int(batch.nit.max()) > history  # the history filled and wrapped around

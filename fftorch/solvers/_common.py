@@ -347,8 +347,10 @@ def field_eval_bytes(graph: Graph, itemsize: int) -> int:
 def lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:
     """:func:`fftorch.lbfgs`'s working set per seed in flight: the history's ``m + 1`` slots of
     ``S`` and ``Y`` and the new ``y, g`` (``2 m + 4`` padded rows), about 16 ``[n]`` state and
-    line-search buffers, and the float64 dot products of the pairs."""
-    return (2 * m + 20) * (n + 16) * itemsize + (2 * (m + 1) ** 2 + 16) * 8
+    line-search buffers, the float64 dot products of the pairs and the direction's ``m x m``
+    algebra (about 10 matrices, ``m`` padded to a multiple of 8)."""
+    m8 = -(-max(m, 1) // 8) * 8
+    return (2 * m + 20) * (n + 16) * itemsize + (2 * (m + 1) ** 2 + 10 * m8**2 + 16) * 8
 
 
 def torch_lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:

@@ -24,10 +24,11 @@ is per seed (``docs/lbfgs.md`` sections 3 and 4):
   empty.
 
 No arithmetic on a row reads another row (reductions go through :func:`fftorch._rows.rowsum`; the
-batched products run one matrix per row, on rows padded to 64 bytes so that every row's
-alignment, and with it the BLAS kernel's order of summation, is the same in any batch), so on
-the CPU a seed gives bitwise the same run alone as inside any batch, and the result does not
-depend on ``chunk_size``. Line-search scalars (energies, ``g.d``, steps) are float64 whatever the
+batched products and triangular solves run one matrix per row, on rows padded to 64 bytes, the
+history's ``n`` and the small algebra's ``m`` alike, so that every row's alignment, and with it
+the BLAS kernel's order of summation, is the same in any batch; the one product whose kernel
+changes for a single row is a row-wise sum), so on the CPU a seed gives bitwise the same run alone
+as inside any batch, and the result does not depend on ``chunk_size``. Line-search scalars (energies, ``g.d``, steps) are float64 whatever the
 field dtype.
 
 :func:`lbfgs` takes any row-wise objective; :func:`lbfgs_field` and :func:`gd` run it on the
@@ -109,14 +110,15 @@ def compact_direction(SY, YY, gdots, count, head, gamma, m: int):
         slots ``h`` of ``S`` then ``Y``; a slot that holds no pair of the row gets 0.
     """
     w, k1 = SY.shape[0], m + 1
-    pos = torch.arange(m, device=SY.device)  # chronological position, 0 the oldest
-    slots = (head[:, None] - m + pos) % k1  # [W, m]
-    valid = pos >= (m - count)[:, None]  # [W, m]
+    m8 = padded(m, 8)  # positions, padded so that every row's m8 x m8 float64 block is 64-byte aligned
+    pos = torch.arange(m8, device=SY.device)  # chronological position, 0 the oldest; the first m8 - m pad
+    slots = (head[:, None] - m8 + pos) % k1  # [W, m8] (on the padding: any slot, never used)
+    valid = pos >= (m8 - count)[:, None]  # [W, m8]
     both = valid[:, :, None] & valid[:, None, :]
 
-    def chrono(a):  # [W, k1, k1] by slot -> [W, m, m] by chronological position
+    def chrono(a):  # [W, k1, k1] by slot -> [W, m8, m8] by chronological position
         a = a.gather(1, slots[:, :, None].expand(-1, -1, k1))
-        return a.gather(2, slots[:, None, :].expand(-1, m, -1))
+        return a.gather(2, slots[:, None, :].expand(-1, m8, -1))
 
     upper = pos[:, None] <= pos[None, :]
     r = torch.where(both & upper, chrono(SY), 0.0)
@@ -127,16 +129,19 @@ def compact_direction(SY, YY, gdots, count, head, gamma, m: int):
     q = torch.where(valid, gdots[:, k1:].gather(1, slots), 0.0)[:, :, None]
     u = torch.linalg.solve_triangular(r, p, upper=True)
     gam = gamma[:, None, None]
-    rhs = diag[:, :, None] * u + gam * torch.bmm(yy, u) - gam * q
+    yyu = (yy * u.mT).sum(-1, keepdim=True)  # row by row (a batched product picks another kernel for one row)
+    rhs = diag[:, :, None] * u + gam * yyu - gam * q
     v = torch.linalg.solve_triangular(r.mT, rhs, upper=False)
-    coef = torch.zeros(w, 2 * k1, dtype=torch.float64, device=SY.device)
-    coef.scatter_(1, slots, -v[:, :, 0])
-    coef.scatter_(1, slots + k1, (gam * u)[:, :, 0])
-    return coef, -gamma
+    # back to slots; the padding's positions go to columns past k1 (distinct targets, then dropped)
+    target = torch.where(pos >= m8 - m, slots, k1 + pos)
+    width = k1 + m8 - m
+    coef_s = torch.zeros(w, width, dtype=torch.float64, device=SY.device).scatter_(1, target, -v[:, :, 0])
+    coef_y = torch.zeros(w, width, dtype=torch.float64, device=SY.device).scatter_(1, target, (gam * u)[:, :, 0])
+    return torch.cat([coef_s[:, :k1], coef_y[:, :k1]], dim=1), -gamma
 
 
 def auto_chunk_size(n: int, history_size: int, itemsize: int, device: torch.device) -> int | None:
-    """Seeds in flight on the CPU: as many as keep the working set's history ``2 m n`` values
+    """Seeds in flight on the CPU: as many as keep the working set's ``2 m n`` history values
     within ``CACHE_BYTES`` (at least 16; enough rows that the per-operation cost is shared, few
     enough that the history streams from the caches: measured, see the constant). ``None`` (all seeds) on GPUs, where one launch for all
     seeds is what pays.
@@ -170,7 +175,8 @@ def lbfgs(
         x0: ``[B, n]`` starting points (float32 or float64, any device).
         options: :class:`~fftorch.solvers.base.LBFGSOptions` (``None``: the defaults). A
             ``history_size`` above ``max_iter`` runs as ``max_iter``: no run stores more pairs,
-            so the result is the same.
+            so the result is the same (within rounding: the direction's small solves are sized
+            by the history).
         chunk_size: how many seeds are in flight at once (the working set; a finished seed's
             place goes to the next queued seed); ``"auto"`` picks a cache-sized working set on the
             CPU and the whole batch on a GPU, ``None`` the whole batch. It shrinks to what fits in
@@ -431,7 +437,8 @@ class _Run:
         The pair ``s = t d``, ``y = g - g_prev`` goes into the row's spare slot and ``y, g`` into
         ``pair``; one batched product gives both against every slot (``y . s`` and ``y . y`` of
         the new pair among them). A pair passes torch's test ``y . s > 1e-10`` and is kept (the
-        spare slot moves on), or not (the slot stays spare: its products are never read). The
+        spare slot moves on), or not (the slot stays spare: its ``SY``/``YY`` entries are never
+        read, and the direction's second product takes it with coefficient 0). The
         new pair's column of ``SY`` and row and column of ``YY`` are written either way, then
         :func:`compact_direction` gives the coefficients and a second batched product the
         direction.
@@ -441,7 +448,8 @@ class _Run:
         descent with L-BFGS's scaling, first step and line search.
 
         ``start [W]``: only these rows begin an iteration (the fixed-shape schedule); the others
-        keep their history and direction (their spare slot is written, which changes nothing).
+        keep their history and direction (their spare slot is written: a slot with no pair,
+        taken with coefficient 0).
         ``None``: every row does.
         """
         m, n = self.m, self.n
