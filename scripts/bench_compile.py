@@ -27,7 +27,8 @@ import time
 
 import torch
 
-from fftorch.solvers.lbfgs import combine, compact_direction, padded, pair_dots
+from fftorch.solvers._common import padded
+from fftorch.solvers.lbfgs import combine, compact_direction, pair_dots
 
 
 def problem(rows: int, n: int, m: int, seed: int = 0):

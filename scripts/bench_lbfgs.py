@@ -314,7 +314,7 @@ def section_chunks(args):
     for kind in ("primal", "dual"):
         g, _, x0 = problem(mesh, kind, b, args.device)
         lbfgs_field(g, x0[:2], fftorch.LBFGSOptions(max_iter=3))  # warm
-        per_seed = 2 * 10 * g.n_free * 8
+        per_seed = 2 * fftorch.LBFGSOptions().history_size * g.n_free * 8  # S and Y, float64, the default history
         chunks = {mib: max(1, mib * 2**20 // per_seed) for mib in sizes}
         best = {}
         for _ in range(args.repeat):

@@ -262,7 +262,8 @@ def test_compact_direction_is_the_two_loop_recursion(dtype):
     """The direction of every row, from its spare slot, count and dot products, equals the
     two-loop recursion written out in Python on the same pairs: rows with no pair (-gamma g), a
     full history, and positions that wrap around the circular buffer."""
-    from fftorch.solvers.lbfgs import combine, compact_direction, padded, pair_dots
+    from fftorch.solvers._common import padded
+    from fftorch.solvers.lbfgs import combine, compact_direction, pair_dots
 
     m, n, w = 4, 13, 7
     gen = torch.Generator().manual_seed(3)

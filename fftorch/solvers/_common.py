@@ -344,13 +344,22 @@ def field_eval_bytes(graph: Graph, itemsize: int) -> int:
     return (5 * graph.n_edges + 3 * graph.n_nodes) * itemsize
 
 
+ALIGN_BYTES = 64  # every row of the L-BFGS history buffers starts on this boundary (fftorch.solvers.lbfgs)
+
+
+def padded(n: int, itemsize: int) -> int:
+    """``n`` rounded up to a multiple of ``ALIGN_BYTES / itemsize``: the row length of the L-BFGS
+    history (and, with ``itemsize`` 8, the positions of its float64 ``m x m`` algebra)."""
+    per = max(ALIGN_BYTES // itemsize, 1)
+    return -(-max(n, 1) // per) * per
+
+
 def lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:
     """:func:`fftorch.lbfgs`'s working set per seed in flight: the history's ``m + 1`` slots of
     ``S`` and ``Y`` and the new ``y, g`` (``2 m + 4`` padded rows), about 16 ``[n]`` state and
     line-search buffers, the float64 dot products of the pairs and the direction's ``m x m``
     algebra (about 10 matrices, ``m`` padded to a multiple of 8)."""
-    m8 = -(-max(m, 1) // 8) * 8
-    return (2 * m + 20) * (n + 16) * itemsize + (2 * (m + 1) ** 2 + 10 * m8**2 + 16) * 8
+    return (2 * m + 20) * padded(n, itemsize) * itemsize + (2 * (m + 1) ** 2 + 10 * padded(m, 8) ** 2 + 16) * 8
 
 
 def torch_lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:

@@ -53,6 +53,7 @@ from fftorch.solvers._common import (
     fit_rows,
     lbfgs_row_bytes,
     memory_guard,
+    padded,
     objective_output,
     seeds_text,
 )
@@ -65,15 +66,6 @@ __all__ = ["lbfgs", "auto_chunk_size", "compact_direction", "lbfgs_field", "gd",
 #: Steps between the fixed-shape schedule's reads from the device (finished rows wait that long).
 CHECK_EVERY = 16
 CACHE_BYTES = 64 * 2**20  # history budget of the CPU working set, chosen by scripts/bench_lbfgs.py --section chunks
-ALIGN_BYTES = 64  # every row of the history buffers starts on this boundary (module docstring)
-
-
-def padded(n: int, itemsize: int) -> int:
-    """``n`` rounded up to a multiple of ``ALIGN_BYTES / itemsize``: the row length of the history."""
-    per = max(ALIGN_BYTES // itemsize, 1)
-    return -(-max(n, 1) // per) * per
-
-
 def pair_dots(pair: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
     """float64 ``[W, 2, 2 (m + 1)]``: the rows of ``pair [W, 2, n_pad]`` against every slot of
     ``hist [W, 2 (m + 1), n_pad]``, one batched product (one matrix per row)."""
@@ -455,7 +447,7 @@ class _Run:
         m, n = self.m, self.n
         keep = (lambda new, old: new) if start is None else (lambda new, old: where_rows(start, new, old))  # noqa: E731
         t = self.t.to(self.dtype)[:, None]
-        if m == 0:  # the two-loop recursion with no pair: r = q * gamma, q = -g
+        if m == 0:  # no pair: d = -gamma g
             y = self.g - self.prev_g
             ys = rowdot(y, self.d * t)
             accept = (ys > 1e-10) & ~self.first
