@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import torch
 
-from fftorch._rows import rowsum
+from fftorch._rows import put_columns, rowsum, take_columns
 from fftorch.graph import Graph
 from fftorch.graph_derived import adjacency_csr, connection_csr, free_index
 
@@ -79,7 +79,7 @@ def _check_theta(theta: torch.Tensor, graph: Graph) -> tuple[torch.Tensor, bool]
 def edge_difference(t: torch.Tensor, edge_index: torch.Tensor, transport: torch.Tensor | None = None) -> torch.Tensor:
     """``theta_i - theta_j`` per edge ``[B, E]``, less the edge's transport ``rho_ij`` on a surface."""
     i, j = edge_index
-    d = t[:, i] - t[:, j]  # [B, E]
+    d = take_columns(t, i) - take_columns(t, j)  # [B, E]
     return d if transport is None else d - transport.to(t.dtype)
 
 
@@ -113,8 +113,7 @@ def _sparse_matrix(graph: Graph) -> torch.Tensor:
 def _scatter_free(x: torch.Tensor, free: torch.Tensor, boundary_angle: torch.Tensor) -> torch.Tensor:
     """``theta [B, N]``: ``boundary_angle`` (in ``x``'s dtype) with the columns ``free`` set to ``x``."""
     full = boundary_angle.detach().to(x.dtype).expand(x.shape[0], -1).clone()  # [B, N]
-    full[:, free] = x
-    return full
+    return put_columns(full, free, x)
 
 
 def with_boundary(x: torch.Tensor, graph: Graph) -> torch.Tensor:
@@ -209,7 +208,7 @@ def edge_curvature(theta: torch.Tensor, graph: Graph) -> torch.Tensor:
 def curvature_product(curvature: torch.Tensor, v: torch.Tensor, graph: Graph) -> torch.Tensor:
     """``H v`` for the Hessian of the edge curvatures ``[B, E]`` (:func:`edge_curvature`), ``v [B, N]``."""
     i, j = graph.edge_index
-    q = curvature * (v[:, i] - v[:, j])  # [B, E]
+    q = curvature * (take_columns(v, i) - take_columns(v, j))  # [B, E]
     out = torch.zeros_like(v)
     out.index_add_(1, i, q)
     out.index_add_(1, j, -q)

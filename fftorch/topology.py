@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from fftorch._rows import take_columns
 from fftorch.energy import _check_theta, check_graph
 from fftorch.graph import Graph
 
@@ -90,7 +91,7 @@ def edge_step(
     direction in the low end's frame) replaces the direction from ``pos`` in the tie rule.
     """
     sign = torch.where(src < dst, 1.0, -1.0).to(theta.dtype)  # [M]
-    x = sign * (theta[:, dst] - theta[:, src])  # the canonical direction, low -> high
+    x = sign * (take_columns(theta, dst) - take_columns(theta, src))  # the canonical direction, low -> high
     if transport is not None:
         x = x + transport.to(theta.dtype)
     step = wrap(x + TIE) - TIE  # [-pi/4 - TIE, pi/4 - TIE): every near tie at -pi/4
@@ -101,7 +102,7 @@ def edge_step(
         else:
             d = pos[hi] - pos[lo]
             psi = torch.atan2(d[:, 1], d[:, 0]).to(theta.dtype)  # [M], the edge's direction
-        base = theta[:, lo] - psi
+        base = take_columns(theta, lo) - psi
         up = wrap(base + math.pi / 8).abs()  # the halfway cross of +pi/4, from the edge's direction
         down = wrap(base - math.pi / 8).abs()
         turn = torch.where(up + TIE < down, math.pi / 4, torch.where(down + TIE < up, -math.pi / 4, step))

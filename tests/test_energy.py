@@ -275,3 +275,27 @@ def test_free_only_module_optimises_only_free_angles():
     assert loss(x).item() < before
     theta = loss.full_field(x.detach())
     assert torch.equal(theta[:, g.boundary], g.boundary_angle[g.boundary].expand(3, -1))
+
+
+def test_column_gathers_and_writes_are_advanced_indexing(device, dtype):
+    """``take_columns`` / ``put_columns`` (gather / scatter_ on the CPU) give advanced indexing's
+    values bit for bit, and ``take_columns``' backward its gradient (repeated columns added in the
+    same order), on every device and dtype."""
+    from fftorch._rows import put_columns, take_columns
+
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(5, 40, generator=gen, dtype=torch.float64).to(device=device, dtype=dtype)
+    index = torch.randint(0, 40, (90,), generator=gen).to(device)  # repeats
+    assert torch.equal(take_columns(x, index), x[:, index])
+    w = torch.randn(5, 90, generator=gen, dtype=torch.float64).to(device=device, dtype=dtype)
+    a, b = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    (take_columns(a, index) * w).sum().backward()
+    (b[:, index] * w).sum().backward()
+    assert torch.equal(a.grad, b.grad)
+    cols = torch.randperm(40, generator=gen)[:17].to(device)
+    v = torch.randn(5, 17, generator=gen, dtype=torch.float64).to(device=device, dtype=dtype)
+    want = x.clone()
+    want[:, cols] = v
+    got = x.clone()
+    assert put_columns(got, cols, v) is got and torch.equal(got, want)
+    assert take_columns(x[:0], index).shape == (0, 90)

@@ -240,6 +240,18 @@ def test_adam_stacking_is_exact_and_converged_seeds_freeze():
     assert short.status_names() == ["max_iter"] * 8 and short.nit.tolist() == [10] * 8
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_adam_repeats_bitwise_on_cuda():
+    """Adam's objective is the per-node form, with no atomic sum: on CUDA the same batch gives
+    bitwise the same run twice (the README's statement), and a seed alone agrees within rounding."""
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual").to("cuda")
+    x0 = fftorch.initial_field(g, "random", range(8))[:, g.free_index]
+    first = OPTIMIZERS["adam"](g, x0, None, iters=100)
+    assert_same_rows(first, OPTIMIZERS["adam"](g, x0, None, iters=100), slice(None), slice(None))
+    alone = OPTIMIZERS["adam"](g, x0[3:4], None, iters=100)
+    assert torch.allclose(alone.x, first.x[3:4], rtol=0, atol=1e-8)
+
+
 # -- smooth ---------------------------------------------------------------------------------------
 def naive_sweep(g, theta, mode):
     """One sweep with Python loops over nodes: the reference for the vectorised smoothing."""

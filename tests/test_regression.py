@@ -78,10 +78,12 @@ def _read(path: Path) -> list[dict]:
 
 #: Columns that may move on the torch path's L-BFGS rows (``lbfgs`` and ``gd``, backend torch),
 #: whose objective is the per-node form since issue 13 (``fftorch.solvers.lbfgs.LBFGS_FORM``) and
-#: whose direction is the compact representation of the same matrix: the same runs up to rounding,
+#: whose direction is the compact representation of the same matrix, and on the ``adam`` rows
+#: (the per-node gradient): the same runs up to rounding,
 #: so they end in the same topology and status with iteration counts a few apart and energies
 #: close. Measured against the reference: 1.4e-11 relative at most on converged runs, 1.5e-9 on
-#: runs cut by ``max_iter`` while still descending (their point moves with the rounding).
+#: runs cut by ``max_iter`` while still descending (their point moves with the rounding); 1e-12 on
+#: the ``adam`` rows.
 ROUNDING_COLUMNS = ("energy", "iterations", "evaluations")
 ENERGY_RTOL = {"true": 1e-9, "false": 1e-8}  # by the row's ``converged``
 
@@ -103,8 +105,9 @@ def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False)
 def _on_the_free_form(backend: str):
     """Which rows moved by rounding: with the torch backend, ``lbfgs`` and ``gd`` (the per-node
     objective); with the native one, ``gd``, which the reference ran on the torch path and which
-    has run natively since issue 13."""
-    methods = ("lbfgs", "gd") if backend == "torch" else ("gd",)
+    has run natively since issue 13; with both, ``adam`` (on the per-node gradient since issue 13
+    too)."""
+    methods = ("lbfgs", "gd", "adam") if backend == "torch" else ("gd", "adam")
     return lambda row: row["method"].split("[")[0] in methods
 
 

@@ -38,9 +38,18 @@ def test_history_study(small, tmp_path):
     text = _check_report(tmp_path / "h", "history", 2)  # one paragraph per graph
     rows = S.read_rows(tmp_path / "h" / "sweep")
     line = next(l for l in text.splitlines() if l.startswith("Solving time per run"))
-    for run, t in ST.solving_seconds(json.loads((tmp_path / "h" / "summary.json").read_text())).items():  # each run's rows, summed
-        want = sum(r["seconds"] for r in rows if r["method"] + (f":{r['init']}" if r["init"] else "") == run)
+    seconds = ST.solving_seconds(json.loads((tmp_path / "h" / "summary.json").read_text()))
+    evals = {}
+    for run, t in seconds.items():  # each run's rows, summed
+        mine = [r for r in rows if r["method"] + (f":{r['init']}" if r["init"] else "") == run]
+        want = sum(r["seconds"] for r in mine)
+        evals[run] = sum(r["evaluations"] for r in mine)
         assert t == pytest.approx(want, rel=1e-9, abs=1e-9) and f"{run} {t:.2f} s" in line
+        if evals[run]:
+            assert f"{run} {t:.2f} s ({evals[run]} evaluations, {1e6 * t / evals[run]:.1f} us each" in line
+    base = "lbfgs[m=10]:random"  # history's L-BFGS default, the runs' yardstick
+    ratio = (seconds["gd:random"] / evals["gd:random"]) / (seconds[base] / evals[base])
+    assert f"{evals['gd:random'] / evals[base]:.1f}x the evaluations and {ratio:.1f}x the cost of {base}'s" in line
     assert {r["method"] for r in rows} == {"dedicated", "gd"} | {f"lbfgs[m={m}]" for m in ST.HISTORY_SIZES}
     # the table's numbers are the rows' means
     g = [r["n_singularities"] for r in rows if r["graph"] == "dual" and r["method"] == "lbfgs[m=5]"]

@@ -578,6 +578,39 @@ def solving_seconds(summary: dict) -> dict:
     return out
 
 
+def evaluations(rows) -> dict:
+    """``{run: energy evaluations}`` of a sweep's rows, summed over its meshes, graphs and seeds."""
+    out = {}
+    for r in rows:
+        run = r["method"] + (f":{r['init']}" if r["init"] else "")
+        out[run] = out.get(run, 0) + int(r["evaluations"])
+    return out
+
+
+#: The L-BFGS run other runs' costs are compared with, the first a study has (``history``'s default
+#: history size is m = 10).
+BASE_RUNS = ("lbfgs:random", "lbfgs[m=10]:random")
+
+
+def solving_line(summary: dict, rows) -> str:
+    """The report's line of solve times: per run, its seconds, energy evaluations and time per
+    evaluation, and the ratios of both to the L-BFGS run of :data:`BASE_RUNS` where the study has
+    one (a run's time is its evaluations times their cost: the line says which makes it slow)."""
+    seconds, evals = solving_seconds(summary), evaluations(rows)
+    base = next((r for r in BASE_RUNS if evals.get(r)), None)
+    parts = []
+    for run, t in seconds.items():
+        n = evals.get(run, 0)
+        text = f"{run} {t:.2f} s"
+        if n:
+            text += f" ({n} evaluations, {1e6 * t / n:.1f} us each"
+            if base and run != base:
+                text += f"; {n / evals[base]:.1f}x the evaluations and {t / n / (seconds[base] / evals[base]):.1f}x the cost of {base}'s"
+            text += ")"
+        parts.append(text)
+    return "Solving time per run, all meshes and graphs (the rows' `seconds` and `evaluations`): " + ", ".join(parts) + "."
+
+
 def run_study(
     name: str,
     out,
@@ -600,6 +633,7 @@ def run_study(
     import torch
 
     from fftorch.experiments.errors import SweepError
+    from fftorch.experiments.rows import read_rows
 
     if name not in STUDIES:
         raise SweepError(f'unknown study "{name}", expected one of {", ".join(STUDIES)}')
@@ -620,9 +654,7 @@ def run_study(
         f"{seeds} random seeds per run; {dtype} on {device}; this invocation took {seconds:.1f} s (a rerun resumes the sweep). "
         "Rows: `sweep/runs.csv`; statistics: `summary.json`; reproduce with `fftorch study " + name + "`.",
         "",
-        "Solving time per run, all meshes and graphs (the rows' `seconds`): "
-        + ", ".join(f"{run} {t:.2f} s" for run, t in solving_seconds(summary).items())
-        + ".",
+        solving_line(summary, read_rows(out / "sweep")),
         "",
     ]
     report = out / "report.md"

@@ -8,7 +8,7 @@ from fftorch._rows import rowamax
 from fftorch.graph import Graph
 from fftorch.solvers._common import check_inputs, check_params, evaluate, non_negative, positive_int
 from fftorch.solvers.base import GRAD, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
-from fftorch.solvers.objective import field_objective
+from fftorch.solvers.objective import SOLVER_FORM, field_objective
 
 __all__ = ["adam", "ADAM_PARAMS"]
 
@@ -28,6 +28,11 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     ``b``'s own gradient. So stacking seeds is exact, with no coupling (unlike torch.optim.LBFGS
     on a stack, which shares one step and one history): a seed alone gives the same run as inside
     any batch (tested, bitwise on the CPU).
+
+    The objective is the per-node form (:data:`fftorch.solvers.objective.SOLVER_FORM`: no scatter,
+    so no atomic sums on a GPU): 1.6-1.8 times faster per step than the edge form with advanced
+    indexing that Adam used before, on the coarse duck's primal graph, and 1.2-1.4 times on its dual
+    (``python scripts/bench_optimizers.py --section solvers``).
 
     Each iteration evaluates the energy and gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded
@@ -58,7 +63,7 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     p = check_params("adam", ADAM_PARAMS, params)
     lr = non_negative("adam", "lr", p["lr"], positive=True)
     iters = positive_int("adam", "iters", p["iters"])
-    objective, _ = field_objective(graph)
+    objective, _ = field_objective(graph, SOLVER_FORM)
     b, dev = x0.shape[0], x0.device
     i64 = dict(dtype=torch.int64, device=dev)
     x = x0.detach().clone()

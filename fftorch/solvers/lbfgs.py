@@ -59,7 +59,7 @@ from fftorch.solvers._common import (
 )
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_EVAL, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.line_search import Search, strong_wolfe, where_rows
-from fftorch.solvers.objective import field_objective
+from fftorch.solvers.objective import SOLVER_FORM, field_objective
 
 __all__ = ["lbfgs", "auto_chunk_size", "compact_direction", "lbfgs_field", "gd", "LBFGS_PARAMS", "GD_PARAMS"]
 
@@ -631,10 +631,10 @@ class _MaskedRun(_Run):
 
 # -- the registry's entries: the frame-field energy of the free angles --------------------------------
 #: The objective form of the torch path (:func:`fftorch.solvers.objective.field_objective`): the
-#: per-node form, 1.6 times faster per L-BFGS iteration than the per-edge one on the primal graph
-#: and as fast on the dual (``scripts/bench_objective.py``); its energy rounds about as finely as the
-#: default tolerance_change (1e-9) needs, not as finely as a Newton solve to max |grad| 1e-9 does.
-LBFGS_FORM = "free"
+#: per-node form (:data:`~fftorch.solvers.objective.SOLVER_FORM`), 1.6 times faster per L-BFGS
+#: iteration than the per-edge one on the primal graph and as fast on the dual
+#: (``scripts/bench_objective.py``).
+LBFGS_FORM = SOLVER_FORM
 #: Parameters of :func:`lbfgs_field` and :func:`gd` (neither changes a result).
 LBFGS_PARAMS = dict(chunk_size="auto", progress=False, schedule="auto")
 GD_PARAMS = dict(chunk_size="auto", progress=False, schedule="auto")

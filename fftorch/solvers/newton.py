@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from fftorch._rows import rowamax, rowdot
+from fftorch._rows import put_columns, rowamax, rowdot, take_columns
 from fftorch.energy import curvature_product, edge_curvature, hessian_operator
 from fftorch.graph import Graph
 from fftorch.solvers._common import Outputs, check_inputs, check_params, check_schedule, evaluate, positive_int
@@ -103,8 +103,7 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
 
         def hvp(v):  # H_FF v for v [W, n_free]
             v_full = torch.zeros(w, n_all, dtype=dt, device=dev)
-            v_full[:, free] = v
-            return op(v_full)[:, free]
+            return take_columns(op(put_columns(v_full, free, v)), free)
 
         d = _steihaug_cg(hvp, g, cg_iter)
         gtd = rowdot(g, d).double()  # [W]
@@ -251,8 +250,7 @@ def _newton_masked(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, max_it
         # -- one CG step on the rows in CG (all of them active: a row leaves CG when it is not)
         cg = phase == _CG
         v_full = torch.zeros(w, n_all, dtype=dt, device=dev)
-        v_full[:, free] = cd
-        hd = curvature_product(curvature, v_full, graph)[:, free]
+        hd = take_columns(curvature_product(curvature, put_columns(v_full, free, cd), graph), free)
         z, r, cd, rr, p, active = _cg_step(cd, hd, z, r, rr, p, cg, tol, j > 0)
         j = j + cg.to(torch.int64)
         # rows whose CG ended: the Newton direction, the descent test, a line search from t = 1

@@ -36,13 +36,18 @@ from __future__ import annotations
 
 import torch
 
-from fftorch._rows import rowsum
+from fftorch._rows import put_columns, rowsum, take_columns
 from fftorch.energy import check_graph, energy_and_grad
 from fftorch.graph import Graph
 
-__all__ = ["field_objective", "OBJECTIVE_FORMS"]
+__all__ = ["field_objective", "OBJECTIVE_FORMS", "SOLVER_FORM"]
 
 OBJECTIVE_FORMS = ("gather", "free")
+#: The form of the gradient-driven solvers of the torch path (L-BFGS, gradient descent, Adam):
+#: fewer transcendental calls, no scatter, and so no atomic sums on a GPU. Newton keeps the edge
+#: form, whose energy keeps its relative precision near a zero-energy minimum (its line search to
+#: ``max |grad|`` 1e-9 needs it; ``tests/test_optimizers.py``).
+SOLVER_FORM = "free"
 
 
 def field_objective(graph: Graph, form: str = "gather"):
@@ -63,15 +68,14 @@ def field_objective(graph: Graph, form: str = "gather"):
 
     def to_full(x: torch.Tensor) -> torch.Tensor:
         full = base.to(x.dtype).expand(x.shape[0], -1).clone()  # [B, N]
-        full[:, free] = x
-        return full
+        return put_columns(full, free, x)
 
     if form == "free":
         return _FreeObjective(graph), to_full
 
     def objective(x: torch.Tensor):
         e, g = energy_and_grad(to_full(x), graph, form)
-        return e, g[:, free]
+        return e, take_columns(g, free)
 
     return objective, to_full
 

@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from fftorch._rows import rowamax
+from fftorch._rows import put_columns, rowamax, take_columns
 from fftorch.graph import Graph
 from fftorch.graph_derived import SMOOTH_MODES
 from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, fixed_result, non_negative, positive_int
@@ -94,28 +94,28 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
         change = torch.zeros(seeds.numel(), dtype=x0.dtype, device=x0.device)
         for (nodes, src, dst), guard, turn in zip(classes, guards, turns):  # loop over colour classes
             w, k = theta.shape[0], nodes.numel()
-            cj, sj = c[:, src], s[:, src]
+            cj, sj = take_columns(c, src), take_columns(s, src)
             if turn is not None:  # a surface: the neighbours' crosses carried over, exp(4i (theta_j + rho_ij))
                 cj, sj = cj * turn[0] - sj * turn[1], sj * turn[0] + cj * turn[1]
             zc = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, cj)  # [W, k]
             zs = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, sj)
             # z rotated by the old angle: w = z exp(-4i theta_i); its argument / 4 is the step in
             # (-pi/4, pi/4], and Im w = sum_j sin(4 theta_j - 4 theta_i) = -grad_i / 8
-            ci, si = c[:, nodes], s[:, nodes]
+            ci, si = take_columns(c, nodes), take_columns(s, nodes)
             re, im = zc * ci + zs * si, zs * ci - zc * si
             step = _atan2(im, re) / 4
             step = torch.where(zc * zc + zs * zs > guard, step, torch.zeros_like(step))
-            new = theta[:, nodes] + step
-            theta[:, nodes] = new
-            c[:, nodes] = torch.cos(4 * new)
-            s[:, nodes] = torch.sin(4 * new)
+            new = take_columns(theta, nodes) + step
+            put_columns(theta, nodes, new)
+            put_columns(c, nodes, torch.cos(4 * new))
+            put_columns(s, nodes, torch.sin(4 * new))
             change = torch.maximum(change, step.abs().amax(dim=1))
         done = change <= tol
         last = nit >= iters
         if last or bool(done.any()):
             fin = torch.ones_like(done) if last else done
             idx = torch.nonzero(fin).reshape(-1)
-            x = theta[idx][:, free]
+            x = take_columns(theta[idx], free)
             f, g = evaluate(objective, x)
             status = torch.where(done[idx], CHANGE, MAX_ITER)
             status = torch.where(torch.isfinite(f) & torch.isfinite(rowamax(g)), status, NON_FINITE)
