@@ -5,9 +5,10 @@
 For each graph: the time of one evaluation (energy and gradient) at 16, 45 and 128 rows, and the
 torch path's batched L-BFGS (default options but --max-iter, the default working set) from the
 same random starts, in microseconds per seed-iteration. Then the per-node form's one kernel
-choice, its neighbour sums `A c`, `A s`, two ways: the CSR product it uses, and a gather-only
-alternative over padded neighbour lists (`c[:, nbr].sum(-1)`, deterministic on any device; the
-issue's candidate), at 45 and 128 rows. Runs alternate between the forms and
+choice, its neighbour sums `A c`, `A s`, three ways: the CSR product it uses, and a gather-only
+alternative over padded neighbour lists (deterministic on any device; the issue's candidate) by
+advanced indexing (`c[:, nbr].sum(-1)`) and by `torch.gather` (the CPU's faster column gather,
+`fftorch._rows.take_columns`), at 45 and 128 rows. Runs alternate between the forms and
 the best of --repeats is shown, so that a busy moment of a shared machine does not pick the
 winner. Float64, the CPU's threads as torch sets them.
 """
@@ -77,8 +78,8 @@ def main() -> None:
         print(f"| {kind} | {n} | {per['gather']:.0f} | {per['free']:.0f} | {per['gather'] / per['free']:.2f} |")
     print()
     print("The per-node form's neighbour sums (A c and A s), us per row:")
-    print("| graph | free nodes | most neighbours | rows | CSR product | padded gather | gather / CSR | same values |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| graph | free nodes | most neighbours | rows | CSR product | padded gather | gather / CSR | padded torch.gather | torch.gather / CSR | same values |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for kind in ("primal", "dual"):
         neighbour_sums(fftorch.build_graph(mesh, kind), args.repeats)
 
@@ -105,13 +106,20 @@ def neighbour_sums(g, repeats: int) -> None:
         def gather():
             return torch.cat([c, zero], 1)[:, nbr].sum(-1), torch.cat([s, zero], 1)[:, nbr].sum(-1)
 
+        flat = nbr.reshape(-1).expand(2 * rows, -1)
+
+        def torch_gather():  # the same sums with torch.gather, the CPU's fast column gather
+            sums = torch.gather(torch.cat([torch.cat([c, s]), torch.zeros(2 * rows, 1, dtype=c.dtype)], 1), 1, flat)
+            sums = sums.view(2 * rows, n, -1).sum(-1)
+            return sums[:rows], sums[rows:]
+
         t = {}
         for _ in range(repeats):
-            for name, fn in (("csr", csr), ("gather", gather)):
+            for name, fn in (("csr", csr), ("gather", gather), ("torch_gather", torch_gather)):
                 t[name] = min(t.get(name, float("inf")), best_ms(fn, 1, 5))
-        same = all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(csr(), gather()))
+        same = all(torch.allclose(a, b, rtol=0, atol=1e-12) for other in (gather(), torch_gather()) for a, b in zip(csr(), other))
         us = {k: 1e3 * v / rows for k, v in t.items()}
-        print(f"| {g.kind} | {n} | {nbr.shape[1]} | {rows} | {us['csr']:.1f} | {us['gather']:.1f} | {us['gather'] / us['csr']:.2f} | {'yes' if same else 'no'} |")
+        print(f"| {g.kind} | {n} | {nbr.shape[1]} | {rows} | {us['csr']:.1f} | {us['gather']:.1f} | {us['gather'] / us['csr']:.2f} | {us['torch_gather']:.1f} | {us['torch_gather'] / us['csr']:.2f} | {'yes' if same else 'no'} |")
 
 
 if __name__ == "__main__":
