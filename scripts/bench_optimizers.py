@@ -13,8 +13,10 @@ so that the table takes a minute), on both graphs of ``--mesh`` (the ``optimizer
 sizes), in two variants:
 
 * ``indexing``: the kernels before issue 13's last change, put back for the run: every column
-  gather and write by advanced indexing, and Adam on the edge (``"gather"``) objective;
-* ``current``: the package as it is (``torch.gather`` / ``scatter_``, Adam on the per-node form).
+  gather and write by advanced indexing, and Adam on the edge (``"gather"``) objective with the
+  energy evaluated at every step;
+* ``current``: the package as it is (``torch.gather`` / ``scatter_``; Adam on the per-node form,
+  its gradient alone at each step).
 
 Both variants give the same results (bitwise except Adam's, whose objective differs in rounding;
 checked here). Shown: microseconds per energy evaluation (per sweep for smoothing), the best of
@@ -86,7 +88,7 @@ def _put(x, index, values):
 @contextlib.contextmanager
 def indexing():
     """The previous kernels: advanced indexing for every column gather and write, Adam on the
-    edge objective (restored on exit)."""
+    edge objective with its energy at every step (restored on exit)."""
     import importlib
 
     saved = []
@@ -97,8 +99,15 @@ def indexing():
                 saved.append((module, attr, getattr(module, attr)))
                 setattr(module, attr, fn)
     adam = importlib.import_module("fftorch.solvers.adam")
-    saved.append((adam, "SOLVER_FORM", adam.SOLVER_FORM))
-    adam.SOLVER_FORM = "gather"
+    per_node = adam.field_objective
+
+    def edge_objective(graph, form):  # the edge form, energy and gradient at every step, as before
+        objective, to_full = per_node(graph, "gather")
+        objective.gradient = lambda x: objective(x)[1]
+        return objective, to_full
+
+    saved.append((adam, "field_objective", per_node))
+    adam.field_objective = edge_objective
     try:
         yield
     finally:

@@ -54,6 +54,7 @@ def test_free_form_rows_are_independent_bitwise():
     perm = torch.tensor([5, 2, 8, 0, 1, 3, 7, 4, 6])
     ep, gp = objective(x[perm])
     assert torch.equal(ep, e[perm]) and torch.equal(gp, grad[perm])
+    assert torch.equal(objective.gradient(x), grad)  # the gradient alone (Adam's) is the same bits
 
 
 def test_free_form_dtypes_and_devices(device, dtype):

@@ -30,18 +30,21 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     any batch (tested, bitwise on the CPU).
 
     The objective is the per-node form (:data:`fftorch.solvers.objective.SOLVER_FORM`: no scatter,
-    so no atomic sums on a GPU): 1.6-1.8 times faster per step than the edge form with advanced
-    indexing that Adam used before, on the coarse duck's primal graph, and 1.2-1.4 times on its dual
-    (``python scripts/bench_optimizers.py --section solvers``).
+    so no atomic sums on a GPU), and only its gradient is evaluated at each step: 1.6 to 2.6 times
+    faster per step than the edge form with advanced indexing and the energy at every step that
+    Adam used before, on the coarse duck's primal graph, and 1.2 to 1.4 times on its dual
+    (``python scripts/bench_optimizers.py --section solvers``, several runs).
 
-    Each iteration evaluates the energy and gradient at the current point, stops the seeds whose
+    Each iteration evaluates the gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded
     as it is) and takes one Adam step; after ``iters`` steps the rest stop with ``max_iter``. The
-    step is torch.optim.Adam's arithmetic written out (the same bits, tested), with the step count
-    a Python number, and every row stays in the batch: the loop has fixed shapes and reads one
+    energy is not needed to step: each seed's is evaluated once, at the end, where it stopped
+    (rows are independent, so it is bit for bit the value it had there). The step is
+    torch.optim.Adam's arithmetic written out (the same bits, tested), with the step count a
+    Python number, and every row stays in the batch: the loop has fixed shapes and reads one
     value from the device every :data:`CHECK_EVERY` iterations (whether every seed has stopped),
-    which is what a GPU needs. A stopped row keeps stepping, unrecorded, until that check. A seed whose energy or gradient
-    becomes non-finite stops with ``non_finite``. With a constant step, Adam hovers near a
+    which is what a GPU needs. A stopped row keeps stepping, unrecorded, until that check. A seed
+    whose gradient becomes non-finite (so does its energy) stops with ``non_finite``. With a constant step, Adam hovers near a
     minimum at a distance set by ``lr`` rather than converging to 1e-7, so ``max_iter`` is the usual
     outcome; ``grad_norm`` says how close it got.
 
@@ -68,18 +71,18 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     i64 = dict(dtype=torch.int64, device=dev)
     x = x0.detach().clone()
     exp_avg, exp_avg_sq = torch.zeros_like(x), torch.zeros_like(x)
-    out_x, out_f = x.clone(), torch.zeros(b, dtype=torch.float64, device=dev)
+    out_x = x.clone()
     out_g = torch.zeros(b, dtype=torch.float64, device=dev)
     out_k = torch.zeros(b, **i64)
     out_status = torch.full((b,), RUNNING, **i64)
     for k in range(iters + 1):  # loop over iterations, vectorised over seeds: fixed shapes, no host sync
-        f, g = evaluate(objective, x)
+        g = objective.gradient(x)  # the energy is not needed to step: it is evaluated at the end
         gmax = rowamax(g)
         status = torch.where(gmax <= options.tolerance_grad, GRAD, MAX_ITER if k == iters else RUNNING)
-        status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), status, NON_FINITE)
+        status = torch.where(torch.isfinite(gmax), status, NON_FINITE)  # a finite x has a finite energy
         stop = (status != RUNNING) & (out_status == RUNNING)  # stopping now: record this point
         out_x = torch.where(stop[:, None], x, out_x)
-        out_f, out_g = torch.where(stop, f, out_f), torch.where(stop, gmax, out_g)
+        out_g = torch.where(stop, gmax, out_g)
         out_k = torch.where(stop, k, out_k)
         out_status = torch.where(stop, status, out_status)
         if k == iters or (k % CHECK_EVERY == CHECK_EVERY - 1 and not bool((out_status == RUNNING).any())):
@@ -92,4 +95,5 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
         bias2_sqrt = (1 - BETA2**step) ** 0.5
         denom = (exp_avg_sq.sqrt() / bias2_sqrt).add_(EPS)
         x.addcdiv_(exp_avg, denom, value=-(lr / (1 - BETA1**step)))
+    out_f, _ = evaluate(objective, out_x)  # each seed's energy where it stopped (rows are independent)
     return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_g, nit=out_k, nfev=out_k + 1, status=out_status)

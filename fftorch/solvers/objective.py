@@ -122,20 +122,29 @@ class _FreeObjective:
             k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
         return adjacency, bc.to(dtype), bs.to(dtype), k.to(dtype), const
 
-    def __call__(self, x: torch.Tensor):
+    def _node_sums(self, x: torch.Tensor):
+        """``(parts, c, s, A c, A s)`` at ``x [W, n]`` (a surface: the connection's ``P, Q``)."""
         parts = self._parts.get(x.dtype)
         if parts is None:
             parts = self._parts[x.dtype] = self._build(x.dtype)
-        adjacency, bc, bs, k, const = parts
+        adjacency = parts[0]
         w = x.shape[0]
         x4 = 4.0 * x
         c, s = torch.cos(x4), torch.sin(x4)
         if self.graph.is_surface:  # [W, 2n]: P and Q per row
             sums = (adjacency @ torch.cat([c, s], dim=1).T.contiguous()).T
-            ac, as_ = sums[:, : x.shape[1]], sums[:, x.shape[1] :]
-        else:
-            sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T  # [2W, n]: A c and A s per row
-            ac, as_ = sums[:w], sums[w:]
+            return parts, c, s, sums[:, : x.shape[1]], sums[:, x.shape[1] :]
+        sums = (adjacency @ torch.cat([c, s]).T.contiguous()).T  # [2W, n]: A c and A s per row
+        return parts, c, s, sums[:w], sums[w:]
+
+    def __call__(self, x: torch.Tensor):
+        (_, bc, bs, k, const), c, s, ac, as_ = self._node_sums(x)
         e = rowsum(k - c * (ac + 2.0 * bc) - s * (as_ + 2.0 * bs)) + const
         grad = 8.0 * (s * (ac + bc) - c * (as_ + bs))
         return e, grad
+
+    def gradient(self, x: torch.Tensor) -> torch.Tensor:
+        """The gradient alone, bit for bit ``self(x)[1]``, for a solver that steps without the
+        energy (Adam)."""
+        (_, bc, bs, _, _), c, s, ac, as_ = self._node_sums(x)
+        return 8.0 * (s * (ac + bc) - c * (as_ + bs))
