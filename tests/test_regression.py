@@ -158,7 +158,9 @@ def test_reproduce_numbers_match_the_reference(tmp_path):
     out = tmp_path / "r"
     reproduce(out, seeds=8, meshes=REFERENCE_MESHES, runs=REFERENCE_RUNS, log=lambda *a: None)
     summary = json.loads((out / "summary.json").read_text())
-    groups = [{k: v for k, v in g.items() if k != "seconds_total"} for g in summary["groups"]]
+    # timings are not compared, and evaluations_total is newer than the reference (the rows'
+    # evaluations, which _compare_rows checks, summed)
+    groups = [{k: v for k, v in g.items() if k not in ("seconds_total", "evaluations_total")} for g in summary["groups"]]
     want = [{k: v for k, v in g.items() if k != "init" or v != ""} for g in ref["groups"]]
     got = [{k: v for k, v in g.items() if k != "init" or v not in ("", "none")} for g in groups]
     assert got == want

@@ -47,6 +47,7 @@ def test_describe_by_hand():
     assert d["energy_quantiles"] == {"0.0": 1.0, "0.25": 1.75, "0.5": 2.5, "0.75": 3.25, "1.0": 4.0}
     assert d["twist_histogram"] == {"0": 3, "1": 1}
     assert d["converged_share"] == 0.75 and d["iterations_median"] == 10 and d["seconds_total"] == 2.0
+    assert d["evaluations_total"] == sum(r["evaluations"] for r in rows) == 44
     lo, hi = d["ci_mean"]
     assert 1 <= lo < 2.5 < hi <= 5  # resampled means lie between min and max
     assert stats.describe(rows)["share_dedicated"] is None

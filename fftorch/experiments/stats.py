@@ -377,6 +377,7 @@ def describe(rows, *, dedicated_count: int | None = None, n_boot: int = N_BOOT, 
         "converged_share": float(np.mean([bool(r["converged"]) for r in rows])),
         "iterations_median": float(np.median([r["iterations"] for r in rows])),
         "seconds_total": float(seconds[np.isfinite(seconds)].sum()),
+        "evaluations_total": int(sum(r["evaluations"] for r in rows)),
     }
     if finite.size < energies.size:
         out["energy_nonfinite"] = int(energies.size - finite.size)

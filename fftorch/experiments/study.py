@@ -578,12 +578,11 @@ def solving_seconds(summary: dict) -> dict:
     return out
 
 
-def evaluations(rows) -> dict:
-    """``{run: energy evaluations}`` of a sweep's rows, summed over its meshes, graphs and seeds."""
+def evaluations(summary: dict) -> dict:
+    """``{run: energy evaluations}`` of each run of a summary, summed over its meshes and graphs."""
     out = {}
-    for r in rows:
-        run = r["method"] + (f":{r['init']}" if r["init"] else "")
-        out[run] = out.get(run, 0) + int(r["evaluations"])
+    for g in summary["groups"]:
+        out[g["run"]] = out.get(g["run"], 0) + g["evaluations_total"]
     return out
 
 
@@ -592,11 +591,11 @@ def evaluations(rows) -> dict:
 BASE_RUNS = ("lbfgs:random", "lbfgs[m=10]:random")
 
 
-def solving_line(summary: dict, rows) -> str:
+def solving_line(summary: dict) -> str:
     """The report's line of solve times: per run, its seconds, energy evaluations and time per
     evaluation, and the ratios of both to the L-BFGS run of :data:`BASE_RUNS` where the study has
     one (a run's time is its evaluations times their cost: the line says which makes it slow)."""
-    seconds, evals = solving_seconds(summary), evaluations(rows)
+    seconds, evals = solving_seconds(summary), evaluations(summary)
     base = next((r for r in BASE_RUNS if evals.get(r)), None)
     parts = []
     for run, t in seconds.items():
@@ -633,7 +632,6 @@ def run_study(
     import torch
 
     from fftorch.experiments.errors import SweepError
-    from fftorch.experiments.rows import read_rows
 
     if name not in STUDIES:
         raise SweepError(f'unknown study "{name}", expected one of {", ".join(STUDIES)}')
@@ -654,7 +652,7 @@ def run_study(
         f"{seeds} random seeds per run; {dtype} on {device}; this invocation took {seconds:.1f} s (a rerun resumes the sweep). "
         "Rows: `sweep/runs.csv`; statistics: `summary.json`; reproduce with `fftorch study " + name + "`.",
         "",
-        solving_line(summary, read_rows(out / "sweep")),
+        solving_line(summary),
         "",
     ]
     report = out / "report.md"

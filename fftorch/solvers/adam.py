@@ -30,10 +30,11 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     any batch (tested, bitwise on the CPU).
 
     The objective is the per-node form (:data:`fftorch.solvers.objective.SOLVER_FORM`: no scatter,
-    so no atomic sums on a GPU), and only its gradient is evaluated at each step: 1.6 to 2.6 times
-    faster per step than the edge form with advanced indexing and the energy at every step that
-    Adam used before, on the coarse duck's primal graph, and 1.2 to 1.4 times on its dual
-    (``python scripts/bench_optimizers.py --section solvers``, several runs).
+    so no atomic sums on a GPU), and only its gradient is evaluated at each step. Against the edge
+    form with advanced indexing and the energy at every step that Adam used before, a step took
+    2.6 times less time on the coarse duck's primal graph and 1.4 times less on its dual
+    (``python scripts/bench_optimizers.py --section solvers``; such ratios move by tens of
+    percent from run to run on a shared machine).
 
     Each iteration evaluates the gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded
@@ -44,9 +45,9 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     Python number, and every row stays in the batch: the loop has fixed shapes and reads one
     value from the device every :data:`CHECK_EVERY` iterations (whether every seed has stopped),
     which is what a GPU needs. A stopped row keeps stepping, unrecorded, until that check. A seed
-    whose gradient becomes non-finite (so does its energy) stops with ``non_finite``. With a constant step, Adam hovers near a
-    minimum at a distance set by ``lr`` rather than converging to 1e-7, so ``max_iter`` is the usual
-    outcome; ``grad_norm`` says how close it got.
+    whose gradient becomes non-finite (so does its energy) stops with ``non_finite``. With a
+    constant step, Adam hovers near a minimum at a distance set by ``lr`` rather than converging
+    to 1e-7, so ``max_iter`` is the usual outcome; ``grad_norm`` says how close it got.
 
     Params:
         lr: Adam's step size in radians (default 0.01; betas (0.9, 0.999), eps 1e-8: torch's).
