@@ -175,7 +175,7 @@ def test_summarize_pairs_runs_on_the_same_graph():
         rows.append({**_rows("dedicated:", [None], [4])[0], "graph": graph, "init": ""})
         for run, extra in (("lbfgs:random", 0), ("gd:random", 2)):
             rows += [{**r, "graph": graph} for r in _rows(run, range(8), np.arange(8) + shift + extra)]
-    full = [{**r, "energy": 1.0, "twist": (0,), "converged": True, "iterations": 1, "seconds": 0.1} for r in rows]
+    full = [{**r, "energy": 1.0, "twist": (0,), "converged": True, "iterations": 1, "evaluations": 2, "seconds": 0.1} for r in rows]
     s = stats.summarize(full)
     pc = s["paired_comparisons"]
     assert [(c["graph"], c["run_a"], c["run_b"]) for c in pc] == [("primal", "gd:random", "lbfgs:random"), ("dual", "gd:random", "lbfgs:random")]
