@@ -1,25 +1,29 @@
 """The torch path's other optimisers (Adam, smoothing, Newton, SciPy's L-BFGS-B) against their
 previous kernels, side by side in one run, and the column gathers behind the difference.
 
-    python scripts/bench_optimizers.py [--section columns,solvers] [--mesh duck_coarse] [--seeds 32] [--repeats 3]
+    python scripts/bench_optimizers.py [--section columns,solvers,layout] [--mesh duck_coarse] [--seeds 32]
+        [--repeats 3] [--baseline REV]
 
 ``columns``: one column gather ``x[:, index]`` and one column write ``x[:, index] = v`` of the
 shapes a smoothing sweep or an edge energy makes, by advanced indexing, ``index_select``,
 ``torch.gather`` (:func:`fftorch._rows.take_columns`) and ``scatter_``
 (:func:`fftorch._rows.put_columns`), in microseconds.
 
-``solvers``: each optimiser from the same random starts (default parameters but a shorter budget,
-so that the table takes a minute), on both graphs of ``--mesh`` (the ``optimizers`` study's
-sizes), in two variants:
+``solvers``: Newton and SciPy's L-BFGS-B from the same random starts (default parameters but a
+shorter budget for Newton, so that the table takes a minute), on both graphs of ``--mesh`` (the
+``optimizers`` study's sizes), in two variants:
 
-* ``indexing``: the kernels before issue 13's last change, put back for the run: every column
-  gather and write by advanced indexing, and Adam on the edge (``"gather"``) objective with the
-  energy evaluated at every step;
-* ``current``: the package as it is (``torch.gather`` / ``scatter_``; Adam on the per-node form,
-  its gradient alone at each step).
+* ``indexing``: every column gather and write by advanced indexing, as before
+  :mod:`fftorch._rows`' column helpers, put back for the run;
+* ``current``: the package as it is (``torch.gather`` / ``scatter_``).
 
-Both variants give the same results (bitwise except Adam's, whose objective differs in rounding;
-checked here). Shown: microseconds per energy evaluation (per sweep for smoothing), the best of
+``layout``: Adam and smoothing, whose state is now node-major (``[n, W]``: Adam's node-major
+gradient, smoothing's class blocks of rows and CSR sums), against their own modules at the git
+revision ``--baseline`` (default ``fda361c``, the last with the row-per-seed layout), loaded from
+``git show`` into the current package for the run, the same budgets.
+
+Both variants give bitwise the same results (checked here). Shown: microseconds per energy
+evaluation (per sweep for smoothing; Newton's include its CG Hessian products), the best of
 ``--repeats`` runs that alternate between the variants, and their ratio. Float64, the CPU's threads
 as torch sets them.
 """
@@ -28,7 +32,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -37,10 +45,13 @@ from fftorch.data import resolve_mesh_path
 from fftorch.solvers.registry import SOLVERS
 from bench_objective import best_ms
 
-#: Each optimiser's shorter budget for the table (its parameters; the rest are the defaults).
+#: Each optimiser's shorter budget for the tables (its parameters; the rest are the defaults).
 BUDGETS = {"adam": {"iters": 300}, "smooth": {"iters": 300}, "newton": {"max_iter": 8}, "scipy-lbfgsb": {}}
+#: The optimisers of each comparing section.
+SECTION_SOLVERS = {"solvers": ("newton", "scipy-lbfgsb"), "layout": ("adam", "smooth")}
 #: Modules whose column gathers and writes :func:`indexing` puts back to advanced indexing.
-MODULES = ("fftorch.energy", "fftorch.solvers.objective", "fftorch.solvers.smooth", "fftorch.solvers.newton", "fftorch.topology")
+MODULES = ("fftorch.energy", "fftorch.solvers.objective", "fftorch.solvers.newton", "fftorch.topology")
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def best_us(fn, repeats: int) -> float:
@@ -87,8 +98,7 @@ def _put(x, index, values):
 
 @contextlib.contextmanager
 def indexing():
-    """The previous kernels: advanced indexing for every column gather and write, Adam on the
-    edge objective with its energy at every step (restored on exit)."""
+    """Advanced indexing for every column gather and write (restored on exit)."""
     import importlib
 
     saved = []
@@ -98,61 +108,73 @@ def indexing():
             if hasattr(module, attr):
                 saved.append((module, attr, getattr(module, attr)))
                 setattr(module, attr, fn)
-    adam = importlib.import_module("fftorch.solvers.adam")
-    per_node = adam.field_objective
-
-    def edge_objective(graph, form):  # the edge form, energy and gradient at every step, as before
-        objective, to_full = per_node(graph, "gather")
-        objective.gradient = lambda x: objective(x)[1]
-        return objective, to_full
-
-    saved.append((adam, "field_objective", per_node))
-    adam.field_objective = edge_objective
     try:
         yield
     finally:
-        for module, attr, fn in reversed(saved):
+        for module, attr, fn in saved:
             setattr(module, attr, fn)
 
 
-def section_solvers(args) -> None:
+def revision_solver(name: str, rev: str):
+    """The solver function ``name`` from its module at git revision ``rev`` (``git show``), run
+    against the current package."""
+    stem = {"adam": "adam", "smooth": "smooth"}[name]
+    try:
+        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:fftorch/solvers/{stem}.py"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        sys.exit(f"bench_optimizers.py: cannot read fftorch/solvers/{stem}.py at {rev} (a git clone is needed): {e}")
+    spec = importlib.util.spec_from_loader(f"baseline_{stem}", loader=None)
+    module = importlib.util.module_from_spec(spec)
+    exec(compile(source, f"{rev}:fftorch/solvers/{stem}.py", "exec"), module.__dict__)
+    return getattr(module, name)
+
+
+def section_compare(args, section: str) -> None:
     mesh = fftorch.load_mesh(resolve_mesh_path(args.mesh))
+    before = "indexing" if section == "solvers" else args.baseline
     print(f"{args.mesh}, {args.seeds} seeds, float64, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print("| graph | free nodes | optimiser | budget | evaluations | indexing us per evaluation | current us per evaluation | indexing / current | same result |")
+    print(f"| graph | free nodes | optimiser | budget | evaluations | {before} us per evaluation | current us per evaluation | {before} / current | same result |")
     print("|---|---|---|---|---|---|---|---|---|")
     for kind in ("primal", "dual"):
         g = fftorch.build_graph(mesh, kind)
         x0 = fftorch.initial_field(g, "random", range(args.seeds))[:, g.free_index]
-        for name, params in BUDGETS.items():
+        for name in SECTION_SOLVERS[section]:
+            params = BUDGETS[name]
             fn = SOLVERS[name].fn
+            old = fn if section == "solvers" else revision_solver(name, args.baseline)
             best, results = {}, {}
             for _ in range(args.repeats):  # alternate the variants
-                for variant in ("indexing", "current"):
-                    with indexing() if variant == "indexing" else contextlib.nullcontext():
+                for variant, run in (("before", old), ("current", fn)):
+                    with indexing() if variant == "before" and section == "solvers" else contextlib.nullcontext():
                         t = time.perf_counter()
-                        results[variant] = r = fn(g, x0, None, **params)
+                        results[variant] = r = run(g, x0, None, **params)
                         dt = time.perf_counter() - t
                     best[variant] = min(best.get(variant, float("inf")), dt)
-            a, b = results["indexing"], results["current"]
+            a, b = results["before"], results["current"]
             evals = int(b.nfev.sum())
-            if name == "adam":
-                same = f"x within {float((a.x - b.x).abs().max()):.1e}"
-            else:
-                same = "bitwise" if torch.equal(a.x, b.x) and torch.equal(a.fun, b.fun) and torch.equal(a.nfev, b.nfev) else "NO"
+            same = all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("x", "fun", "grad_norm", "nit", "nfev", "status"))
             us = {v: 1e6 * best[v] / evals for v in best}
             budget = ", ".join(f"{k}={v}" for k, v in params.items()) or "defaults"
-            print(f"| {kind} | {g.n_free} | {name} | {budget} | {evals} | {us['indexing']:.1f} | {us['current']:.1f} | {us['indexing'] / us['current']:.2f} | {same} |")
+            print(f"| {kind} | {g.n_free} | {name} | {budget} | {evals} | {us['before']:.1f} | {us['current']:.1f} | {us['before'] / us['current']:.2f} | {'bitwise' if same else 'NO'} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--section", default="columns,solvers")
+    ap.add_argument("--section", default="columns,solvers,layout")
     ap.add_argument("--mesh", default="duck_coarse")
     ap.add_argument("--seeds", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline", default="fda361c", help="git revision of the layout section's baseline (default fda361c)")
     args = ap.parse_args()
-    for section in args.section.split(","):
-        {"columns": section_columns, "solvers": section_solvers}[section](args)
+    sections = args.section.split(",")
+    unknown = [s for s in sections if s not in ("columns", "solvers", "layout")]
+    if unknown:
+        ap.error(f"unknown section {unknown[0]!r} (columns, solvers, layout)")
+    for section in sections:
+        if section == "columns":
+            section_columns(args)
+        else:
+            section_compare(args, section)
         print()
 
 

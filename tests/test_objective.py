@@ -54,7 +54,23 @@ def test_free_form_rows_are_independent_bitwise():
     perm = torch.tensor([5, 2, 8, 0, 1, 3, 7, 4, 6])
     ep, gp = objective(x[perm])
     assert torch.equal(ep, e[perm]) and torch.equal(gp, grad[perm])
-    assert torch.equal(objective.gradient(x), grad)  # the gradient alone (Adam's) is the same bits
+    assert torch.equal(objective.gradient(x), grad)  # the gradient alone is the same bits
+
+
+@pytest.mark.parametrize("name,kind", [("duck_coarse", "primal"), ("duck_coarse", "dual"), ("torus_coarse", "primal"), ("bumps_coarse", "dual")])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_node_major_gradient_is_the_gradient_transposed_bitwise(name, kind, dtype):
+    """Adam's node-major gradient ``[n, W]``: the same bits as the row-major one, on planar graphs
+    and surfaces, and a column's values never depend on the other columns."""
+    g = fftorch.build_graph(fftorch.load_mesh(name), kind).to(dtype=dtype)
+    objective = field_objective(g, "free")[0]
+    x = fftorch.initial_field(g, "random", range(7))[:, g.free_index].to(dtype)
+    grad = objective(x)[1]
+    xt = x.T.contiguous()
+    assert torch.equal(objective.gradient_t(xt), grad.T)
+    assert torch.equal(objective.gradient_t(xt[:, 3:4].contiguous()), grad.T[:, 3:4])
+    perm = torch.tensor([6, 2, 0, 5, 1, 3, 4])
+    assert torch.equal(objective.gradient_t(xt[:, perm].contiguous()), grad.T[:, perm])
 
 
 def test_free_form_dtypes_and_devices(device, dtype):

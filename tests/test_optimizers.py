@@ -25,6 +25,8 @@ from _meshes import annulus, disk, duck_files, fan, grid
 OPTIMIZERS = {name: s.fn for name, s in SOLVERS.items() if s.seeded}
 DEFAULTS = {name: SOLVERS[name].defaults for name in OPTIMIZERS}
 NAMES = ["gd", "adam", "smooth", "newton", "scipy-lbfgsb", "lbfgs"]
+#: short budgets for tests that only need a few steps of each
+SHORT = {"gd": {}, "lbfgs": {}, "adam": {"iters": 50}, "smooth": {"iters": 50}, "newton": {"max_iter": 5}, "scipy-lbfgsb": {}}
 PER_SEED = [("gd", {}), ("adam", {"iters": 300}), ("smooth", {}), ("smooth", {"mode": "jacobi", "iters": 300}), ("newton", {})]
 MESHES = {"disk": lambda: disk(5), "annulus": lambda: annulus(4), "grid": lambda: grid(4, 4)}
 
@@ -91,6 +93,17 @@ def test_real_mesh_every_optimizer(path):
         for name in NAMES:
             options = LBFGSOptions(max_iter=40) if name in ("gd", "lbfgs", "scipy-lbfgsb") else LBFGSOptions()
             check_result(g, objective, to_full, x0, OPTIMIZERS[name](g, x0, options, **budgets[name]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_solvers_leave_the_start_untouched(name):
+    """A solver copies its start: a seed passed alone as a view of the caller's batch (where a
+    transposed ``[1, n]`` is already contiguous, so ``.contiguous()`` would alias it) stays as it was."""
+    g, _, _, x0 = problem(disk(4), "dual", seeds=range(3))
+    before = x0.clone()
+    OPTIMIZERS[name](g, x0[1:2], None, **SHORT[name])
+    OPTIMIZERS[name](g, x0, None, **SHORT[name])
+    assert torch.equal(x0, before)
 
 
 @pytest.mark.parametrize("name,params", PER_SEED, ids=[f"{n}{'-' + p['mode'] if 'mode' in p else ''}" for n, p in PER_SEED])
@@ -241,14 +254,16 @@ def test_adam_stacking_is_exact_and_converged_seeds_freeze():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_adam_repeats_bitwise_on_cuda():
-    """Adam's objective is the per-node form, with no atomic sum: on CUDA the same batch gives
-    bitwise the same run twice (the README's statement), and a seed alone agrees within rounding."""
+@pytest.mark.parametrize("name,params", [("adam", {"iters": 100}), ("smooth", {"iters": 100})])
+def test_repeats_bitwise_on_cuda(name, params):
+    """Adam's objective (the per-node form) and smoothing's class sums are sparse products, with no
+    atomic sum: on CUDA the same batch gives bitwise the same run twice (the README's statement),
+    and a seed alone agrees within rounding."""
     g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual").to("cuda")
     x0 = fftorch.initial_field(g, "random", range(8))[:, g.free_index]
-    first = OPTIMIZERS["adam"](g, x0, None, iters=100)
-    assert_same_rows(first, OPTIMIZERS["adam"](g, x0, None, iters=100), slice(None), slice(None))
-    alone = OPTIMIZERS["adam"](g, x0[3:4], None, iters=100)
+    first = OPTIMIZERS[name](g, x0, None, **params)
+    assert_same_rows(first, OPTIMIZERS[name](g, x0, None, **params), slice(None), slice(None))
+    alone = OPTIMIZERS[name](g, x0[3:4], None, **params)
     assert torch.allclose(alone.x, first.x[3:4], rtol=0, atol=1e-8)
 
 
@@ -294,6 +309,45 @@ def test_colouring_is_proper_and_cached():
             assert int(col.max()) + 1 <= int(torch.bincount(g.edge_index.reshape(-1)).max()) + 1  # greedy bound
             classes = g.smoothing_classes()
             assert sorted(torch.cat([c[0] for c in classes]).tolist()) == g.free_index.tolist()
+
+
+def column_sweeps(g, x0, sweeps):
+    """Smoothing sweeps on the row-per-seed layout ``[W, N]`` with ``index_add_`` into each class:
+    the vectorised formulation the node-major solver replaced, kept here as its reference."""
+    from fftorch.solvers.smooth import _atan2
+
+    theta = field_objective(g)[1](x0)
+    c, s = torch.cos(4 * theta), torch.sin(4 * theta)
+    deg = torch.bincount(g.edge_index.reshape(-1), minlength=g.n_nodes).to(x0.dtype)
+    for _ in range(sweeps):
+        for nodes, src, dst in g.smoothing_classes():
+            cj, sj = c[:, src], s[:, src]
+            if g.is_surface:
+                i = nodes[dst]
+                rho = g.transport[g.edge_ids(i, src)].to(torch.float64)
+                rho = torch.where(i < src, rho, -rho)
+                tc, ts = torch.cos(4.0 * rho).to(x0.dtype), torch.sin(4.0 * rho).to(x0.dtype)
+                cj, sj = cj * tc - sj * ts, sj * tc + cj * ts
+            zc = torch.zeros(len(theta), len(nodes), dtype=x0.dtype).index_add_(1, dst, cj)
+            zs = torch.zeros(len(theta), len(nodes), dtype=x0.dtype).index_add_(1, dst, sj)
+            ci, si = c[:, nodes], s[:, nodes]
+            step = _atan2(zs * ci - zc * si, zc * ci + zs * si) / 4
+            guard = (64 * torch.finfo(x0.dtype).eps * deg[nodes]).square()
+            new = theta[:, nodes] + torch.where(zc * zc + zs * zs > guard, step, torch.zeros_like(step))
+            theta[:, nodes], c[:, nodes], s[:, nodes] = new, torch.cos(4 * new), torch.sin(4 * new)
+    return theta[:, g.free_index]
+
+
+@pytest.mark.parametrize("name,kind", [("duck_coarse", "primal"), ("duck_coarse", "dual"), ("torus_coarse", "primal"), ("bumps_coarse", "dual")])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_smooth_sums_in_index_add_order_bitwise(name, kind, dtype):
+    """The node-major sweep (class blocks of rows, CSR sums) gives the bits of the row-per-seed
+    sweep with ``index_add_`` into each class, on planar graphs and surfaces."""
+    g = fftorch.build_graph(fftorch.load_mesh(name), kind).to(dtype=dtype)
+    x0 = fftorch.initial_field(g, "random", range(5))[:, g.free_index].to(dtype)
+    r = OPTIMIZERS["smooth"](g, x0, None, iters=6, tol=0.0)
+    assert r.status_names() == ["max_iter"] * 5
+    assert torch.equal(r.x, column_sweeps(g, x0, 6))
 
 
 def test_smooth_gauss_seidel_never_raises_the_energy():

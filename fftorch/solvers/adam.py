@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from fftorch._rows import rowamax
 from fftorch.graph import Graph
-from fftorch.solvers._common import check_inputs, check_params, evaluate, non_negative, positive_int
+from fftorch.solvers._common import check_inputs, check_params, evaluate, fixed_result, non_negative, positive_int
 from fftorch.solvers.base import GRAD, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import SOLVER_FORM, field_objective
 
@@ -30,11 +29,14 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     any batch (tested, bitwise on the CPU).
 
     The objective is the per-node form (:data:`fftorch.solvers.objective.SOLVER_FORM`: no scatter,
-    so no atomic sums on a GPU), and only its gradient is evaluated at each step. Against the edge
-    form with advanced indexing and the energy at every step that Adam used before, a step took
-    2.6 times less time on the coarse duck's primal graph and 1.4 times less on its dual
-    (``python scripts/bench_optimizers.py --section solvers``; such ratios move by tens of
-    percent from run to run on a shared machine).
+    so no atomic sums on a GPU), and only its gradient is evaluated at each step, in the
+    node-major layout ``[n, B]`` that Adam's state keeps (``gradient_t``: the sparse product reads
+    and writes it with no transposed copy; the same bits as the row-per-seed gradient, tested).
+    Against the edge form with advanced indexing and the energy at every step that Adam used
+    first, a step took 2.6 times less time on the coarse duck's primal graph and 1.4 times less on
+    its dual (``git show fda361c:scripts/bench_optimizers.py``, section ``solvers``), and the
+    node-major layout took 1.1 times less again (``python scripts/bench_optimizers.py --section
+    layout``; such ratios move by tens of percent from run to run on a shared machine).
 
     Each iteration evaluates the gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded
@@ -68,21 +70,25 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     lr = non_negative("adam", "lr", p["lr"], positive=True)
     iters = positive_int("adam", "iters", p["iters"])
     objective, _ = field_objective(graph, SOLVER_FORM)
+    if graph.n_free == 0:  # nothing to step: converged at the start
+        return fixed_result(objective, x0)
     b, dev = x0.shape[0], x0.device
     i64 = dict(dtype=torch.int64, device=dev)
-    x = x0.detach().clone()
+    # node-major state, [n, B]: the objective's sparse product reads and writes it as it is
+    # (``gradient_t``); every other operation is entry by entry, so the layout changes no bit
+    x = x0.detach().T.clone(memory_format=torch.contiguous_format)  # a copy even where .T is contiguous (B = 1)
     exp_avg, exp_avg_sq = torch.zeros_like(x), torch.zeros_like(x)
     out_x = x.clone()
     out_g = torch.zeros(b, dtype=torch.float64, device=dev)
     out_k = torch.zeros(b, **i64)
     out_status = torch.full((b,), RUNNING, **i64)
     for k in range(iters + 1):  # loop over iterations, vectorised over seeds: fixed shapes, no host sync
-        g = objective.gradient(x)  # the energy is not needed to step: it is evaluated at the end
-        gmax = rowamax(g)
+        g = objective.gradient_t(x)  # the energy is not needed to step: it is evaluated at the end
+        gmax = g.abs().amax(dim=0).double()  # max |grad| per seed
         status = torch.where(gmax <= options.tolerance_grad, GRAD, MAX_ITER if k == iters else RUNNING)
         status = torch.where(torch.isfinite(gmax), status, NON_FINITE)  # a finite x has a finite energy
         stop = (status != RUNNING) & (out_status == RUNNING)  # stopping now: record this point
-        out_x = torch.where(stop[:, None], x, out_x)
+        out_x = torch.where(stop, x, out_x)
         out_g = torch.where(stop, gmax, out_g)
         out_k = torch.where(stop, k, out_k)
         out_status = torch.where(stop, status, out_status)
@@ -96,5 +102,6 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
         bias2_sqrt = (1 - BETA2**step) ** 0.5
         denom = (exp_avg_sq.sqrt() / bias2_sqrt).add_(EPS)
         x.addcdiv_(exp_avg, denom, value=-(lr / (1 - BETA1**step)))
+    out_x = out_x.T.contiguous()
     out_f, _ = evaluate(objective, out_x)  # each seed's energy where it stopped (rows are independent)
     return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_g, nit=out_k, nfev=out_k + 1, status=out_status)

@@ -145,6 +145,30 @@ class _FreeObjective:
 
     def gradient(self, x: torch.Tensor) -> torch.Tensor:
         """The gradient alone, bit for bit ``self(x)[1]``, for a solver that steps without the
-        energy (Adam)."""
+        energy."""
         (_, bc, bs, _, _), c, s, ac, as_ = self._node_sums(x)
         return 8.0 * (s * (ac + bc) - c * (as_ + bs))
+
+    def gradient_t(self, xt: torch.Tensor) -> torch.Tensor:
+        """The gradient in the node-major layout: ``xt [n, W]`` (column ``b`` is seed ``b``'s free
+        angles) to ``[n, W]``, bit for bit ``self.gradient(xt.T).T``.
+
+        For a solver that keeps its state node-major (Adam): the sparse product reads and writes
+        that layout, so no transposed copy is made, where :meth:`gradient` transposes ``[2W, n]``
+        to the product's ``[n, 2W]`` and back. The product's operand is the same matrix in both,
+        and everything else is entry by entry, hence the same bits.
+        """
+        parts = self._parts.get(xt.dtype)
+        if parts is None:
+            parts = self._parts[xt.dtype] = self._build(xt.dtype)
+        adjacency, bc, bs = parts[:3]
+        n, w = xt.shape
+        x4 = 4.0 * xt
+        c, s = torch.cos(x4), torch.sin(x4)
+        if self.graph.is_surface:  # [2n, W]: P over Q
+            sums = adjacency @ torch.cat([c, s], dim=0)
+            ac, as_ = sums[:n], sums[n:]
+        else:  # [n, 2W]: A c beside A s
+            sums = adjacency @ torch.cat([c, s], dim=1)
+            ac, as_ = sums[:, :w], sums[:, w:]
+        return 8.0 * (s * (ac + bc[:, None]) - c * (as_ + bs[:, None]))

@@ -4,10 +4,11 @@ neighbours, by colour classes (Gauss-Seidel) or all at once (Jacobi)."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
-from fftorch._rows import put_columns, rowamax, take_columns
+from fftorch._rows import rowamax
 from fftorch.graph import Graph
 from fftorch.graph_derived import SMOOTH_MODES
 from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluate, fixed_result, non_negative, positive_int
@@ -60,6 +61,14 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
         tol: largest angle change per sweep to stop at (default 1e-9; never below
             ``10 * finfo(dtype).eps``, i.e. about 1.2e-6 in float32, where 1e-9 is below rounding).
 
+    The working set is node-major, ``[N, W]`` with each class's nodes in consecutive rows, so a
+    class reads and writes one block of rows in place, and its neighbour sums are one sparse CSR
+    product per class (on a surface after carrying the neighbours' crosses over). The sums keep
+    ``index_add_``'s order, so the results are bit for bit those of the row-per-seed version with
+    ``index_add_`` it replaced (``tests/test_optimizers.py``), in 1.4 to 1.6 times less time per
+    sweep on the coarse duck (``python scripts/bench_optimizers.py --section layout``). No atomic
+    sum: on CUDA the same batch gives the same bits twice.
+
     How the defaults were chosen (``duck.obj``, 8 random starts, one CPU thread): Gauss-Seidel with
     ``tol=1e-9`` (``LBFGSOptions.tolerance_change``'s default) stops after 984-1828 sweeps on the
     primal graph and 2250-3493 on the dual one (2-4 s for 8 seeds), with ``max |grad|`` 2e-7 and
@@ -81,60 +90,92 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     classes = graph.smoothing_classes(p["mode"])
     eps = torch.finfo(x0.dtype).eps
     deg = torch.bincount(graph.edge_index.reshape(-1), minlength=graph.n_nodes).to(x0.dtype)  # [N]
-    guards = [(64 * eps * deg[nodes]).square() for nodes, _, _ in classes]  # [k] per class, on |z|^2
-    turns = [_class_transport(graph, nodes, src, dst, x0.dtype) for nodes, src, dst in classes]
+    # Node-major working set, the nodes of each class in consecutive rows (class after class,
+    # then the fixed nodes): row r holds node order[r]'s angle for every seed in flight, so a class
+    # reads and writes a block of rows in place. The arithmetic is entry by entry the same as on
+    # ``[W, N]`` with index_add_: the neighbour sums are sparse CSR products whose rows keep each
+    # node's neighbours in index_add_'s order (ascending node index), and the sum starts from 0.
+    order = torch.cat([nodes for nodes, _, _ in classes] + [graph.boundary.nonzero().reshape(-1)])
+    row = torch.empty_like(order)
+    row[order] = torch.arange(order.numel(), device=order.device)
+    blocks = []
+    top = 0
+    for nodes, src, dst in classes:
+        k = nodes.numel()
+        blocks.append((top, top + k, _class_sums(graph, nodes, src, dst, row[src], x0.dtype), (64 * eps * deg[nodes]).square()[:, None]))
+        top += k
     out = Outputs(x0)
     seeds = torch.arange(x0.shape[0], device=x0.device)
-    theta = to_full(x0.detach())  # [W, N] the working set
-    c, s = torch.cos(4 * theta), torch.sin(4 * theta)  # [W, N]
+    theta = to_full(x0.detach()).T[order].contiguous()  # [N, W] in class order
+    cs = torch.cat([torch.cos(4 * theta), torch.sin(4 * theta)], dim=1)  # [N, 2W]: cos 4theta | sin 4theta
+    free_rows = row[graph.free_index]
     nit = 0
-    free = graph.free_index
     while seeds.numel():
         nit += 1
-        change = torch.zeros(seeds.numel(), dtype=x0.dtype, device=x0.device)
-        for (nodes, src, dst), guard, turn in zip(classes, guards, turns):  # loop over colour classes
-            w, k = theta.shape[0], nodes.numel()
-            cj, sj = take_columns(c, src), take_columns(s, src)
-            if turn is not None:  # a surface: the neighbours' crosses carried over, exp(4i (theta_j + rho_ij))
-                cj, sj = cj * turn[0] - sj * turn[1], sj * turn[0] + cj * turn[1]
-            zc = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, cj)  # [W, k]
-            zs = torch.zeros(w, k, dtype=theta.dtype, device=theta.device).index_add_(1, dst, sj)
-            # z rotated by the old angle: w = z exp(-4i theta_i); its argument / 4 is the step in
-            # (-pi/4, pi/4], and Im w = sum_j sin(4 theta_j - 4 theta_i) = -grad_i / 8
-            ci, si = take_columns(c, nodes), take_columns(s, nodes)
+        w = theta.shape[1]
+        change = torch.zeros(w, dtype=x0.dtype, device=x0.device)
+        for a, b, sums, guard in blocks:  # loop over colour classes
+            z = sums(cs, w)  # [k, 2W]: sum_j exp(4i theta_j) over each node's neighbours
+            zc, zs = z[:, :w], z[:, w:]
+            # z rotated by the old angle, z exp(-4i theta_i) = re + i im: its argument / 4 is the
+            # step in (-pi/4, pi/4], and Im = sum_j sin(4 theta_j - 4 theta_i) = -grad_i / 8
+            ci, si = cs[a:b, :w], cs[a:b, w:]
             re, im = zc * ci + zs * si, zs * ci - zc * si
             step = _atan2(im, re) / 4
-            step = torch.where(zc * zc + zs * zs > guard, step, torch.zeros_like(step))
-            new = take_columns(theta, nodes) + step
-            put_columns(theta, nodes, new)
-            put_columns(c, nodes, torch.cos(4 * new))
-            put_columns(s, nodes, torch.sin(4 * new))
-            change = torch.maximum(change, step.abs().amax(dim=1))
+            step = torch.where(zc * zc + zs * zs > guard, step, 0.0)
+            new = theta[a:b] + step
+            theta[a:b] = new
+            new4 = 4 * new
+            cs[a:b, :w] = torch.cos(new4)
+            cs[a:b, w:] = torch.sin(new4)
+            change = torch.maximum(change, step.abs().amax(dim=0))
         done = change <= tol
         last = nit >= iters
         if last or bool(done.any()):
             fin = torch.ones_like(done) if last else done
             idx = torch.nonzero(fin).reshape(-1)
-            x = take_columns(theta[idx], free)
+            x = theta.index_select(0, free_rows).index_select(1, idx).T.contiguous()  # [k, n]
             f, g = evaluate(objective, x)
             status = torch.where(done[idx], CHANGE, MAX_ITER)
             status = torch.where(torch.isfinite(f) & torch.isfinite(rowamax(g)), status, NON_FINITE)
             k = torch.full_like(idx, nit)
             out.write(seeds[idx], x, f, rowamax(g), k, k + 1, status)
             keep = torch.nonzero(~fin).reshape(-1)
-            seeds, theta, c, s = seeds[keep], theta[keep], c[keep], s[keep]
+            seeds, theta, cs = seeds[keep], theta.index_select(1, keep), cs.index_select(1, torch.cat([keep, keep + w]))
     return out.result()
 
 
-def _class_transport(graph, nodes, src, dst, dtype):
-    """On a surface, ``(cos 4 rho_ij, sin 4 rho_ij)`` ``[m]`` for the class's directed edges
-    ``j = src -> i = nodes[dst]`` (``rho_ji = -rho_ij``); None on a planar graph."""
-    if not graph.is_surface:
-        return None
+def _class_sums(graph, nodes, src, dst, rows, dtype):
+    """The neighbour sums of one class: ``sums(cs [N, 2W], W) -> [k, 2W]``, the real and imaginary
+    parts of ``z_i = sum_j exp(4i theta_j)`` over the neighbours ``j = src`` of each of the
+    class's ``k`` nodes ``i = nodes[dst]`` (sorted by ``dst``, then by ``src``), read from the
+    rows ``rows`` (``src``'s rows) of the working set ``cs``.
+
+    On a planar graph one sparse product, ``[k, N]`` of ones, with each row's entries in
+    ``src``'s order: index_add_'s order, from 0, so the same sums bit for bit. On a surface the
+    neighbours' crosses are carried over first, ``exp(4i (theta_j + rho_ij))`` (``rho_ji =
+    -rho_ij``), then summed in the same order by a product over the class's directed edges.
+    """
+    k, m, dev = nodes.numel(), src.numel(), src.device
+    crow = torch.cat([dst.new_zeros(1), torch.bincount(dst, minlength=k).cumsum(0)])
+    ones = torch.ones(m, dtype=dtype, device=dev)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        if not graph.is_surface:
+            adjacency = torch.sparse_csr_tensor(crow, rows, ones, (k, graph.n_nodes))
+            return lambda cs, w: adjacency @ cs
+        incidence = torch.sparse_csr_tensor(crow, torch.arange(m, device=dev), ones, (k, m))
     i = nodes[dst]
     rho = graph.transport[graph.edge_ids(i, src)].to(torch.float64)
     rho = torch.where(i < src, rho, -rho)
-    return torch.cos(4.0 * rho).to(dtype), torch.sin(4.0 * rho).to(dtype)
+    tc, ts = torch.cos(4.0 * rho).to(dtype)[:, None], torch.sin(4.0 * rho).to(dtype)[:, None]
+
+    def sums(cs, w):
+        nbr = cs.index_select(0, rows)  # [m, 2W]
+        cj, sj = nbr[:, :w], nbr[:, w:]
+        return incidence @ torch.cat([cj * tc - sj * ts, sj * tc + cj * ts], dim=1)
+
+    return sums
 
 
 def _atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
