@@ -2,8 +2,9 @@
 # The device check a session lent a GPU runs as one call (the `device` tool's `run`):
 #   bash scripts/gpu_session.sh            (OUT: the folder the results go to; default results/gpu)
 # 1. the card and the package (installed without dependencies: the machine's torch is used);
-# 2. the CUDA tests (pytest -m cuda): the CUDA path against the CPU, and what the README states
-#    holds on a GPU (tests/test_schedule.py::test_what_holds_on_cuda);
+# 2. the CUDA tests (pytest -m cuda: every test that runs on CUDA, marked in tests/conftest.py):
+#    the CUDA path against the CPU, and what the README states holds on a GPU
+#    (tests/test_schedule.py::test_what_holds_on_cuda, tests/test_optimizers.py::test_repeats_bitwise_on_cuda);
 # 3. scripts/bench_gpu.py on the 10k- and 50k-node ducks, both schedules at B = 1024, then the
 #    README's goal row (50k nodes, B = 4096, float64 and float32), each step time-boxed so that
 #    the whole call stays inside one command's 10 minutes. Record the card and the tables in the
