@@ -255,16 +255,25 @@ def test_adam_stacking_is_exact_and_converged_seeds_freeze():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("name,params", [("adam", {"iters": 100}), ("smooth", {"iters": 100})])
-def test_repeats_bitwise_on_cuda(name, params):
-    """Adam's objective (the per-node form) and smoothing's class sums are sparse products, with no
-    atomic sum: on CUDA the same batch gives bitwise the same run twice (the README's statement),
-    and a seed alone agrees within rounding."""
-    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual").to("cuda")
+@pytest.mark.parametrize("mesh,kind", [("duck_coarse", "dual"), ("torus_coarse", "primal")])
+def test_repeats_bitwise_on_cuda(name, params, mesh, kind):
+    """Adam's objective (the per-node form, its constants summed on the CPU) and smoothing's
+    class sums are sparse products, with no atomic sum: on CUDA the same batch gives bitwise the
+    same run twice (the README's statement; smoothing's ``grad_norm`` is the edge form's, whose
+    gradient scatters, so within rounding), and it agrees with the CPU and with a seed alone
+    within rounding."""
+    g = fftorch.build_graph(fftorch.load_mesh(mesh), kind)
     x0 = fftorch.initial_field(g, "random", range(8))[:, g.free_index]
-    first = OPTIMIZERS[name](g, x0, None, **params)
-    assert_same_rows(first, OPTIMIZERS[name](g, x0, None, **params), slice(None), slice(None))
-    alone = OPTIMIZERS[name](g, x0[3:4], None, **params)
+    gpu, x0_gpu = g.to("cuda"), x0.to("cuda")
+    first = OPTIMIZERS[name](gpu, x0_gpu, None, **params)
+    again = OPTIMIZERS[name](gpu, x0_gpu, None, **params)
+    for field in ("x", "fun", "nit", "nfev", "status") + (("grad_norm",) if name == "adam" else ()):
+        assert torch.equal(getattr(first, field), getattr(again, field)), field
+    assert torch.allclose(first.grad_norm, again.grad_norm, rtol=1e-10, atol=1e-12)
+    alone = OPTIMIZERS[name](gpu, x0_gpu[3:4], None, **params)
     assert torch.allclose(alone.x, first.x[3:4], rtol=0, atol=1e-8)
+    cpu = OPTIMIZERS[name](g, x0, None, **params)
+    assert torch.allclose(first.x.cpu(), cpu.x, rtol=0, atol=1e-8) and torch.allclose(first.fun.cpu(), cpu.fun, rtol=1e-10)
 
 
 # -- smooth ---------------------------------------------------------------------------------------
@@ -311,7 +320,7 @@ def test_colouring_is_proper_and_cached():
             assert sorted(torch.cat([c[0] for c in classes]).tolist()) == g.free_index.tolist()
 
 
-def column_sweeps(g, x0, sweeps):
+def column_sweeps(g, x0, sweeps, mode="gauss-seidel"):
     """Smoothing sweeps on the row-per-seed layout ``[W, N]`` with ``index_add_`` into each class:
     the vectorised formulation the node-major solver replaced, kept here as its reference."""
     from fftorch.solvers.smooth import _atan2
@@ -320,7 +329,7 @@ def column_sweeps(g, x0, sweeps):
     c, s = torch.cos(4 * theta), torch.sin(4 * theta)
     deg = torch.bincount(g.edge_index.reshape(-1), minlength=g.n_nodes).to(x0.dtype)
     for _ in range(sweeps):
-        for nodes, src, dst in g.smoothing_classes():
+        for nodes, src, dst in g.smoothing_classes(mode):
             cj, sj = c[:, src], s[:, src]
             if g.is_surface:
                 i = nodes[dst]
@@ -340,14 +349,15 @@ def column_sweeps(g, x0, sweeps):
 
 @pytest.mark.parametrize("name,kind", [("duck_coarse", "primal"), ("duck_coarse", "dual"), ("torus_coarse", "primal"), ("bumps_coarse", "dual")])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_smooth_sums_in_index_add_order_bitwise(name, kind, dtype):
+@pytest.mark.parametrize("mode", ["gauss-seidel", "jacobi"])
+def test_smooth_sums_in_index_add_order_bitwise(name, kind, dtype, mode):
     """The node-major sweep (class blocks of rows, CSR sums) gives the bits of the row-per-seed
-    sweep with ``index_add_`` into each class, on planar graphs and surfaces."""
+    sweep with ``index_add_`` into each class, on planar graphs and surfaces, in both modes."""
     g = fftorch.build_graph(fftorch.load_mesh(name), kind).to(dtype=dtype)
     x0 = fftorch.initial_field(g, "random", range(5))[:, g.free_index].to(dtype)
-    r = OPTIMIZERS["smooth"](g, x0, None, iters=6, tol=0.0)
+    r = OPTIMIZERS["smooth"](g, x0, None, mode=mode, iters=6, tol=0.0)
     assert r.status_names() == ["max_iter"] * 5
-    assert torch.equal(r.x, column_sweeps(g, x0, 6))
+    assert torch.equal(r.x, column_sweeps(g, x0, 6, mode))
 
 
 def test_smooth_gauss_seidel_never_raises_the_energy():

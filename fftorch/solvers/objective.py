@@ -110,12 +110,17 @@ class _FreeObjective:
             adjacency = adjacency_csr(ff_edges, n, dtype)
             ends = ((i[fb], phi[j[fb]]), (j[bf], phi[i[bf]]))
             fixed_pairs = phi[i[bb]] - phi[j[bb]]
-        # sums over each free node's fixed neighbours, in float64, then in the field's dtype
-        bc = torch.zeros(n, dtype=torch.float64, device=i.device)
-        bs = torch.zeros(n, dtype=torch.float64, device=i.device)
-        for a, phase in ends:  # (free end, fixed end): two edge sets
-            bc.index_add_(0, local[a], torch.cos(4.0 * phase))
-            bs.index_add_(0, local[a], torch.sin(4.0 * phase))
+        # sums over each free node's fixed neighbours, in float64, then in the field's dtype. They
+        # are made on the CPU, in edge order (both edge sets, one after the other): index_add_ adds
+        # atomically on CUDA, in an order that could change from one build to the next, and with
+        # it the last bits of a run. Off the CPU that is two copies to the host, at set-up.
+        index = torch.cat([local[a] for a, _ in ends])  # (free end, fixed end): two edge sets
+        phase = torch.cat([p for _, p in ends])
+        trig = torch.stack([torch.cos(4.0 * phase), torch.sin(4.0 * phase)])
+        if index.device.type != "cpu":
+            index, trig = index.cpu(), trig.cpu()
+        bc = torch.zeros(n, dtype=torch.float64).index_add_(0, index, trig[0]).to(i.device)
+        bs = torch.zeros(n, dtype=torch.float64).index_add_(0, index, trig[1]).to(i.device)
         const = float(2.0 * (1.0 - torch.cos(4.0 * fixed_pairs)).sum()) if bool(bb.any()) else 0.0
         k = torch.zeros(n, dtype=torch.float64, device=i.device)  # free neighbours + 2 fixed ones
         for ends, weight in ((local[i[ff]], 1.0), (local[j[ff]], 1.0), (local[i[fb]], 2.0), (local[j[bf]], 2.0)):

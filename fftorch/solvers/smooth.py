@@ -66,8 +66,10 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     product per class (on a surface after carrying the neighbours' crosses over). The sums keep
     ``index_add_``'s order, so the results are bit for bit those of the row-per-seed version with
     ``index_add_`` it replaced (``tests/test_optimizers.py``), in 1.4 to 1.6 times less time per
-    sweep on the coarse duck (``python scripts/bench_optimizers.py --section layout``). No atomic
-    sum: on CUDA the same batch gives the same bits twice.
+    sweep on the coarse duck (``python scripts/bench_optimizers.py --section layout``). The sweeps
+    have no atomic sum, so on CUDA the same batch should give the same ``x``, ``fun``, ``nit`` and
+    ``status`` twice; ``grad_norm`` comes from the edge form's gradient, which scatters with
+    ``index_add_``, and may move in its last bits there.
 
     How the defaults were chosen (``duck.obj``, 8 random starts, one CPU thread): Gauss-Seidel with
     ``tol=1e-9`` (``LBFGSOptions.tolerance_change``'s default) stops after 984-1828 sweeps on the
@@ -151,10 +153,13 @@ def _class_sums(graph, nodes, src, dst, rows, dtype):
     class's ``k`` nodes ``i = nodes[dst]`` (sorted by ``dst``, then by ``src``), read from the
     rows ``rows`` (``src``'s rows) of the working set ``cs``.
 
-    On a planar graph one sparse product, ``[k, N]`` of ones, with each row's entries in
-    ``src``'s order: index_add_'s order, from 0, so the same sums bit for bit. On a surface the
-    neighbours' crosses are carried over first, ``exp(4i (theta_j + rho_ij))`` (``rho_ji =
-    -rho_ij``), then summed in the same order by a product over the class's directed edges.
+    On a planar graph one sparse product, ``[k, N]`` of ones. On the CPU each row keeps its
+    entries in ``src``'s order, index_add_'s order (the CPU product adds them as stored, from 0):
+    the same sums bit for bit, though the rows' columns are then not sorted, which
+    ``check_invariants`` would refuse. Elsewhere the columns are sorted, as cuSPARSE expects. On a
+    surface the neighbours' crosses are carried over first, ``exp(4i (theta_j + rho_ij))``
+    (``rho_ji = -rho_ij``), then summed in ``src``'s order by a product over the class's directed
+    edges (sorted columns on every device).
     """
     k, m, dev = nodes.numel(), src.numel(), src.device
     crow = torch.cat([dst.new_zeros(1), torch.bincount(dst, minlength=k).cumsum(0)])
@@ -162,6 +167,8 @@ def _class_sums(graph, nodes, src, dst, rows, dtype):
     with warnings.catch_warnings():  # "sparse CSR support is in beta"
         warnings.simplefilter("ignore", UserWarning)
         if not graph.is_surface:
+            if dev.type != "cpu":  # cuSPARSE expects each row's columns sorted (the order is not claimed there)
+                rows = rows[torch.argsort(dst * graph.n_nodes + rows)]
             adjacency = torch.sparse_csr_tensor(crow, rows, ones, (k, graph.n_nodes))
             return lambda cs, w: adjacency @ cs
         incidence = torch.sparse_csr_tensor(crow, torch.arange(m, device=dev), ones, (k, m))
