@@ -35,8 +35,8 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     Against the edge form with advanced indexing and the energy at every step that Adam used
     first, a step took 2.6 times less time on the coarse duck's primal graph and 1.4 times less on
     its dual (``git show fda361c:scripts/bench_optimizers.py``, section ``solvers``), and the
-    node-major layout took 1.1 times less again (``python scripts/bench_optimizers.py --section
-    layout``; such ratios move by tens of percent from run to run on a shared machine).
+    node-major layout took 1.1 to 1.3 times less again (``python scripts/bench_optimizers.py
+    --section layout``; such ratios move by tens of percent from run to run on a shared machine).
 
     Each iteration evaluates the gradient at the current point, stops the seeds whose
     ``max |grad| <= options.tolerance_grad`` (status ``converged_grad``: their ``x`` is recorded

@@ -65,7 +65,7 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     class reads and writes one block of rows in place, and its neighbour sums are one sparse CSR
     product per class (on a surface after carrying the neighbours' crosses over). The sums keep
     ``index_add_``'s order, so the results are bit for bit those of the row-per-seed version with
-    ``index_add_`` it replaced (``tests/test_optimizers.py``), in 1.4 to 1.6 times less time per
+    ``index_add_`` it replaced (``tests/test_optimizers.py``), in 1.3 to 1.6 times less time per
     sweep on the coarse duck (``python scripts/bench_optimizers.py --section layout``). The sweeps
     have no atomic sum, so on CUDA the same batch should give the same ``x``, ``fun``, ``nit`` and
     ``status`` twice; ``grad_norm`` comes from the edge form's gradient, which scatters with
