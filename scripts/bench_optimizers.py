@@ -116,16 +116,15 @@ def indexing():
 
 
 def revision_solver(name: str, rev: str):
-    """The solver function ``name`` from its module at git revision ``rev`` (``git show``), run
-    against the current package."""
-    stem = {"adam": "adam", "smooth": "smooth"}[name]
+    """The solver function ``name`` from its module ``fftorch/solvers/{name}.py`` at git revision
+    ``rev`` (``git show``), run against the current package."""
     try:
-        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:fftorch/solvers/{stem}.py"], capture_output=True, text=True, check=True).stdout
+        source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:fftorch/solvers/{name}.py"], capture_output=True, text=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError) as e:
-        sys.exit(f"bench_optimizers.py: cannot read fftorch/solvers/{stem}.py at {rev} (a git clone is needed): {e}")
-    spec = importlib.util.spec_from_loader(f"baseline_{stem}", loader=None)
+        sys.exit(f"bench_optimizers.py: cannot read fftorch/solvers/{name}.py at {rev} (a git clone is needed): {e}")
+    spec = importlib.util.spec_from_loader(f"baseline_{name}", loader=None)
     module = importlib.util.module_from_spec(spec)
-    exec(compile(source, f"{rev}:fftorch/solvers/{stem}.py", "exec"), module.__dict__)
+    exec(compile(source, f"{rev}:fftorch/solvers/{name}.py", "exec"), module.__dict__)
     return getattr(module, name)
 
 

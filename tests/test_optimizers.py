@@ -25,8 +25,8 @@ from _meshes import annulus, disk, duck_files, fan, grid
 OPTIMIZERS = {name: s.fn for name, s in SOLVERS.items() if s.seeded}
 DEFAULTS = {name: SOLVERS[name].defaults for name in OPTIMIZERS}
 NAMES = ["gd", "adam", "smooth", "newton", "scipy-lbfgsb", "lbfgs"]
-#: short budgets for tests that only need a few steps of each
-SHORT = {"gd": {}, "lbfgs": {}, "adam": {"iters": 50}, "smooth": {"iters": 50}, "newton": {"max_iter": 5}, "scipy-lbfgsb": {}}
+#: shorter budgets for tests that run every optimiser
+BUDGETS = {"gd": {}, "lbfgs": {}, "adam": {"iters": 200}, "smooth": {"iters": 200}, "newton": {"max_iter": 15}, "scipy-lbfgsb": {}}
 PER_SEED = [("gd", {}), ("adam", {"iters": 300}), ("smooth", {}), ("smooth", {"mode": "jacobi", "iters": 300}), ("newton", {})]
 MESHES = {"disk": lambda: disk(5), "annulus": lambda: annulus(4), "grid": lambda: grid(4, 4)}
 
@@ -87,12 +87,11 @@ def test_real_mesh_every_optimizer(path):
     """A real duck (shipped duck_coarse; ../shared's duck.obj where present), both graphs, reduced
     budgets: every optimiser descends and keeps the boundary."""
     mesh = fftorch.load_mesh(path)
-    budgets = {"gd": {}, "lbfgs": {}, "adam": {"iters": 200}, "smooth": {"iters": 200}, "newton": {"max_iter": 15}, "scipy-lbfgsb": {}}
     for kind in ("primal", "dual"):
         g, objective, to_full, x0 = problem(mesh, kind, seeds=[0, 1])
         for name in NAMES:
             options = LBFGSOptions(max_iter=40) if name in ("gd", "lbfgs", "scipy-lbfgsb") else LBFGSOptions()
-            check_result(g, objective, to_full, x0, OPTIMIZERS[name](g, x0, options, **budgets[name]))
+            check_result(g, objective, to_full, x0, OPTIMIZERS[name](g, x0, options, **BUDGETS[name]))
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -101,8 +100,8 @@ def test_solvers_leave_the_start_untouched(name):
     transposed ``[1, n]`` is already contiguous, so ``.contiguous()`` would alias it) stays as it was."""
     g, _, _, x0 = problem(disk(4), "dual", seeds=range(3))
     before = x0.clone()
-    OPTIMIZERS[name](g, x0[1:2], None, **SHORT[name])
-    OPTIMIZERS[name](g, x0, None, **SHORT[name])
+    OPTIMIZERS[name](g, x0[1:2], None, **BUDGETS[name])
+    OPTIMIZERS[name](g, x0, None, **BUDGETS[name])
     assert torch.equal(x0, before)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from fftorch._rows import rowamax
 from fftorch.graph import Graph
 from fftorch.solvers._common import check_inputs, check_params, evaluate, fixed_result, non_negative, positive_int
 from fftorch.solvers.base import GRAD, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
@@ -84,7 +85,7 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     out_status = torch.full((b,), RUNNING, **i64)
     for k in range(iters + 1):  # loop over iterations, vectorised over seeds: fixed shapes, no host sync
         g = objective.gradient_t(x)  # the energy is not needed to step: it is evaluated at the end
-        gmax = g.abs().amax(dim=0).double()  # max |grad| per seed
+        gmax = rowamax(g.T)  # max |grad| per seed
         status = torch.where(gmax <= options.tolerance_grad, GRAD, MAX_ITER if k == iters else RUNNING)
         status = torch.where(torch.isfinite(gmax), status, NON_FINITE)  # a finite x has a finite energy
         stop = (status != RUNNING) & (out_status == RUNNING)  # stopping now: record this point

@@ -127,11 +127,16 @@ class _FreeObjective:
             k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
         return adjacency, bc.to(dtype), bs.to(dtype), k.to(dtype), const
 
+    def _constants(self, dtype: torch.dtype):
+        """``(adjacency, b_c, b_s, k, const)`` in ``dtype``, built on first use."""
+        parts = self._parts.get(dtype)
+        if parts is None:
+            parts = self._parts[dtype] = self._build(dtype)
+        return parts
+
     def _node_sums(self, x: torch.Tensor):
         """``(parts, c, s, A c, A s)`` at ``x [W, n]`` (a surface: the connection's ``P, Q``)."""
-        parts = self._parts.get(x.dtype)
-        if parts is None:
-            parts = self._parts[x.dtype] = self._build(x.dtype)
+        parts = self._constants(x.dtype)
         adjacency = parts[0]
         w = x.shape[0]
         x4 = 4.0 * x
@@ -163,10 +168,7 @@ class _FreeObjective:
         to the product's ``[n, 2W]`` and back. The product's operand is the same matrix in both,
         and everything else is entry by entry, hence the same bits.
         """
-        parts = self._parts.get(xt.dtype)
-        if parts is None:
-            parts = self._parts[xt.dtype] = self._build(xt.dtype)
-        adjacency, bc, bs = parts[:3]
+        adjacency, bc, bs = self._constants(xt.dtype)[:3]
         n, w = xt.shape
         x4 = 4.0 * xt
         c, s = torch.cos(x4), torch.sin(x4)
