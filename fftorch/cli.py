@@ -82,7 +82,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default="auto",
-        help="lbfgs and gd: auto (the native C backend on the CPU when it is available, see 'fftorch native status'; else "
+        help="lbfgs, gd, adam, smooth and newton: auto (the native C backend on the CPU when it is available, see 'fftorch native status'; else "
         "torch; default), torch (fftorch.lbfgs), native (an error if it cannot run: not built, CUDA, float16)",
     )
     s.add_argument("--threads", type=_pos_int, default=None, help="native backend: CPU threads over seeds (default: torch's; results do not depend on it)")
@@ -183,7 +183,7 @@ def _add_backend_arg(p) -> None:
         "--backend",
         choices=BACKENDS,
         default="auto",
-        help="L-BFGS backend of the lbfgs and gd runs: auto (the native C backend on the CPU where it runs, else torch; default), "
+        help="backend of the lbfgs, gd, adam, smooth and newton runs: auto (the native C backend on the CPU where it runs, else torch; default), "
         "torch, native (an error if it cannot run). Each row records the backend it used; a folder may be resumed with another",
     )
 

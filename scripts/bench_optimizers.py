@@ -1,8 +1,9 @@
 """The torch path's other optimisers (Adam, smoothing, Newton, SciPy's L-BFGS-B) against their
-previous kernels, side by side in one run, and the column gathers behind the difference.
+previous kernels, side by side in one run, the column gathers behind the difference, and Adam,
+smoothing and Newton on the native backend against the torch path.
 
-    python scripts/bench_optimizers.py [--section columns,solvers,layout] [--mesh duck_coarse] [--seeds 32]
-        [--repeats 3] [--baseline REV]
+    python scripts/bench_optimizers.py [--section columns,solvers,layout,native] [--mesh duck_coarse]
+        [--seeds 32] [--repeats 3] [--baseline REV]
 
 ``columns``: one column gather ``x[:, index]`` and one column write ``x[:, index] = v`` of the
 shapes a smoothing sweep or an edge energy makes, by advanced indexing, ``index_select``,
@@ -22,7 +23,13 @@ gradient, smoothing's class blocks of rows and CSR sums), against their own modu
 revision ``--baseline`` (default ``fda361c``, the last with the row-per-seed layout), loaded from
 ``git show`` into the current package for the run, the same budgets.
 
-Both variants give bitwise the same results (checked here). Shown: microseconds per energy
+``native``: Adam, smoothing and Newton with their default parameters (the full runs the
+``optimizers`` study makes), on the torch path (``SOLVERS[name].fn``) and on the native C backend
+(``SOLVERS[name].native``), alternating; their agreement is shown instead of a bitwise check (the
+two differ by rounding): the seeds with the same status and step count, with the same singularity
+count, the largest angle difference and the largest relative energy difference.
+
+The variants of ``solvers`` and ``layout`` give bitwise the same results (checked here). Shown: microseconds per energy
 evaluation (per sweep for smoothing; Newton's include its CG Hessian products), the best of
 ``--repeats`` runs that alternate between the variants, and their ratio. Float64, the CPU's threads
 as torch sets them.
@@ -42,6 +49,7 @@ import torch
 
 import fftorch
 from fftorch.data import resolve_mesh_path
+from fftorch.solvers.objective import field_objective
 from fftorch.solvers.registry import SOLVERS
 from bench_objective import best_ms
 
@@ -157,21 +165,48 @@ def section_compare(args, section: str) -> None:
             print(f"| {kind} | {g.n_free} | {name} | {budget} | {evals} | {us['before']:.1f} | {us['current']:.1f} | {us['before'] / us['current']:.2f} | {'bitwise' if same else 'NO'} |")
 
 
+def section_native(args) -> None:
+    mesh = fftorch.load_mesh(resolve_mesh_path(args.mesh))
+    print(f"{args.mesh}, {args.seeds} seeds, default parameters, float64, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print("| graph | free nodes | optimiser | evaluations | torch path s (us per evaluation) | native s (us per evaluation) | torch / native | same status and steps | same singularity count | max angle difference | max relative energy difference |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for kind in ("primal", "dual"):
+        g = fftorch.build_graph(mesh, kind)
+        x0 = fftorch.initial_field(g, "random", range(args.seeds))[:, g.free_index]
+        _, to_full = field_objective(g)
+        for name in ("adam", "smooth", "newton"):
+            best, results = {}, {}
+            for _ in range(args.repeats):  # alternate the backends
+                for variant, run in (("torch", SOLVERS[name].fn), ("native", SOLVERS[name].native)):
+                    t = time.perf_counter()
+                    results[variant] = run(g, x0, None)
+                    best[variant] = min(best.get(variant, float("inf")), time.perf_counter() - t)
+            a, b = results["torch"], results["native"]
+            same = int(((a.status == b.status) & (a.nit == b.nit)).sum())
+            us = {v: 1e6 * best[v] / int(results[v].nfev.sum()) for v in best}
+            cells = [f"{best[v]:.2f} ({us[v]:.1f})" for v in ("torch", "native")]
+            de = float(((a.fun - b.fun).abs() / a.fun).max())
+            topo = int((fftorch.singularities(to_full(a.x), g).count == fftorch.singularities(to_full(b.x), g).count).sum())
+            print(f"| {kind} | {g.n_free} | {name} | {int(b.nfev.sum())} | {cells[0]} | {cells[1]} | {best['torch'] / best['native']:.2f} | {same} of {args.seeds} | {topo} of {args.seeds} | {float((a.x - b.x).abs().max()):.1e} | {de:.1e} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--section", default="columns,solvers,layout")
+    ap.add_argument("--section", default="columns,solvers,layout,native")
     ap.add_argument("--mesh", default="duck_coarse")
     ap.add_argument("--seeds", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline", default="fda361c", help="git revision of the layout section's baseline (default fda361c)")
     args = ap.parse_args()
     sections = args.section.split(",")
-    unknown = [s for s in sections if s not in ("columns", "solvers", "layout")]
+    unknown = [s for s in sections if s not in ("columns", "solvers", "layout", "native")]
     if unknown:
-        ap.error(f"unknown section {unknown[0]!r} (columns, solvers, layout)")
+        ap.error(f"unknown section {unknown[0]!r} (columns, solvers, layout, native)")
     for section in sections:
         if section == "columns":
             section_columns(args)
+        elif section == "native":
+            section_native(args)
         else:
             section_compare(args, section)
         print()

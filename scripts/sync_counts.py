@@ -3,7 +3,8 @@ measure), counted on the CPU with fftorch.solvers._sync.OpCounter.
 
     python scripts/sync_counts.py [--mesh duck_coarse] [--graph dual] [--batches 4,16]
 
-The torch path throughout (lbfgs and gd with backend torch, on the CPU's compacted schedule and on
+The torch path throughout (backend torch: the native backend would run lbfgs, gd, adam, smooth and
+newton on the CPU; the CPU's compacted schedule and
 the fixed-shape one a GPU runs, `schedule="masked"`). A solver is GPU-ready by this measure when it makes at most one sync per iteration and its ops
 per iteration do not grow with B. Iterations are the largest per-seed count (the loop's length).
 """
@@ -41,9 +42,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for name, params in SOLVERS:
         for b in batches:
-            kw = {"backend": "torch"} if name in ("lbfgs", "gd") else {}
             with OpCounter() as c:
-                r = fftorch.solve(g, name, "random", seeds=range(b), options=LBFGSOptions(max_iter=30), **kw, **params)
+                r = fftorch.solve(g, name, "random", seeds=range(b), options=LBFGSOptions(max_iter=30), backend="torch", **params)
             it = max(int(r.iterations.max()), 1)
             top = ", ".join(f"{k} {v}" for k, v in c.syncs.most_common(3))
             label = f"{name} ({params['schedule']})" if "schedule" in params else name

@@ -377,7 +377,7 @@ def test_solve_backends():
     assert torch.equal(solve(g, "lbfgs", "random", range(3), options, backend="native", threads=1).theta, nat.theta)
     with pytest.raises(ValueError, match='Invalid backend "gpu"'):
         solve(g, backend="gpu")
-    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" only'):
+    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" or "adam" or "smooth" or "newton" only'):
         solve(g, "dedicated", backend="native")
     with pytest.raises(ValueError, match='backend "native" supports float64 and float32'):
         solve(g.to(dtype=torch.float16), "lbfgs", "random", [0], backend="native")
@@ -850,3 +850,363 @@ def test_gd_runs_natively():
     assert torch.equal(nat.theta[:, g.free_index], direct.x)
     assert nat.status == tor.status and torch.equal(nat.iterations, tor.iterations) and torch.equal(nat.evaluations, tor.evaluations)
     assert (nat.theta - tor.theta).abs().max() < 1e-10
+
+
+def assert_refused_alike(g, name, bads):
+    """The native function refuses what the torch one refuses, with the same exception and words:
+    called directly (its own checks: parameters, options, x0) and through solve."""
+    from fftorch.solvers.registry import SOLVERS
+
+    x0 = fftorch.initial_field(g, "random", range(2))[:, g.free_index]
+    cases = [(x0, None, bad) for bad in bads] + [(x0, "fast", {}), (x0[:, :-1], None, {}), (x0[:, :, None], None, {})]
+    for x, options, bad in cases:
+        with pytest.raises((ValueError, TypeError)) as native_error:
+            SOLVERS[name].native(g, x, options, **bad)
+        with pytest.raises((ValueError, TypeError)) as torch_error:
+            SOLVERS[name].fn(g, x, options, **bad)
+        assert (type(native_error.value), str(native_error.value)) == (type(torch_error.value), str(torch_error.value)), (name, bad)
+    for bad in bads:
+        with pytest.raises(ValueError) as native_error:
+            solve(g, name, "random", range(2), backend="native", **bad)
+        with pytest.raises(ValueError) as torch_error:
+            solve(g, name, "random", range(2), backend="torch", **bad)
+        assert str(native_error.value) == str(torch_error.value)
+
+
+# -- Adam ---------------------------------------------------------------------------------------------
+from fftorch.solvers.adam import adam as torch_adam  # noqa: E402
+
+
+@pytest.mark.parametrize("name,kind", MESH_KINDS + SURFACE_KINDS[:2])
+def test_adam_follows_the_torch_path(name, kind):
+    """Native Adam against fftorch.solvers.adam on the same starts: the same steps and statuses,
+    iterates within 1e-10 and energies within 1e-12 after 60 steps (the gradients differ by
+    rounding only)."""
+    g, _, _, x0 = problem(name, kind, range(4))
+    ours = _native.adam_field(g, x0, iters=60)
+    ref = torch_adam(g, x0, iters=60)
+    assert_same_counters(ours, ref)
+    assert ours.status_names() == ["max_iter"] * 4 and ours.nit.tolist() == [60] * 4 and ours.nfev.tolist() == [61] * 4
+    assert (ours.x - ref.x).abs().max() < 1e-10
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-12
+    assert torch.allclose(ours.grad_norm, ref.grad_norm, rtol=1e-8, atol=0)
+    moved = (ours.x - x0).abs().amax(1)
+    assert (moved > 0.1).all()  # it stepped: 60 steps of up to lr = 0.01 each
+
+
+def test_adam_is_torch_optim_adam_on_the_native_gradient():
+    """An independent check of the step: torch.optim.Adam fed the native gradient
+    (energy_and_grad_free, the gradient native Adam steps on) takes the same steps, to the rounding
+    of its own elementwise arithmetic."""
+    g, _, _, x0 = problem("rocker_coarse", "dual", range(3))
+    p = torch.nn.Parameter(x0.clone())
+    opt = torch.optim.Adam([p], lr=0.02)
+    for _ in range(25):
+        _, grad = _native.energy_and_grad_free(g, p.detach())
+        p.grad = grad
+        opt.step()
+    ours = _native.adam_field(g, x0, iters=25, lr=0.02)
+    assert (ours.x - p.detach()).abs().max() < 1e-12
+    f, grad = _native.energy_and_grad_free(g, ours.x)
+    assert torch.equal(ours.fun, f) and torch.equal(ours.grad_norm, grad.abs().amax(1))
+
+
+def test_adam_stops_per_seed_like_the_torch_path():
+    """tolerance_grad stops seeds at different steps (converged_grad, their point recorded where
+    they stopped), a NaN start stops its seed at step 0 (non_finite), the others run to iters; the
+    counters are torch's and a stopped seed's energy and max |grad| are those of its point."""
+    g, _, _, x0 = problem("duck_coarse", "primal", range(6))
+    x0 = x0.clone()
+    x0[4, 7] = float("nan")
+    tol = 4.0  # Adam hovers at max |grad| 2-11 after 400 steps here: some seeds pass below 4 on the way
+    options = LBFGSOptions(tolerance_grad=tol)
+    ours = _native.adam_field(g, x0, options, iters=400)
+    ref = torch_adam(g, x0, options, iters=400)
+    assert_same_counters(ours, ref)
+    names = ours.status_names()
+    assert names[4] == "non_finite" and ours.nit[4] == 0 and torch.isnan(ours.fun[4])
+    assert {"converged_grad", "max_iter"} <= set(names) and len(set(ours.nit.tolist())) > 2
+    ok = torch.tensor([k != 4 for k in range(6)])
+    f, grad = _native.energy_and_grad_free(g, ours.x[ok])
+    assert torch.equal(f, ours.fun[ok]) and torch.equal(grad.abs().amax(1), ours.grad_norm[ok])
+    assert ((ours.grad_norm <= tol) == (ours.status == base.GRAD)).all()
+    assert (ours.x[ok] - ref.x[ok]).abs().max() < 1e-8
+
+
+def test_adam_seed_alone_equals_seed_in_batch_on_any_thread_count():
+    g, _, _, x0 = problem("rocker_coarse", "primal", range(6))
+    batch = _native.adam_field(g, x0, iters=150)
+    for k in (0, 5):
+        assert_bitwise(_native.adam_field(g, x0[k : k + 1], iters=150), _slice(batch, k))
+    assert_bitwise(batch, _native.adam_field(g, x0, iters=150, threads=1))
+    assert_bitwise(batch, _native.adam_field(g, x0, iters=150, threads=5))
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    assert_bitwise(_native.adam_field(g, x0[perm], iters=150), _slice(batch, perm))
+
+
+def _slice(res, index):
+    index = torch.as_tensor([index] if isinstance(index, int) else index)
+    return base.OptimizeResult(**{f: getattr(res, f)[index] for f in ("x", "fun", "grad_norm", "nit", "nfev", "status")})
+
+
+def test_adam_float32_fields():
+    """float32 fields: x and the moments in float32, the gradient summed in double; 40 steps stay
+    within float32 rounding of the float64 run."""
+    g64 = graph("duck_coarse", "dual")
+    g = g64.to(dtype=torch.float32)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    ours = _native.adam_field(g, x0, iters=40)
+    ref = _native.adam_field(g64, x0.double(), iters=40)
+    assert ours.x.dtype == torch.float32 and ours.fun.dtype == torch.float64
+    assert ours.nit.tolist() == [40] * 3
+    assert (ours.x.double() - ref.x).abs().max() < 1e-4
+    f, _ = _native.energy_and_grad_free(g, ours.x)
+    assert torch.equal(f, ours.fun)
+
+
+def test_solve_runs_adam_natively():
+    """solve picks native Adam on the CPU (auto), passes its parameters, and refuses what the torch
+    path refuses, in the same words."""
+    g = graph("duck_coarse", "primal")
+    nat = solve(g, "adam", "random", range(3), iters=30)
+    tor = solve(g, "adam", "random", range(3), backend="torch", iters=30)
+    assert nat.backend == "native" and tor.backend == "torch"
+    assert nat.status == tor.status == ["max_iter"] * 3 and torch.equal(nat.iterations, tor.iterations)
+    assert (nat.theta - tor.theta).abs().max() < 1e-10
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    assert torch.equal(nat.theta[:, g.free_index], _native.adam_field(g, x0, iters=30).x)
+    assert_refused_alike(g, "adam", [dict(lr=0.0), dict(iters=0), dict(betas=(0.9, 0.99))])
+
+
+# -- smoothing ----------------------------------------------------------------------------------------
+from fftorch.solvers.smooth import smooth as torch_smooth  # noqa: E402
+
+
+@pytest.mark.parametrize("name,kind", MESH_KINDS + SURFACE_KINDS)
+@pytest.mark.parametrize("mode", ["gauss-seidel", "jacobi"])
+def test_smooth_follows_the_torch_path(name, kind, mode):
+    """Native smoothing against fftorch.solvers.smooth: 40 sweeps give the same counters and fields
+    within 1e-11 (sin, cos and atan2 round differently), on planar graphs and surfaces, both modes."""
+    g, _, _, x0 = problem(name, kind, range(4))
+    ours = _native.smooth_field(g, x0, iters=40, mode=mode)
+    ref = torch_smooth(g, x0, iters=40, mode=mode)
+    assert_same_counters(ours, ref)
+    assert ours.status_names() == ["max_iter"] * 4 and ours.nfev.tolist() == [41] * 4
+    assert (ours.x - ref.x).abs().max() < 1e-11
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-12
+    assert (ours.grad_norm - ref.grad_norm).abs().max() < 1e-9
+    assert ((ours.x - x0).abs().amax(1) > 0.1).all()  # it moved
+
+
+@pytest.mark.parametrize("name,kind", [("duck_coarse", "dual"), ("bumps_coarse", "primal")])
+def test_smooth_full_runs_stop_with_the_torch_path(name, kind):
+    """To the end (tol 1e-9): Gauss-Seidel contracts near its fixed point, so both paths stop
+    after the same sweeps, at the same fields to 1e-12, with max |grad| small (a critical point)."""
+    g, _, _, x0 = problem(name, kind, range(4))
+    ours = _native.smooth_field(g, x0)
+    ref = torch_smooth(g, x0)
+    assert_same_counters(ours, ref)
+    assert ours.status_names() == ["converged_change"] * 4 and len(set(ours.nit.tolist())) > 1
+    assert (ours.x - ref.x).abs().max() < 1e-12
+    assert (ours.grad_norm < 1e-5).all()
+    f, grad = _native.energy_and_grad_free(g, ours.x)
+    assert torch.equal(f, ours.fun) and torch.equal(grad.abs().amax(1), ours.grad_norm)
+
+
+def test_smooth_sweep_is_the_exact_node_minimiser():
+    """An independent check of one Gauss-Seidel sweep, node by node in numpy: every free node of a
+    class turned to arg(sum of its neighbours' exp(4i theta)) / 4, the one nearest its old angle."""
+    g, _, to_full, x0 = problem("rocker_coarse", "primal", range(2))
+    ours = _native.smooth_field(g, x0, iters=1)
+    theta = to_full(x0).numpy().copy()
+    i, j = g.edge_index.numpy()
+    nbrs = [[] for _ in range(g.n_nodes)]
+    for a, b in zip(i.tolist(), j.tolist()):
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    for nodes, _, _ in g.smoothing_classes("gauss-seidel"):
+        new = theta.copy()
+        for v in nodes.tolist():
+            z = np.exp(4j * theta[:, nbrs[v]]).sum(1)
+            new[:, v] = theta[:, v] + np.angle(z * np.exp(-4j * theta[:, v])) / 4
+        theta = new
+    assert np.abs(theta[:, g.free_index.numpy()] - ours.x.numpy()).max() < 1e-12
+
+
+def test_smooth_seed_alone_equals_seed_in_batch_on_any_thread_count():
+    g, _, _, x0 = problem("tube_coarse", "dual", range(6))
+    batch = _native.smooth_field(g, x0, tol=1e-6)
+    assert len(set(batch.nit.tolist())) > 1
+    for k in (1, 4):
+        assert_bitwise(_native.smooth_field(g, x0[k : k + 1], tol=1e-6), _slice(batch, k))
+    assert_bitwise(batch, _native.smooth_field(g, x0, tol=1e-6, threads=1))
+    assert_bitwise(batch, _native.smooth_field(g, x0, tol=1e-6, threads=5))
+    perm = torch.tensor([2, 5, 0, 3, 1, 4])
+    assert_bitwise(_native.smooth_field(g, x0[perm], tol=1e-6), _slice(batch, perm))
+
+
+def test_smooth_non_finite_and_float32():
+    """A NaN start runs to the limit and ends non_finite, alone in its row; float32 fields keep
+    float32 angles (tol floored at 10 eps) and follow the float64 run to float32 rounding."""
+    g64 = graph("duck_coarse", "primal")
+    x0 = fftorch.initial_field(g64, "random", range(3))[:, g64.free_index].clone()
+    x0[1, 3] = float("nan")
+    ours = _native.smooth_field(g64, x0, iters=50)
+    ref = torch_smooth(g64, x0, iters=50)
+    assert_same_counters(ours, ref)
+    assert ours.status_names()[1] == "non_finite" and torch.isnan(ours.fun[1])
+    assert torch.equal(_native.smooth_field(g64, x0[[0, 2]], iters=50).x, ours.x[[0, 2]])
+    g = g64.to(dtype=torch.float32)
+    x32 = x0[[0, 2]].float()
+    res = _native.smooth_field(g, x32, iters=30)
+    assert res.x.dtype == torch.float32 and res.fun.dtype == torch.float64
+    assert (res.x.double() - _native.smooth_field(g64, x32.double(), iters=30).x).abs().max() < 1e-4
+
+
+def test_solve_runs_smooth_natively():
+    """solve picks native smoothing on the CPU (auto), passes mode, iters and tol, and refuses what
+    the torch path refuses, in the same words (a graph with no free node: tests/test_refusals.py)."""
+    g = graph("duck_coarse", "dual")
+    nat = solve(g, "smooth", "random", range(3), iters=25, mode="jacobi")
+    tor = solve(g, "smooth", "random", range(3), backend="torch", iters=25, mode="jacobi")
+    assert nat.backend == "native" and tor.backend == "torch"
+    assert nat.status == tor.status and torch.equal(nat.iterations, tor.iterations)
+    assert (nat.theta - tor.theta).abs().max() < 1e-11
+    assert_refused_alike(g, "smooth", [dict(mode="sor"), dict(iters=0), dict(tol=-1.0), dict(omega=1.5)])
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_adam_full_runs_agree_with_the_torch_path(kind):
+    """The default 2000 steps: Adam's constant step hovers near a minimum, amplifying rounding, so
+    the fields part by a few 1e-3 rad; the energies stay within 1e-5 relative, the counters and the
+    singularity counts are the same."""
+    g, _, to_full, x0 = problem("duck_coarse", kind, range(4))
+    ours = _native.adam_field(g, x0)
+    ref = torch_adam(g, x0)
+    assert_same_counters(ours, ref)
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-5
+    assert (ours.x - ref.x).abs().max() < 0.05
+    assert torch.equal(fftorch.singularities(to_full(ours.x), g).count, fftorch.singularities(to_full(ref.x), g).count)
+
+
+# -- Newton -------------------------------------------------------------------------------------------
+from fftorch.solvers.newton import newton as torch_newton  # noqa: E402
+
+
+@pytest.mark.parametrize("name,kind", MESH_KINDS + SURFACE_KINDS[:2])
+def test_newton_follows_the_torch_path(name, kind):
+    """Native Newton against fftorch.solvers.newton: 3 iterations give the same evaluations and
+    statuses, iterates within 1e-7. (Newton's CG amplifies rounding about 30 times an iteration,
+    from 1e-14 after one: closer agreement over longer runs is not to be had.)"""
+    g, _, _, x0 = problem(name, kind, range(4))
+    for max_iter in (1, 3):
+        ours = _native.newton_field(g, x0, max_iter=max_iter)
+        ref = torch_newton(g, x0, max_iter=max_iter)
+        assert_same_counters(ours, ref)
+        assert ours.status_names() == ["max_iter"] * 4
+        assert (ours.x - ref.x).abs().max() < (1e-12 if max_iter == 1 else 1e-7)
+        assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-9
+
+
+def test_newton_full_runs_same_topology():
+    """To the end: like two implementations of any non-convex descent, a rare seed ends in a
+    neighbouring minimum. Over duck and rocker, both graphs, 8 seeds each: at most one seed in
+    eight may (30 of 32 agree here), every run converges, and the iteration totals stay within 5%."""
+    differ, total_ours, total_ref = 0, 0, 0
+    for name, kind in MESH_KINDS:
+        g, _, to_full, x0 = problem(name, kind, range(8))
+        ours, ref = _native.newton_field(g, x0), torch_newton(g, x0)
+        assert ours.converged.all() and ref.converged.all()
+        a, b = to_full(ours.x), to_full(ref.x)
+        same = (fftorch.singularities(a, g).count == fftorch.singularities(b, g).count) & (fftorch.twist(a, g) == fftorch.twist(b, g)).all(1)
+        differ += int((~same).sum())
+        total_ours, total_ref = total_ours + int(ours.nit.sum()), total_ref + int(ref.nit.sum())
+    assert differ <= 4
+    assert abs(total_ours / total_ref - 1) < 0.05
+
+
+def test_newton_reaches_a_zero_energy_minimum_to_1e_9():
+    """On a regular grid (a zero-energy minimum) Newton converges to max |grad| 1e-9, as the torch
+    path does (its edge energy keeps the last bits, tests/test_optimizers.py): the native energy is
+    a compensated sum of 4 sin^2(2 delta), whose terms vanish at the minimum without cancelling."""
+    from _meshes import grid
+
+    g = fftorch.build_graph(grid(4, 4), "dual")
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    res = _native.newton_field(g, x0, LBFGSOptions(tolerance_change=0.0, tolerance_grad=1e-9))
+    assert res.status_names() == ["converged_grad"] * 3 and (res.grad_norm <= 1e-9).all()
+    assert (res.nit < 200).all()
+
+
+def test_newton_seed_alone_equals_seed_in_batch_on_any_thread_count():
+    g, _, _, x0 = problem("genus2_coarse", "dual", range(6))
+    batch = _native.newton_field(g, x0)
+    assert len(set(batch.nit.tolist())) > 1
+    for k in (0, 4):
+        assert_bitwise(_native.newton_field(g, x0[k : k + 1]), _slice(batch, k))
+    assert_bitwise(batch, _native.newton_field(g, x0, threads=1))
+    assert_bitwise(batch, _native.newton_field(g, x0, threads=5))
+    perm = torch.tensor([1, 3, 5, 0, 2, 4])
+    assert_bitwise(_native.newton_field(g, x0[perm]), _slice(batch, perm))
+
+
+def test_newton_hessian_products_are_the_torch_paths():
+    """The native CG's products: one Newton iteration with cg_iter 1 takes the direction -g scaled
+    by the CG step alpha = g.g / g.H g, so its step, from the same start, checks H g against
+    fftorch.energy.hessian_operator (the torch path's Hessian)."""
+    from fftorch.energy import hessian_operator
+
+    g, _, to_full, x0 = problem("bumps_coarse", "primal", range(2))
+    # near a minimum, where the Hessian is positive along g (a random start may curve down there)
+    x0 = _native.lbfgs_field(g, x0).x + 0.05 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(0), dtype=x0.dtype)
+    ours = _native.newton_field(g, x0, max_iter=1, cg_iter=1)
+    _, grad = _native.energy_and_grad_free(g, x0)
+    v = torch.zeros(2, g.n_nodes, dtype=torch.float64)
+    v[:, g.free_index] = grad
+    hg = hessian_operator(to_full(x0), g)(v)[:, g.free_index]
+    alpha = (grad * grad).sum(1) / (grad * hg).sum(1)
+    assert (alpha > 0).all()  # positive curvature along g: CG takes its step (else -g itself)
+    t = 0.5 ** (ours.nfev - 2).double()  # the accepted trial: nfev - 1 trials, halving from 1
+    step = x0 - alpha[:, None] * t[:, None] * grad
+    assert (ours.x - step).abs().max() < 1e-12
+
+
+def test_solve_runs_newton_natively():
+    g = graph("rocker_coarse", "primal")
+    nat = solve(g, "newton", "random", range(3), max_iter=2)
+    tor = solve(g, "newton", "random", range(3), backend="torch", max_iter=2)
+    assert nat.backend == "native" and tor.backend == "torch"
+    assert nat.status == tor.status and torch.equal(nat.evaluations, tor.evaluations)
+    assert (nat.theta - tor.theta).abs().max() < 1e-9
+    assert_refused_alike(g, "newton", [dict(cg_iter=0), dict(max_iter=-1), dict(schedule="later"), dict(lr=1.0)])
+
+
+def test_newton_float32_fields():
+    """float32 fields: x and the CG vectors in float32, energies and sums in double, the line
+    search's slack 16 eps of float32; a full run converges below the start's energy and matches
+    its own energy evaluation."""
+    g = graph("duck_coarse", "dual").to(dtype=torch.float32)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    res = _native.newton_field(g, x0)
+    assert res.x.dtype == torch.float32 and res.fun.dtype == torch.float64
+    assert res.converged.all()
+    f0, _ = _native.energy_and_grad_free(g, x0)
+    f, _ = _native.energy_and_grad_free(g, res.x)
+    assert (res.fun < f0).all() and torch.equal(f, res.fun)
+
+
+
+@pytest.mark.parametrize("name,params", [("adam", dict(iters=30)), ("smooth", dict(iters=30)), ("newton", dict(max_iter=2))])
+def test_float32_short_runs_follow_the_float32_torch_path(name, params):
+    """float32 fields against the float32 torch path: the same counters and statuses, fields within
+    float32 rounding (the native sums are in double, the torch path's in float32; Newton's CG
+    amplifies the difference to a few 1e-5 of the energy in two iterations)."""
+    from fftorch.solvers.registry import SOLVERS
+
+    g = graph("rocker_coarse", "dual").to(dtype=torch.float32)
+    x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
+    ours, ref = SOLVERS[name].native(g, x0, None, **params), SOLVERS[name].fn(g, x0, None, **params)
+    assert ours.x.dtype == ref.x.dtype == torch.float32
+    assert_same_counters(ours, ref)
+    assert (ours.x - ref.x).abs().max() < 1e-3
+    assert ((ours.fun - ref.fun).abs() / ref.fun).max() < 1e-4

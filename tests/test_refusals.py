@@ -112,10 +112,18 @@ def test_no_free_node_every_solver(no_free, name):
 
 
 @pytest.mark.skipif(not native.available(), reason="native backend not built")
-def test_no_free_node_native(no_free):
-    r = fftorch.solve(no_free, "lbfgs", "random", seeds=[0, 1], backend="native")
-    assert torch.equal(r.theta, no_free.boundary_angle.expand(2, -1))
+@pytest.mark.parametrize("name", [n for n, s in SOLVERS.items() if s.native is not None])
+def test_no_free_node_native(no_free, name):
+    fixed = no_free.boundary_angle.expand(2, -1)
+    r = fftorch.solve(no_free, name, "random", seeds=[0, 1], backend="native")
+    assert r.backend == "native" and torch.equal(r.theta, fixed)
     assert r.iterations.tolist() == [0, 0] and r.status == ["converged_grad"] * 2
+    x0 = torch.zeros(2, 0, dtype=no_free.dtype)
+    res, ref = SOLVERS[name].native(no_free, x0, None), SOLVERS[name].fn(no_free, x0, None)
+    assert res.x.shape == (2, 0) and res.grad_norm.tolist() == [0.0, 0.0]
+    for field in ("nit", "nfev", "status"):  # the torch path's counters: no step, one evaluation
+        assert torch.equal(getattr(res, field), getattr(ref, field)), field
+    assert torch.allclose(res.fun, fftorch.energy(fixed, no_free).double(), rtol=1e-14, atol=0)
 
 
 def test_no_free_torch_lbfgs_any_objective():
@@ -414,9 +422,10 @@ def test_solve_wraps_allocation_failures(duck, monkeypatch):
     def fail(*args, **kwargs):
         raise MemoryError
 
-    monkeypatch.setitem(SOLVERS, "adam", dataclasses.replace(SOLVERS["adam"], fn=fail))
-    with pytest.raises(MemoryLimitError, match=r"^adam: out of memory \(MemoryError\)"):
-        fftorch.solve(duck, "adam", seeds=range(2))
+    monkeypatch.setitem(SOLVERS, "adam", dataclasses.replace(SOLVERS["adam"], fn=fail, native=fail))
+    for backend in ("torch", "auto"):
+        with pytest.raises(MemoryLimitError, match=r"^adam: out of memory \(MemoryError\)"):
+            fftorch.solve(duck, "adam", seeds=range(2), backend=backend)
 
 
 def test_cli_refuses_in_one_line(tmp_path, monkeypatch):

@@ -55,7 +55,7 @@ def test_registry_entries_are_read_only_and_documented():
         with pytest.raises(TypeError):
             s.defaults["bogus"] = 1  # a read-only view
     assert not SOLVERS["dedicated"].seeded and all(s.seeded for n, s in SOLVERS.items() if n != "dedicated")
-    assert [n for n, s in SOLVERS.items() if s.native is not None] == ["lbfgs", "gd"]
+    assert [n for n, s in SOLVERS.items() if s.native is not None] == ["lbfgs", "gd", "adam", "smooth", "newton"]
 
 
 # -- solve runs every name, with the same result as the function called directly ------------------
@@ -107,8 +107,8 @@ def test_solve_parameters_and_backends_are_checked():
         solve(g, "dedicated", mode="x")
     with pytest.raises(ValueError, match=r"^lbfgs: unknown parameter\(s\) 'lr'; allowed: none$"):  # chunk_size, progress, schedule: solve's keywords
         solve(g, "lbfgs", backend="torch", lr=0.1)
-    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" only, got method "adam"'):
-        solve(g, "adam", backend="native")
+    with pytest.raises(ValueError, match='backend "native" runs method "lbfgs" or "gd" or "adam" or "smooth" or "newton" only, got method "scipy-lbfgsb"'):
+        solve(g, "scipy-lbfgsb", backend="native")
     with pytest.raises(ValueError, match='Invalid backend "gpu"'):
         solve(g, "adam", backend="gpu")
     with pytest.raises(ValueError, match='Invalid init "noise"'):
@@ -124,7 +124,7 @@ def test_runtime_keywords_do_not_change_results():
     for kw in ({"chunk_size": 1}, {"chunk_size": None}, {"chunk_size": 2, "progress": True}):
         r = solve(g, "gd", "random", range(5), OPTIONS, **kw)
         assert torch.equal(r.theta, ref.theta) and torch.equal(r.evaluations, ref.evaluations)
-    # methods without a working set ignore them
+    # Adam (native here, or the torch path) has no working set: it ignores them
     a = solve(g, "adam", "random", range(2), iters=20)
     assert torch.equal(solve(g, "adam", "random", range(2), chunk_size=1, progress=True, iters=20).theta, a.theta)
 

@@ -85,16 +85,26 @@ def _read(path: Path) -> list[dict]:
 #: runs cut by ``max_iter`` while still descending (their point moves with the rounding); 1e-12 on
 #: the ``adam`` rows.
 ROUNDING_COLUMNS = ("energy", "iterations", "evaluations")
+#: The methods with a backend choice (a native implementation): their rows record the backend.
+CHOICE = ("lbfgs", "gd", "adam", "smooth", "newton")
 ENERGY_RTOL = {"true": 1e-9, "false": 1e-8}  # by the row's ``converged``
 
 
-def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False) -> None:
-    """Rows equal value for value; where ``rounding(row)``, the ROUNDING_COLUMNS within rounding."""
+#: Newton's native rows against the torch path's: its CG branches amplify rounding about 30 times
+#: an iteration (tests/test_native.py), so rows cut at ``max_iter=20`` while still descending part
+#: in their energies; measured against the reference: 1.6e-4 relative at most, with the same
+#: iterations, evaluations, statuses and topology.
+NEWTON_NATIVE_RTOL = 1e-3
+
+
+def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False, rtol=lambda row: ENERGY_RTOL[row["converged"]]) -> None:
+    """Rows equal value for value; where ``rounding(row)``, the ROUNDING_COLUMNS within rounding
+    (the energy within ``rtol(row)``)."""
     assert len(got) == len(want)
     for g, w in zip(got, want):
         g = _normalise(g)
         if rounding(g):
-            assert float(g["energy"]) == pytest.approx(float(w["energy"]), rel=ENERGY_RTOL[g["converged"]], abs=0), (g, w)
+            assert float(g["energy"]) == pytest.approx(float(w["energy"]), rel=rtol(g), abs=0), (g, w)
             for k in ("iterations", "evaluations"):
                 assert abs(int(g[k]) - int(w[k])) <= max(3, 0.1 * int(w[k])), (k, g, w)
             g = {k: v for k, v in g.items() if k not in ROUNDING_COLUMNS}
@@ -104,10 +114,10 @@ def _compare_rows(got: list[dict], want: list[dict], rounding=lambda row: False)
 
 def _on_the_free_form(backend: str):
     """Which rows moved by rounding: with the torch backend, ``lbfgs`` and ``gd`` (the per-node
-    objective); with the native one, ``gd``, which the reference ran on the torch path and which
-    has run natively since issue 13; with both, ``adam`` (on the per-node gradient since issue 13
-    too)."""
-    methods = ("lbfgs", "gd", "adam") if backend == "torch" else ("gd", "adam")
+    objective) and ``adam`` (the per-node gradient); with the native one, ``gd``, ``adam``,
+    ``smooth`` and ``newton``, which the reference ran on the torch path and which have run
+    natively since issue 13. The torch path's smoothing and Newton rows are compared bit for bit."""
+    methods = ("lbfgs", "gd", "adam") if backend == "torch" else ("gd", "adam", "smooth", "newton")
     return lambda row: row["method"].split("[")[0] in methods
 
 
@@ -120,10 +130,12 @@ def test_sweep_rows_match_the_reference(backend, tmp_path, monkeypatch):
         monkeypatch.setenv("FFTORCH_NATIVE", "0")
     assert main(SWEEP + ["--backend", backend, "--out", str(tmp_path / "s")]) == 0
     rows = _read(tmp_path / "s" / "runs.csv")
-    _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"), _on_the_free_form(backend))
-    lbfgs = [r for r in rows if r["method"].split("[")[0] in ("lbfgs", "gd")]  # each row records the backend it used
-    assert lbfgs and {r["backend"] for r in lbfgs} == {backend}
-    assert {r["backend"] for r in rows if r["method"].split("[")[0] not in ("lbfgs", "gd")} == {"none"}
+    newton = lambda row: backend == "native" and row["method"].startswith("newton")  # noqa: E731
+    rtol = lambda row: NEWTON_NATIVE_RTOL if newton(row) and row["converged"] == "false" else ENERGY_RTOL[row["converged"]]  # noqa: E731
+    _compare_rows(rows, _read(REFERENCE / f"sweep_{backend}.csv"), _on_the_free_form(backend), rtol)
+    chosen = [r for r in rows if r["method"].split("[")[0] in CHOICE]  # each row records the backend it used
+    assert chosen and {r["backend"] for r in chosen} == {backend}
+    assert {r["backend"] for r in rows if r["method"].split("[")[0] not in CHOICE} == {"none"}
 
 
 def test_dedicated_rows_match_the_reference_anywhere(tmp_path):

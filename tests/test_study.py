@@ -137,6 +137,7 @@ def test_optimizer_runs_reject(text, fragment):
 
 
 def test_optimizer_rows_equal_a_direct_call(small):
+    from fftorch.solvers import native
     from fftorch.solvers.objective import field_objective
     from fftorch.solvers.registry import SOLVERS
 
@@ -145,9 +146,10 @@ def test_optimizer_rows_equal_a_direct_call(small):
     g = fftorch.build_graph(fftorch.load_mesh(small), "dual")
     x0 = fftorch.initial_field(g, "random", range(3))[:, g.free_index]
     for name, params in (("newton", {"max_iter": 20}), ("smooth", {})):
-        ref = SOLVERS[name].fn(g, x0, fftorch.LBFGSOptions(), **params)
         mine = [r for r in rows if r["method"].startswith(name)]
+        (used,) = {r["backend"] for r in mine}
+        assert used == native.auto_backend(g, g.dtype)  # both run natively where the library is built (auto)
+        ref = (SOLVERS[name].native if used == "native" else SOLVERS[name].fn)(g, x0, fftorch.LBFGSOptions(), **params)
         assert [r["iterations"] for r in mine] == ref.nit.tolist()
-        assert {r["backend"] for r in mine} == {""}  # no backend choice
         full = field_objective(g)[1](ref.x)
         assert [r["n_singularities"] for r in mine] == fftorch.singularities(full, g).count.tolist()

@@ -18,6 +18,7 @@ import torch
 import fftorch
 from _meshes import annulus, disk, grid
 from fftorch.data import surface_models
+from fftorch.solvers import native
 from fftorch.mesh import MeshError, mesh_from_arrays
 from fftorch.mesh.surface_models import EULER, SURFACE_SHAPES, surface_mesh
 from fftorch.solvers.dedicated import solve_dedicated
@@ -312,12 +313,15 @@ def test_a_seed_alone_equals_the_seed_in_a_batch_on_a_surface():
     assert batch.backend == "torch"
 
 
+@pytest.mark.parametrize("backend", ["torch", "auto"])  # auto: the native backend where it is built
 @pytest.mark.parametrize("method", ["lbfgs", "gd", "adam", "smooth", "newton", "scipy-lbfgsb"])
-def test_every_solver_lowers_the_energy_on_a_surface(method):
+def test_every_solver_lowers_the_energy_on_a_surface(method, backend):
     g = fftorch.build_graph(surface("tube"), "primal")
     params = dict(iters=300) if method in ("adam", "smooth") else {}
     start = fftorch.energy(random_field(g, range(3)), g)
-    r = fftorch.solve(g, method, "random", seeds=range(3), **params)
+    r = fftorch.solve(g, method, "random", seeds=range(3), backend=backend, **params)
+    if method != "scipy-lbfgsb":  # the others have a native version, which auto takes where it is built
+        assert r.backend == ("torch" if backend == "torch" else native.auto_backend(g, g.dtype)), r.backend
     assert (r.energy < start).all()
     if method in ("lbfgs", "newton", "smooth", "scipy-lbfgsb"):
         _, grad = field_objective(g)[0](r.theta[:, g.free_index])

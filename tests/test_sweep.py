@@ -535,10 +535,10 @@ def test_describing_a_sweep_never_touches_the_native_library(meshes, tmp_path, m
     list(S.sweep(cfg, tmp_path / "o", backend="torch"))
     assert S.finalize(tmp_path / "o", cfg)
     for backend in S.BACKENDS:  # "native" is checked only where a run has a backend choice
-        S.check_backend(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "adam:random"]), backend)
+        S.check_backend(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "scipy-lbfgsb:random"]), backend)
     for backend in ("auto", "torch"):
         S.check_backend(cfg, backend)
-    list(S.sweep(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "adam[iters=5]:random"], seeds=2), tmp_path / "n", backend="native"))
+    list(S.sweep(S.SweepConfig(meshes=meshes[:1], runs=["dedicated", "start:random"], seeds=2), tmp_path / "n", backend="native"))
 
 
 def _to_legacy(out: Path, backend: str) -> None:

@@ -44,14 +44,15 @@ def test_counts_each_kind_of_sync_and_only_those():
 
 def _marginal(name, b, lo, hi, **params):
     """Syncs and ATen ops per iteration between runs of ``lo`` and ``hi`` iterations (the set-up
-    cancels), for ``b`` seeds of the duck's dual graph."""
+    cancels), for ``b`` seeds of the duck's dual graph, on the torch path (``auto`` would run the
+    native backend on the CPU, which makes no ATen op at all)."""
     import fftorch
 
     g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "dual")
     counts = []
     for iters in (lo, hi):
         with OpCounter() as c:
-            fftorch.solve(g, name, "random", seeds=range(b), iters=iters, **params)
+            fftorch.solve(g, name, "random", seeds=range(b), iters=iters, backend="torch", **params)
         counts.append((c.n_syncs, c.n_ops))
     (s0, o0), (s1, o1) = counts
     return (s1 - s0) / (hi - lo), (o1 - o0) / (hi - lo)
@@ -68,7 +69,7 @@ def test_adam_and_smooth_are_gpu_ready():
         syncs["adam", b], ops["adam", b] = _marginal("adam", b, 64, 128)
         syncs["smooth", b], ops["smooth", b] = _marginal("smooth", b, 40, 80, tol=0.0)  # tol 0: no seed stops early
     for name in ("adam", "smooth"):
-        assert ops[name, 2] == ops[name, 12], (name, ops)
+        assert ops[name, 2] == ops[name, 12] > 0, (name, ops)  # > 0: the torch path ran
     assert max(syncs["adam", 2], syncs["adam", 12]) <= 1 / CHECK_EVERY
     assert max(syncs["smooth", 2], syncs["smooth", 12]) <= 1
 
@@ -129,7 +130,7 @@ def test_newton_is_gpu_ready_on_the_masked_schedule(monkeypatch):
 
             marks[b] = []
             monkeypatch.setattr(newton_module, "evaluate", marked)
-            res = fftorch.solve(g, "newton", "random", seeds=range(b), max_iter=40, schedule="masked")
+            res = fftorch.solve(g, "newton", "random", seeds=range(b), max_iter=40, backend="torch", schedule="masked")
         monkeypatch.setattr(newton_module, "evaluate", original)
         assert c.n_syncs <= int(res.iterations.max()), (b, c.syncs)  # at most one per iteration
         steps = [(o1 - o0, s1 - s0) for (o0, s0), (o1, s1) in zip(marks[b][1:], marks[b][2:])]

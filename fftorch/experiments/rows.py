@@ -35,7 +35,7 @@ hole_turning       text       per-hole turning around each hole, in quarter turn
 n_nodes            integer    nodes of the graph
 n_free             integer    free (non-boundary) nodes
 backend            text       the backend the row was solved with: ``native`` (the C backend) or
-                              ``torch`` for ``lbfgs`` and ``gd`` runs; ``none`` for methods without a backend
+                              ``torch`` for ``lbfgs``, ``gd``, ``adam``, ``smooth`` and ``newton`` runs; ``none`` for methods without a backend
                               choice. Rows of one folder may differ here (a sweep resumed with another
                               backend)
 seconds            float      wall time of the solve call, shared equally by its rows (6 decimals)

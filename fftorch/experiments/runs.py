@@ -160,7 +160,7 @@ class RunSpec:
     @property
     def has_backend(self) -> bool:
         """Whether the run's method has a backend choice (a native C implementation beside the
-        torch one, :data:`fftorch.solvers.registry.SOLVERS`): ``lbfgs``."""
+        torch one, :data:`fftorch.solvers.registry.SOLVERS`): ``lbfgs``, ``gd``, ``adam``, ``smooth``, ``newton``."""
         solver = _solvers().get(self.method)
         return solver is not None and solver.native is not None
 

@@ -24,9 +24,9 @@ on ``batch``: the batched L-BFGS gives every seed the run it has alone, and ``to
 seeds in fixed groups of ``stack`` consecutive seeds (a property of the run, not of the batch),
 because stacking couples them.
 
-The L-BFGS backend of ``lbfgs`` and ``gd`` runs is chosen per call (``backend``: ``auto``, ``torch`` or
-``native``), not by the configuration: both backends run the same algorithm and differ by
-rounding only, each row records the one it used (its ``backend`` column), and a folder started
+The backend of the runs whose method has a native implementation (``lbfgs``, ``gd``, ``adam``,
+``smooth``, ``newton``) is chosen per call (``backend``: ``auto``, ``torch`` or ``native``), not by the
+configuration: both backends run the same algorithm and differ by rounding only, each row records the one it used (its ``backend`` column), and a folder started
 with one backend may be resumed with the other.
 
 The other modules' public names are importable from here too (``SweepConfig``, ``parse_run``,
@@ -85,7 +85,7 @@ __all__ = [
     "sweep",
 ]
 
-#: Choices of :func:`sweep`'s ``backend`` (the L-BFGS backend of ``lbfgs`` and ``gd`` runs).
+#: Choices of :func:`sweep`'s ``backend`` (that of the ``lbfgs``, ``gd``, ``adam``, ``smooth`` and ``newton`` runs).
 BACKENDS = ("auto", "torch", "native")
 
 
@@ -113,7 +113,7 @@ def sweep(
             is using is refused with :class:`FolderInUseError` before anything is written.
         batch: seeds per solve call (rows do not depend on it).
         device: where to solve; its type must match ``config.device_type``.
-        backend: the backend of the runs whose method has a choice (``lbfgs``, ``gd``; :data:`BACKENDS`),
+        backend: the backend of the runs whose method has a choice (``lbfgs``, ``gd``, ``adam``, ``smooth``, ``newton``; :data:`BACKENDS`),
             passed to :func:`fftorch.solvers.dispatch.solve`: ``auto`` takes the native C backend
             where it applies and runs (CPU, float64/float32), else torch; ``torch``; ``native``
             (an error where it cannot run). Each row records the backend that ran. ``native``
@@ -184,7 +184,7 @@ def sweep(
                     torch.cuda.synchronize(device)
                 seconds = time.perf_counter() - t0
                 keys = [row_key(mesh_name, kind, run, s) for s in seeds]  # the rows' keys, in order
-                used = result.backend or ""  # what ran: "native" or "torch" for lbfgs and gd, else None
+                used = result.backend or ""  # what ran: "native" or "torch" where the method has a choice, else None
                 rows = [r for k, r in zip(keys, result_rows(result, mesh_name, graph, run, seeds, seconds, used)) if k not in done]
                 solved = [k for k in keys if k not in complete]
                 done.update(keys)

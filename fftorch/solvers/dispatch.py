@@ -37,8 +37,8 @@ __all__ = ["METHODS", "BACKENDS", "SolveResult", "solve", "lbfgs_from"]
 #: are described in :mod:`fftorch.solvers.registry`.
 METHODS = tuple(SOLVERS)
 
-#: Backends of the methods with a native implementation (``lbfgs``): ``torch`` is
-#: :func:`fftorch.lbfgs` (any device); ``native`` the C implementation of the same algorithm on the
+#: Backends of the methods with a native implementation (``lbfgs``, ``gd``, ``adam``, ``smooth``, ``newton``):
+#: ``torch`` is the torch path (any device); ``native`` the C implementation of the same algorithm on the
 #: frame-field energy (:mod:`fftorch.solvers.native`, CPU, float64/float32, OpenMP over seeds);
 #: ``auto`` takes ``native`` where it applies and is built, else ``torch``.
 BACKENDS = ("auto", "torch", "native")
@@ -63,7 +63,7 @@ class SolveResult:
         hole_turning: long ``[B, H]`` per-hole turning around each hole, in quarter turns
             (:func:`~fftorch.topology.hole_turning`); None on a surface, where it is not defined.
         backend: the backend that ran, ``"native"`` or ``"torch"``, for a method with a backend
-            choice (``lbfgs``); ``None`` for the others.
+            choice (``lbfgs``, ``gd``, ``adam``, ``smooth``, ``newton``); ``None`` for the others.
     """
 
     method: str
@@ -107,7 +107,8 @@ def solve(
         seeds: an int or an iterable of non-negative ints.
         options: :class:`~fftorch.solvers.base.LBFGSOptions` (default settings when None); each
             method reads the fields the registry's table names.
-        backend: one of :data:`BACKENDS`, for a method with a native implementation (``lbfgs``):
+        backend: one of :data:`BACKENDS`, for a method with a native implementation (``lbfgs``,
+            ``gd``, ``adam``, ``smooth``, ``newton``):
             ``"auto"`` runs the native C backend when the graph is on the CPU, the dtype is
             float64/float32 and the library is present or can be built now
             (:func:`fftorch.solvers.native.auto_backend`), else the torch path, saying so once
@@ -187,7 +188,7 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
         if solver.native is not None:
             used = "native" if _use_native(backend, graph, x0.dtype) else "torch"
         if used == "native":
-            native_options, threads = _native_plan(graph, x0, options, threads)
+            native_options, threads = _native_plan(graph, x0, options, threads, method)
             res = solver.native(graph, x0, native_options, threads=threads, chunk_size=runtime.get("chunk_size", "auto"), progress=progress, **params)
         else:
             res = solver.fn(graph, x0, options, **params, **runtime)
@@ -214,18 +215,21 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
     )
 
 
-def _native_plan(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, threads: int | None):
+def _native_plan(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, threads: int | None, method: str = "lbfgs"):
     """The options and thread count the native backend runs with: the history capped at
     ``max_iter`` (the same result), and at most as many threads (each holds one seed's buffers,
-    :func:`~fftorch.solvers._common.native_thread_bytes`) as fit in the memory available (results
-    do not depend on the thread count); refused when not even one fits."""
+    :func:`~fftorch.solvers._common.native_thread_bytes`: history 0's for ``gd``, ``adam`` and
+    ``smooth``, history 1's and the Hessian's for ``newton``) as fit in the memory available
+    (results do not depend on the thread count); refused when not even one fits."""
     options = capped_history(options)
     b, n = x0.shape
-    m = options.history_size
+    m = options.history_size if method == "lbfgs" else 1 if method == "newton" else 0
     wanted = min(threads if threads is not None else torch.get_num_threads(), b)
-    per_thread = native_thread_bytes(graph, m, x0.element_size())
-    outputs = b * (2 * n * x0.element_size() + 4 * 8)  # x0's contiguous copy, x, fun, grad_norm, nit, nfev, status
-    threads = fit_rows(wanted, per_thread, outputs, x0.device, "lbfgs (native)", lambda k: f"history {m} x {seeds_text(k)} x {n} nodes")
+    per_thread = native_thread_bytes(graph, m, x0.element_size()) + (8 * (2 * graph.n_edges + graph.n_nodes + 16) if method == "newton" else 0)
+    # x0's contiguous copy, x, fun, grad_norm, nit, nfev, status (and smoothing's final gradient)
+    outputs = b * ((3 if method == "smooth" else 2) * n * x0.element_size() + 4 * 8)
+    what = (lambda k: f"history {m} x {seeds_text(k)} x {n} nodes") if method in ("lbfgs", "gd") else (lambda k: f"{seeds_text(k)} x {n} nodes")
+    threads = fit_rows(wanted, per_thread, outputs, x0.device, f"{method} (native)", what)
     return options, threads
 
 

@@ -28,11 +28,14 @@ name                     method                                      params (def
 ``torch-lbfgs``          ONE torch.optim.LBFGS over stacked seeds    ``stack=None`` (all seeds)    all
                          (couples them; ``docs/lbfgs.md`` section 2)
 ``torch-lbfgs-seedwise`` torch.optim.LBFGS seed by seed (reference)  none                          all
-``adam``                 ``torch.optim.Adam`` on the stacked seeds   ``lr=0.01``, ``iters=2000``   ``tolerance_grad``
+``adam``                 ``torch.optim.Adam`` on the stacked seeds;  ``lr=0.01``, ``iters=2000``   ``tolerance_grad``
+                         also on the native C backend
 ``smooth``               nonlinear smoothing: each free node to the  ``mode="gauss-seidel"``,      none
-                         4-fold average of its neighbours            ``iters=5000``, ``tol=1e-9``
+                         4-fold average of its neighbours; also on   ``iters=5000``, ``tol=1e-9``
+                         the native C backend
 ``newton``               truncated Newton-CG (exact sparse Hessian,  ``max_iter=200``,             ``tolerance_grad``,
-                         Steihaug-style CG, Armijo backtracking)     ``cg_iter=50``,               ``tolerance_change``
+                         Steihaug-style CG, Armijo backtracking);    ``cg_iter=50``,               ``tolerance_change``
+                         also on the native C backend
                                                                      ``schedule="auto"``
 ``scipy-lbfgsb``         SciPy L-BFGS-B seed by seed, NumPy float64  ``ftol=2.2e-9``,              ``history_size`` (maxcor),
                                                                      ``gtol=1e-5``, ``maxls=20``   ``max_iter``
@@ -112,9 +115,9 @@ SOLVERS: dict[str, Solver] = {
     "gd": Solver(gd, GD_PARAMS, "per-seed L-BFGS with history 0: scaled gradient descent, strong Wolfe (torch or native backend)", native=native.gd_field),
     "torch-lbfgs": Solver(torch_lbfgs_field, TORCH_LBFGS_PARAMS, "ONE torch.optim.LBFGS over the stacked seeds (couples them)"),
     "torch-lbfgs-seedwise": Solver(torch_lbfgs_seedwise_field, SEEDWISE_PARAMS, "torch.optim.LBFGS seed by seed (the reference)"),
-    "adam": Solver(adam, ADAM_PARAMS, "torch.optim.Adam on the stacked seeds (exact per seed)"),
-    "smooth": Solver(smooth, SMOOTH_PARAMS, "local nonlinear smoothing, Gauss-Seidel or Jacobi"),
-    "newton": Solver(newton, NEWTON_PARAMS, "truncated Newton-CG with the exact sparse Hessian"),
+    "adam": Solver(adam, ADAM_PARAMS, "torch.optim.Adam's arithmetic on the stacked seeds, exact per seed (torch or native backend)", native=native.adam_field),
+    "smooth": Solver(smooth, SMOOTH_PARAMS, "local nonlinear smoothing, Gauss-Seidel or Jacobi (torch or native backend)", native=native.smooth_field),
+    "newton": Solver(newton, NEWTON_PARAMS, "truncated Newton-CG with the exact sparse Hessian (torch or native backend)", native=native.newton_field),
     "scipy-lbfgsb": Solver(scipy_lbfgsb, SCIPY_PARAMS, "SciPy L-BFGS-B seed by seed, NumPy float64"),
     "start": Solver(start, START_PARAMS, "the start itself, evaluated: no iteration (start:front is the front's field)"),
 }

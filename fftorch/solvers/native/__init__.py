@@ -1,4 +1,5 @@
-"""Native CPU backend: the per-seed L-BFGS of :func:`fftorch.solvers.lbfgs.lbfgs` on the frame-field energy, in C.
+"""Native CPU backend: the per-seed L-BFGS of :func:`fftorch.solvers.lbfgs.lbfgs`, Adam, the
+smoothing solver and truncated Newton on the frame-field energy, in C.
 
 ``lbfgs.c`` (beside this file, plain C, no torch headers) runs the algorithm of
 :func:`fftorch.lbfgs` (torch.optim.LBFGS's: two-loop recursion, pair acceptance ``y.s > 1e-10``,
@@ -10,6 +11,19 @@ in its thread's cache, and nothing it computes depends on the other seeds or on 
 (a seed gives bitwise the same run alone, in any batch, with any number of threads, and with
 any of the library's flag sets).
 ``docs/lbfgs.md`` (sections 5 and 6) describes the algorithm, the arithmetic and the status codes.
+
+The same library runs three of the other optimisers, seed by seed in the same way (bitwise the
+same alone, in any batch, on any thread count), with the parameters, stops and outputs of their
+torch versions: :func:`adam_field` (:func:`fftorch.solvers.adam.adam`'s steps on this energy's
+gradient), :func:`smooth_field` (:func:`fftorch.solvers.smooth.smooth`'s classes and sweeps, the
+neighbour sums in double, libm's ``atan2``) and :func:`newton_field`
+(:func:`fftorch.solvers.newton.newton`'s CG and line search, with this energy's exact Hessian).
+They differ from the torch path by rounding only: after 40-60 steps Adam's and smoothing's fields
+agree to 1e-10, and a full Gauss-Seidel run stops at the same sweep at the same field to 1e-12 (it
+contracts near its fixed point); Adam's constant-step hovering amplifies rounding over its 2000
+steps to a few 1e-3 rad, its energies within 1e-5; Newton's CG amplifies it about 30 times an
+iteration, so full runs end like two implementations of a non-convex descent (the same topology
+for 30 of 32 seeds; ``tests/test_native.py``).
 
 What differs from the torch path is rounding only: dot products and the per-node gradient sums
 are added in another order, and each edge's ``sin``/``cos`` of the angle difference come from
@@ -68,6 +82,9 @@ __all__ = [
     "library_path",
     "lbfgs_field",
     "gd_field",
+    "adam_field",
+    "newton_field",
+    "smooth_field",
     "energy_and_grad_free",
     "DTYPES",
 ]
@@ -106,7 +123,13 @@ class _Options(ctypes.Structure):
         ("tolerance_grad", ctypes.c_double),
         ("tolerance_change", ctypes.c_double),
         ("lr", ctypes.c_double),
+        ("method", ctypes.c_int32),
+        ("cg_iter", ctypes.c_int32),
     ]
+
+
+#: ``_Options.method``: lbfgs.c's FF_LBFGS, FF_ADAM and FF_NEWTON.
+_LBFGS, _ADAM, _NEWTON = 0, 1, 2
 
 
 # -- graph arrays -------------------------------------------------------------------------------------
@@ -227,16 +250,82 @@ class _Prepared:
         )
 
 
-# graph -> {dtype: _Prepared}: the C layout of each graph, built once per field dtype. Weak keys
+class _SmoothGraph(ctypes.Structure):
+    _fields_ = [
+        ("n_free", ctypes.c_int32),
+        ("n_nodes", ctypes.c_int32),
+        ("n_classes", ctypes.c_int32),
+        ("max_class", ctypes.c_int32),
+        ("theta_fixed", ctypes.c_void_p),
+        ("class_start", ctypes.c_void_p),
+        ("row_start", ctypes.c_void_p),
+        ("col", ctypes.c_void_p),
+        ("rot_c", ctypes.c_void_p),
+        ("rot_s", ctypes.c_void_p),
+    ]
+
+
+class _PreparedSmooth:
+    """The smoothing solver's graph in the C layout (lbfgs.c's ``ff_smooth_graph``) for one field
+    dtype and mode: the update classes of :meth:`fftorch.Graph.smoothing_classes`, their nodes in
+    consecutive internal ids, each node's neighbours in the torch path's summation order."""
+
+    def __init__(self, graph, dtype: torch.dtype, mode: str):
+        classes = [tuple(t.cpu().numpy().astype(np.int64) for t in c) for c in graph.smoothing_classes(mode)]
+        fixed = np.nonzero(graph.boundary.cpu().numpy())[0]
+        order = np.concatenate([c[0] for c in classes] + [fixed]).astype(np.int64)
+        iid = np.empty(graph.n_nodes, dtype=np.int64)
+        iid[order] = np.arange(order.size)
+        nf = graph.n_free
+        sizes = [c[0].size for c in classes]
+        cols, counts, rot = [], [], []
+        rho_all = None if graph.transport is None else graph.transport.detach().cpu().double()
+        for nodes, src, dst in classes:  # loop over classes (a handful)
+            cols.append(iid[src])
+            counts.append(np.bincount(dst, minlength=nodes.size))
+            if rho_all is not None:
+                i = torch.from_numpy(nodes[dst])
+                rho = rho_all[graph.edge_ids(i.to(graph.device), torch.from_numpy(src).to(graph.device)).cpu()].numpy()
+                rot.append(np.where(nodes[dst] < src, rho, -rho))
+        col_of = np.empty(graph.n_nodes, dtype=np.int64)
+        col_of[graph.free_index.cpu().numpy()] = np.arange(nf)
+        self.perm = col_of[order[:nf]].astype(np.int32)
+        self.theta_fixed = graph.boundary_angle.detach().cpu().to(dtype).double().numpy()[fixed].copy()
+        self.class_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+        self.row_start = np.concatenate([[0], np.cumsum(np.concatenate(counts) if counts else [])]).astype(np.int32)
+        self.col = np.ascontiguousarray(np.concatenate(cols) if cols else np.zeros(0), dtype=np.int32)
+        self.rot_c = self.rot_s = None
+        if rot:
+            r = np.concatenate(rot)
+            self.rot_c, self.rot_s = np.cos(4.0 * r), np.sin(4.0 * r)
+        self.struct = _SmoothGraph(
+            nf,
+            graph.n_nodes,
+            len(classes),
+            max(sizes, default=0),
+            self.theta_fixed.ctypes.data,
+            self.class_start.ctypes.data,
+            self.row_start.ctypes.data,
+            self.col.ctypes.data,
+            None if self.rot_c is None else self.rot_c.ctypes.data,
+            None if self.rot_s is None else self.rot_s.ctypes.data,
+        )
+
+
+# graph -> {(dtype, smoothing mode or None): _Prepared or _PreparedSmooth}: the C layouts of each
+# graph, built once per field dtype. Weak keys
 # (a Graph hashes by identity), so an entry goes with its graph; a copy from graph.to() is a new key.
 _PREPARED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _prepared(graph, dtype: torch.dtype) -> _Prepared:
-    per_dtype = _PREPARED.setdefault(graph, {})
-    if dtype not in per_dtype:
-        per_dtype[dtype] = _Prepared(graph, dtype)
-    return per_dtype[dtype]
+def _prepared(graph, dtype: torch.dtype, mode: str | None = None):
+    """The C layout of ``graph`` for ``dtype``: L-BFGS's (:class:`_Prepared`), or with a smoothing
+    ``mode`` the smoothing solver's (:class:`_PreparedSmooth`); built once each."""
+    per_graph = _PREPARED.setdefault(graph, {})
+    key = (dtype, mode)
+    if key not in per_graph:
+        per_graph[key] = _Prepared(graph, dtype) if mode is None else _PreparedSmooth(graph, dtype, mode)
+    return per_graph[key]
 
 
 def _check(graph, x: torch.Tensor) -> None:
@@ -293,7 +382,7 @@ def _note_fallback(reason: str) -> None:
 def lbfgs_field(
     graph,
     x0: torch.Tensor,
-    options: LBFGSOptions = LBFGSOptions(),
+    options: LBFGSOptions | None = None,
     *,
     threads: int | None = None,
     progress: bool = False,
@@ -306,7 +395,8 @@ def lbfgs_field(
         graph: a CPU graph.
         x0: float64 or float32 ``[B, n_free]`` starting free angles (columns in ``graph.free_index``
             order), on the CPU; the field is computed in this dtype, the boundary angles cast to it.
-        options: :class:`~fftorch.solvers.base.LBFGSOptions` (both line searches).
+        options: :class:`~fftorch.solvers.base.LBFGSOptions` (both line searches); None for the
+            defaults.
         threads: OpenMP threads over seeds (default ``torch.get_num_threads()``); results do not
             depend on it.
         progress: a tqdm bar over finished seeds.
@@ -322,24 +412,8 @@ def lbfgs_field(
         RuntimeError: the backend is off or its library cannot be built (:func:`ensure_built`
             builds it on the first call).
     """
-    _check(graph, x0)
-    if chunk_size != "auto" and chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
-    ensure_built()
-    lib = loaded_library()
-    prep = _prepared(graph, x0.dtype)
-    if threads is None:
-        threads = torch.get_num_threads()
-    if not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be a positive int, got {threads!r}")
-    b, n = x0.shape
-    x0c = x0.detach().contiguous()
-    out_x = torch.empty_like(x0c)
-    out_f = torch.empty(b, dtype=torch.float64)
-    out_gnorm = torch.empty(b, dtype=torch.float64)
-    out_nit = torch.empty(b, dtype=torch.int64)
-    out_nfev = torch.empty(b, dtype=torch.int64)
-    out_status = torch.empty(b, dtype=torch.int64)
+    _check_chunk_size(chunk_size)
+    options = LBFGSOptions() if options is None else options
     opts = _Options(
         options.history_size,
         min(options.max_iter, 2**31 - 1),
@@ -348,10 +422,44 @@ def lbfgs_field(
         float(options.tolerance_grad),
         float(options.tolerance_change),
         float(options.lr),
+        _LBFGS,
+        0,
     )
+    return _run(graph, x0, opts, threads, progress, desc)
+
+
+def _check_chunk_size(chunk_size) -> None:
+    if chunk_size != "auto" and chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f'chunk_size must be a positive int, None or "auto", got {chunk_size!r}')
+
+
+def _threads(threads) -> int:
+    """OpenMP threads over seeds: ``threads``, by default ``torch.get_num_threads()``."""
+    if threads is None:
+        threads = torch.get_num_threads()
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise ValueError(f"threads must be a positive int, got {threads!r}")
+    return threads
+
+
+def _run(graph, x0: torch.Tensor, opts: _Options, threads: int | None, progress: bool, desc: str) -> OptimizeResult:
+    """One call of lbfgs.c's ``ff_solve`` (the method of ``opts``) over the seeds of ``x0``."""
+    _check(graph, x0)
+    ensure_built()
+    lib = loaded_library()
+    prep = _prepared(graph, x0.dtype)
+    threads = _threads(threads)
+    b, n = x0.shape
+    x0c = x0.detach().contiguous()
+    out_x = torch.empty_like(x0c)
+    out_f = torch.empty(b, dtype=torch.float64)
+    out_gnorm = torch.empty(b, dtype=torch.float64)
+    out_nit = torch.empty(b, dtype=torch.int64)
+    out_nfev = torch.empty(b, dtype=torch.int64)
+    out_status = torch.empty(b, dtype=torch.int64)
     counter = (ctypes.c_int64 * 1)(0)
     cancel = (ctypes.c_int32 * 1)(0)
-    fn = lib.ff_lbfgs_f64 if x0.dtype == torch.float64 else lib.ff_lbfgs_f32
+    fn = lib.ff_solve_f64 if x0.dtype == torch.float64 else lib.ff_solve_f32
     args = (
         ctypes.byref(prep.struct),
         ctypes.byref(opts),
@@ -369,10 +477,7 @@ def lbfgs_field(
         ctypes.addressof(cancel),
     )
     rc = _call_interruptible(fn, args, counter, cancel, b, desc if progress else None)
-    if rc == 1:
-        raise MemoryError("native L-BFGS: out of memory for the per-thread buffers")
-    if rc != 0:
-        raise RuntimeError(f"native L-BFGS failed with code {rc}")
+    _raise_for(rc, {_ADAM: "Adam", _NEWTON: "Newton"}.get(opts.method, "L-BFGS"))
     return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_gnorm, nit=out_nit, nfev=out_nfev, status=out_status)
 
 
@@ -383,6 +488,129 @@ def gd_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **kwa
     options = LBFGSOptions() if options is None else options
     kwargs.setdefault("desc", "gd")
     return lbfgs_field(graph, x0, replace(options, history_size=0), **kwargs)
+
+
+def adam_field(
+    graph,
+    x0: torch.Tensor,
+    options: LBFGSOptions | None = None,
+    *,
+    threads: int | None = None,
+    progress: bool = False,
+    chunk_size: int | None | str = "auto",
+    desc: str = "adam",
+    **params,
+) -> OptimizeResult:
+    """Adam from ``x0``, in C: the algorithm of :func:`fftorch.solvers.adam.adam` (the same
+    parameters ``lr`` and ``iters``, the same stops and outputs) on the energy of
+    :func:`lbfgs_field`; the two differ by rounding (the gradient's, and the step's in the last
+    bits). One seed per OpenMP task,
+    so a seed gives bitwise the same run alone, in any batch, on any thread count. ``options``:
+    ``tolerance_grad`` only; the other keywords as :func:`lbfgs_field`'s."""
+    from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
+    from fftorch.solvers.adam import ADAM_PARAMS
+
+    options = check_inputs(graph, x0, options)
+    _check_chunk_size(chunk_size)
+    p = check_params("adam", ADAM_PARAMS, params)
+    lr = non_negative("adam", "lr", p["lr"], positive=True)
+    iters = positive_int("adam", "iters", p["iters"])
+    opts = _Options(0, min(iters, 2**31 - 1), 0, 0, float(options.tolerance_grad), 0.0, float(lr), _ADAM, 0)
+    return _run(graph, x0, opts, threads, progress, desc)
+
+
+def newton_field(
+    graph,
+    x0: torch.Tensor,
+    options: LBFGSOptions | None = None,
+    *,
+    threads: int | None = None,
+    progress: bool = False,
+    chunk_size: int | None | str = "auto",
+    desc: str = "newton",
+    **params,
+) -> OptimizeResult:
+    """Truncated Newton from ``x0``, in C: the algorithm of :func:`fftorch.solvers.newton.newton`
+    (the same parameters ``max_iter`` and ``cg_iter``, the same CG, line search, stops and outputs;
+    ``schedule`` is checked, then unused) with the exact Hessian of this energy (``32 cos 4d`` per
+    edge, from the nodes' sin and cos of ``2 theta``); the two differ by rounding. One seed per
+    OpenMP task, so a seed gives bitwise the same run alone, in any batch, on any thread count.
+    ``options``: ``tolerance_grad`` and ``tolerance_change``; the other keywords as
+    :func:`lbfgs_field`'s."""
+    from fftorch.solvers._common import check_inputs, check_params, check_schedule, positive_int
+    from fftorch.solvers.newton import NEWTON_PARAMS
+
+    options = check_inputs(graph, x0, options)
+    _check_chunk_size(chunk_size)
+    p = check_params("newton", NEWTON_PARAMS, params)
+    max_iter = positive_int("newton", "max_iter", p["max_iter"])
+    cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
+    check_schedule(p["schedule"], torch.device("cpu"), "newton")
+    opts = _Options(0, min(max_iter, 2**31 - 1), 0, 0, float(options.tolerance_grad), float(options.tolerance_change), 0.0, _NEWTON, min(cg_iter, 2**31 - 1))
+    return _run(graph, x0, opts, threads, progress, desc)
+
+
+def smooth_field(
+    graph,
+    x0: torch.Tensor,
+    options: LBFGSOptions | None = None,
+    *,
+    threads: int | None = None,
+    progress: bool = False,
+    chunk_size: int | None | str = "auto",
+    desc: str = "smooth",
+    **params,
+) -> OptimizeResult:
+    """Local nonlinear smoothing from ``x0``, in C: the algorithm of
+    :func:`fftorch.solvers.smooth.smooth` (the same parameters ``mode``, ``iters`` and ``tol``, the
+    same classes, stops and outputs); the two differ by rounding (sin and cos of ``4 theta``,
+    ``atan2``, the neighbour sums in double). ``fun`` and ``grad_norm`` are those of
+    :func:`energy_and_grad_free` at the result. One seed per OpenMP task, so a seed gives bitwise
+    the same run alone, in any batch, on any thread count. ``options`` is not used; the other
+    keywords as :func:`lbfgs_field`'s."""
+    from fftorch.graph_derived import SMOOTH_MODES
+    from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
+    from fftorch.solvers.base import GRAD, NON_FINITE
+    from fftorch.solvers.smooth import SMOOTH_PARAMS
+
+    check_inputs(graph, x0, options)
+    _check_chunk_size(chunk_size)
+    p = check_params("smooth", SMOOTH_PARAMS, params)
+    if p["mode"] not in SMOOTH_MODES:
+        raise ValueError(f'smooth: Invalid mode "{p["mode"]}". Must be one of {set(SMOOTH_MODES)}')
+    iters = positive_int("smooth", "iters", p["iters"])
+    _check(graph, x0)
+    tol = max(non_negative("smooth", "tol", p["tol"]), 10 * torch.finfo(x0.dtype).eps)
+    b, n = x0.shape
+    if n == 0:  # nothing to smooth: no sweep, as the torch path
+        f, g = energy_and_grad_free(graph, x0)
+        zeros = torch.zeros(b, dtype=torch.int64)
+        return OptimizeResult(x=x0.detach().clone(), fun=f, grad_norm=torch.zeros(b, dtype=torch.float64), nit=zeros, nfev=zeros + 1, status=torch.full((b,), GRAD, dtype=torch.int64))
+    ensure_built()
+    lib = loaded_library()
+    prep = _prepared(graph, x0.dtype, p["mode"])
+    threads = _threads(threads)
+    x0c = x0.detach().contiguous()
+    out_x = torch.empty_like(x0c)
+    out_nit = torch.empty(b, dtype=torch.int64)
+    out_status = torch.empty(b, dtype=torch.int64)
+    counter = (ctypes.c_int64 * 1)(0)
+    cancel = (ctypes.c_int32 * 1)(0)
+    fn = lib.ff_smooth_f64 if x0.dtype == torch.float64 else lib.ff_smooth_f32
+    args = (ctypes.byref(prep.struct), min(iters, 2**31 - 1), float(tol), b, _ptr(x0c), prep.perm.ctypes.data, _ptr(out_x), _ptr(out_nit), _ptr(out_status), threads, ctypes.addressof(counter), ctypes.addressof(cancel))
+    _raise_for(_call_interruptible(fn, args, counter, cancel, b, desc if progress else None), "smoothing")
+    f, g = energy_and_grad_free(graph, out_x)
+    gmax = g.abs().amax(1).double()  # NaN where g has one (amax propagates it, as rowamax)
+    status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), out_status, NON_FINITE)
+    return OptimizeResult(x=out_x, fun=f, grad_norm=gmax, nit=out_nit, nfev=out_nit + 1, status=status)
+
+
+def _raise_for(rc: int, what: str) -> None:
+    """A C call's return code as an exception (none for 0): out of memory, or a failure."""
+    if rc == 1:
+        raise MemoryError(f"native {what}: out of memory for the per-thread buffers")
+    if rc != 0:
+        raise RuntimeError(f"native {what} failed with code {rc}")
 
 
 def _call_interruptible(fn, args, counter, cancel, total: int, desc: str | None) -> int:

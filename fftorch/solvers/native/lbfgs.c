@@ -1,4 +1,6 @@
-/* fftorch native CPU backend: per-seed L-BFGS on the frame-field energy.
+/* fftorch native CPU backend: per-seed L-BFGS on the frame-field energy, and three other
+ * optimisers on it: Adam (adam_run), truncated Newton (newton_run) and the smoothing solver
+ * (ff_smooth).
  *
  * The algorithm is the one of fftorch/solvers/lbfgs.py (torch.optim.LBFGS's): two-loop recursion,
  * pair acceptance y.s > 1e-10, gamma = s.y / y.y, first step min(1, 1/|g|_1) * lr, the strong
@@ -39,15 +41,17 @@
 
 #ifndef FF_TEMPLATE
 
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
-#define FF_ABI_VERSION 3 /* 2: ff_status_codes; 3: a surface's transport (rot_c, rot_s) */
+#define FF_ABI_VERSION 4 /* 2: ff_status_codes; 3: a surface's transport (rot_c, rot_s); 4: ff_options.method and cg_iter, ff_smooth */
 
 enum { ST_RUNNING = -1, ST_GRAD = 0, ST_CHANGE = 1, ST_MAX_ITER = 2, ST_MAX_EVAL = 3, ST_LS_FAILED = 4, ST_NON_FINITE = 5 };
 enum { FF_OK = 0, FF_NO_MEMORY = 1, FF_CANCELLED = 2 };
+enum { FF_LBFGS = 0, FF_ADAM = 1, FF_NEWTON = 2 }; /* ff_options.method */
 
 #define C1 1e-4
 #define C2 0.9
@@ -80,10 +84,29 @@ typedef struct {
   const double *rot_s;         /* [n_terms] */
 } ff_graph;
 
+/* FF_LBFGS reads every field but cg_iter. FF_ADAM reads max_iter (its steps), tolerance_grad and
+ * lr (its step size) only, and runs with history 0's buffers. FF_NEWTON reads max_iter,
+ * tolerance_grad, tolerance_change and cg_iter (CG steps per iteration). */
 typedef struct {
   int32_t history, max_iter, max_eval, line_search; /* line_search: 1 strong Wolfe, 0 none */
   double tolerance_grad, tolerance_change, lr;
+  int32_t method, cg_iter;
 } ff_options;
+
+/* The smoothing solver's graph (fftorch/solvers/smooth.py). Internal node ids put the free nodes
+ * first, class after class (the colour classes of Gauss-Seidel, or one class for Jacobi), then the
+ * fixed ones. Free node k's neighbours (fixed ones included) are col[row_start[k]..row_start[k+1])
+ * in ascending order of their graph node index (index_add_'s order, as the torch path sums them);
+ * on a surface rot_c, rot_s hold cos and sin of 4 rho per entry, rho oriented from the node to
+ * the neighbour, so that the neighbour's cross carried over is exp(4i (theta_j + rho)). */
+typedef struct {
+  int32_t n_free, n_nodes, n_classes, max_class;
+  const double *theta_fixed; /* [n_nodes - n_free] */
+  const int32_t *class_start; /* [n_classes + 1] */
+  const int32_t *row_start;   /* [n_free + 1] */
+  const int32_t *col;         /* [row_start[n_free]] */
+  const double *rot_c, *rot_s; /* NULL on a planar graph */
+} ff_smooth_graph;
 
 int ff_abi_version(void) { return FF_ABI_VERSION; }
 
@@ -263,6 +286,67 @@ static void other_terms(const ff_graph *G, const double *restrict te, double *re
   }
 }
 
+/* Newton's Hessian: cu[p] = 32 cos(4 delta) = 32 (cos^2 2 delta - sin^2 2 delta) for the edge at
+ * term position p (the sin and cos of 2 delta as edge_terms forms them, from the nodes' cs, sn at
+ * the current point, turned on a surface); padding lanes get finite junk, never read for a sum. */
+static void edge_curvatures(const ff_graph *G, const double *restrict cs, const double *restrict sn, double *restrict cu) {
+  const int lanes = G->lanes;
+  for (int c = 0; c < G->n_classes; c++) {
+    const int lo = G->class_start[c], len = G->class_start[c + 1] - lo, rows = G->class_owned[c];
+    const int lp = (len + lanes - 1) / lanes * lanes;
+    const int32_t *restrict nb = G->nbr + G->class_nbr[c];
+    const double *restrict co = cs + lo, *restrict so = sn + lo;
+    for (int r = 0; r < rows; r++) {
+      const size_t off = G->class_nbr[c] + (size_t)r * lp;
+      const int32_t *restrict row = nb + (size_t)r * lp;
+      double *restrict out = cu + off;
+      const double *rc = G->rot_c ? G->rot_c + off : NULL, *rs = G->rot_s ? G->rot_s + off : NULL;
+#pragma omp simd
+      for (int i = 0; i < lp; i++) {
+        const int j = row[i];
+        double sd = so[i] * cs[j] - co[i] * sn[j], cd = co[i] * cs[j] + so[i] * sn[j];
+        if (rc) {
+          const double s0 = sd;
+          sd = s0 * rc[i] - cd * rs[i];
+          cd = cd * rc[i] + s0 * rs[i];
+        }
+        out[i] = 32.0 * (cd * cd - sd * sd);
+      }
+    }
+  }
+}
+
+/* Newton's Hessian product on the free nodes: out[k] = sum over k's edges of cu (v_k - v_other),
+ * v: [n_nodes + lanes] with the fixed nodes' entries 0; ht: the owned edges' terms (ht[n_terms]
+ * stays 0), which the other end subtracts (other_terms). out: [n_free + lanes]. */
+static void hessian_product(const ff_graph *G, const double *restrict cu, const double *restrict v, double *restrict ht, double *restrict out) {
+  const int lanes = G->lanes;
+  for (int c = 0; c < G->n_classes; c++) {
+    const int lo = G->class_start[c], len = G->class_start[c + 1] - lo, rows = G->class_owned[c];
+    const int lp = (len + lanes - 1) / lanes * lanes;
+    const int32_t *restrict nb = G->nbr + G->class_nbr[c];
+    double *restrict o = out + lo;
+    const double *restrict vo = v + lo;
+    if (rows == 0) {
+      for (int i = 0; i < len; i++) o[i] = 0.0;
+      continue;
+    }
+    for (int r = 0; r < rows; r++) {
+      const size_t off = G->class_nbr[c] + (size_t)r * lp;
+      const int32_t *restrict row = nb + (size_t)r * lp;
+      const double *restrict cr = cu + off;
+      double *restrict hr = ht + off;
+#pragma omp simd
+      for (int i = 0; i < lp; i++) {
+        const double q = cr[i] * (vo[i] - v[row[i]]);
+        hr[i] = q;
+        o[i] = r == 0 ? q : o[i] + q;
+      }
+    }
+  }
+  other_terms(G, ht, out);
+}
+
 static void *aligned(size_t count, size_t size) {
   size_t bytes = count * size;
   bytes = (bytes + ALIGN - 1) / ALIGN * ALIGN;
@@ -296,20 +380,24 @@ static double cubic_interpolate(double x1, double f1, double g1, double x2, doub
 #define SFX(name) name##_f64
 #define FMA fma
 #define ABS fabs
+#define SQRT sqrt
 #include "lbfgs.c" /* this file again, for the next REAL */
 #undef REAL
 #undef SFX
 #undef FMA
 #undef ABS
+#undef SQRT
 #define REAL float
 #define SFX(name) name##_f32
 #define FMA fmaf
 #define ABS fabsf
+#define SQRT sqrtf
 #include "lbfgs.c" /* this file again, for the next REAL */
 #undef REAL
 #undef SFX
 #undef FMA
 #undef ABS
+#undef SQRT
 #undef FF_TEMPLATE
 
 #else /* FF_TEMPLATE: everything below is compiled once per field type REAL */
@@ -473,6 +561,7 @@ typedef struct {
   REAL *rho;
   REAL *al;
   double *theta, *te, *sum, *cs, *sn;
+  double *cu, *vf; /* Newton only: edge curvatures [n_terms + 1], a product's operand [n_nodes + lanes] */
 } SFX(work);
 
 static void SFX(work_free)(SFX(work) *w) {
@@ -482,10 +571,11 @@ static void SFX(work_free)(SFX(work) *w) {
   if (w->Y) for (int k = 0; k <= w->m; k++) free(w->Y[k]);
   free(w->S); free(w->Y); free(w->ring); free(w->rho); free(w->al);
   free(w->theta); free(w->te); free(w->sum); free(w->cs); free(w->sn);
+  free(w->cu); free(w->vf);
   memset(w, 0, sizeof(*w));
 }
 
-static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
+static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m, int newton) {
   memset(w, 0, sizeof(*w));
   const int n = G->n_free;
   w->m = m;
@@ -501,6 +591,8 @@ static int SFX(work_alloc)(SFX(work) *w, const ff_graph *G, int m) {
   ok = ok && (w->theta = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) &&
        (w->te = aligned((size_t)G->n_terms + 1, sizeof(double))) && (w->sum = aligned((size_t)n + G->lanes, sizeof(double))) &&
        (w->cs = aligned((size_t)G->n_nodes + G->lanes, sizeof(double))) && (w->sn = aligned((size_t)G->n_nodes + G->lanes, sizeof(double)));
+  if (newton)
+    ok = ok && (w->cu = aligned((size_t)G->n_terms + 1, sizeof(double))) && (w->vf = aligned((size_t)G->n_nodes + G->lanes, sizeof(double)));
   if (!ok) {
     SFX(work_free)(w);
     return 0;
@@ -780,9 +872,177 @@ static int SFX(run)(const ff_graph *G, const ff_options *O, SFX(work) *w, const 
   return status;
 }
 
+/* torch.optim.Adam (betas (0.9, 0.999), eps 1e-8) for one seed, as fftorch/solvers/adam.py runs
+ * it: at step k = 0, 1, ..., max_iter the gradient at x; the seed stops there with converged_grad
+ * when max |g| <= tolerance_grad, with non_finite when the energy or max |g| is not finite, or
+ * with max_iter at k = max_iter; else one Adam step, in torch's order of operations (exp_avg.lerp_
+ * as a fused multiply-add, as torch's vectorised loop does it, then exp_avg_sq * beta2 +
+ * (1 - beta2) g g, denominator sqrt(exp_avg_sq) / (1 - beta2^t)^0.5 + eps, x + (-lr / (1 -
+ * beta1^t)) exp_avg / denominator; the scalars in double, rounded to REAL as torch rounds a
+ * Python number). torch's own vectorised and scalar loops round some of these differently, so the
+ * steps agree to rounding, not bit for bit. The energy comes with each gradient, so the one at the stop is kept:
+ * nfev = nit + 1. The moments use the buffers gp and d. */
+#define ADAM_BETA1 0.9
+#define ADAM_BETA2 0.999
+#define ADAM_EPS 1e-8
+static int SFX(adam_run)(const ff_graph *G, const ff_options *O, SFX(work) *w, const volatile int32_t *cancel, double *f_out,
+                         double *gnorm_out, int64_t *nit_out, int64_t *nfev_out) {
+  const int n = G->n_free;
+  REAL *restrict x = w->x, *restrict g = w->g, *restrict m1 = w->gp, *restrict m2 = w->d;
+  memset(m1, 0, (size_t)n * sizeof(REAL));
+  memset(m2, 0, (size_t)n * sizeof(REAL));
+  const REAL w1 = (REAL)(1.0 - ADAM_BETA1), b2 = (REAL)ADAM_BETA2, w2 = (REAL)(1.0 - ADAM_BETA2), eps = (REAL)ADAM_EPS;
+  int status = ST_RUNNING;
+  int64_t k = 0;
+  double f, gmax;
+  for (;; k++) {
+    f = SFX(evaluate)(G, w, x, NULL, 0, g, NULL);
+    gmax = (double)SFX(k_amax)(g, n);
+    if (!(isfinite(f) && isfinite(gmax))) status = ST_NON_FINITE;
+    else if (gmax <= O->tolerance_grad) status = ST_GRAD;
+    else if (k >= O->max_iter) status = ST_MAX_ITER;
+    if (status != ST_RUNNING || (cancel && *cancel)) break;
+    const double t = (double)(k + 1);
+    const REAL bias2_sqrt = (REAL)pow(1.0 - pow(ADAM_BETA2, t), 0.5), value = (REAL)(-(O->lr / (1.0 - pow(ADAM_BETA1, t))));
+#pragma omp simd
+    for (int i = 0; i < n; i++) {
+      const REAL gi = g[i];
+      m1[i] = FMA(w1, gi - m1[i], m1[i]);
+      m2[i] = m2[i] * b2 + w2 * gi * gi;
+      x[i] = x[i] + value * m1[i] / (SQRT(m2[i]) / bias2_sqrt + eps);
+    }
+  }
+  *f_out = f;
+  *gnorm_out = gmax;
+  *nit_out = k;
+  *nfev_out = k + 1;
+  return status;
+}
+
+/* ---- truncated Newton (fftorch/solvers/newton.py's algorithm, for one seed) ----------------------
+ * Each iteration: the edge curvatures at x; Steihaug CG on H p = -g from p = 0 (forcing term
+ * min(0.5, sqrt|g|) |g|, at most cg_iter steps, negative curvature takes the last iterate, or -g at
+ * the first step); no descent (g.p > -tolerance_change) stops with converged_change; else a
+ * backtracking Armijo search from t = 1 (c1 1e-4, halving, at most 40 trials, a slack of
+ * 16 eps |f|), then the stopping tests of newton.py's _stopping in its order. nfev counts energy
+ * evaluations, not Hessian products. */
+#define NEWTON_C1 1e-4
+#define NEWTON_BACKTRACK 0.5
+#define NEWTON_TRIALS 40
+
+static REAL SFX(k_dot)(const REAL *restrict a, const REAL *restrict b, int n) {
+  REAL acc[ACC] = {0};
+  int i = 0;
+  for (; i + ACC <= n; i += ACC)
+    for (int l = 0; l < ACC; l++) acc[l] = FMA(a[i + l], b[i + l], acc[l]);
+  for (int l = 0; i + l < n; l++) acc[l] = FMA(a[i + l], b[i + l], acc[l]);
+  return SFX(hsum)(acc);
+}
+
+/* hd = H v (v, hd: [n_free] REAL), with the curvatures w->cu */
+static void SFX(hvp)(const ff_graph *G, SFX(work) *w, const REAL *restrict v, REAL *restrict hd) {
+  const int n = G->n_free;
+  for (int i = 0; i < n; i++) w->vf[i] = (double)v[i]; /* the fixed nodes' entries stay 0 */
+  hessian_product(G, w->cu, w->vf, w->te, w->sum);
+  for (int i = 0; i < n; i++) hd[i] = (REAL)w->sum[i];
+}
+
+static int SFX(newton_run)(const ff_graph *G, const ff_options *O, SFX(work) *w, const volatile int32_t *cancel, double *f_out,
+                           double *gnorm_out, int64_t *nit_out, int64_t *nfev_out) {
+  const int n = G->n_free;
+  REAL *x = w->x, *g = w->g, *gt = w->gp, *dir = w->d;
+  REAL *z = w->S[0], *r = w->S[1], *cd = w->Y[0], *p = w->Y[1], *hd = w->pool[0];
+  const double slack = 16.0 * (sizeof(REAL) == sizeof(double) ? DBL_EPSILON : FLT_EPSILON);
+  double f = SFX(evaluate)(G, w, x, NULL, 0, g, NULL);
+  int64_t nfev = 1, nit = 0;
+  double gmax = (double)SFX(k_amax)(g, n);
+  int status = (gmax <= O->tolerance_grad) ? ST_GRAD : ST_RUNNING;
+  if (!(isfinite(f) && isfinite(gmax))) status = ST_NON_FINITE;
+  while (status == ST_RUNNING) {
+    if (cancel && *cancel) break;
+    nit++;
+    /* ---- the curvatures at x (cs, sn of 2 theta at x) */
+    for (int i = 0; i < n; i++) w->theta[i] = (double)x[i];
+    node_sin_cos(w->theta, w->cs, w->sn, 0, n);
+    edge_curvatures(G, w->cs, w->sn, w->cu);
+    /* ---- Steihaug CG */
+    const REAL gg = SFX(k_dot)(g, g, n), gnorm = SQRT(gg), sq = SQRT(gnorm);
+    const REAL tol = (sq < (REAL)0.5 ? sq : (REAL)0.5) * gnorm;
+    REAL rr = gg;
+    for (int i = 0; i < n; i++) {
+      z[i] = 0;
+      r[i] = g[i];
+      cd[i] = -g[i];
+      p[i] = -g[i];
+    }
+    const REAL *answer = z; /* every CG step used: the last iterate */
+    for (int j = 0; j < O->cg_iter; j++) {
+      SFX(hvp)(G, w, cd, hd);
+      const REAL dhd = SFX(k_dot)(cd, hd, n);
+      if (dhd <= 0) { /* negative curvature: the iterate, or -g at the first step */
+        answer = j > 0 ? z : p;
+        break;
+      }
+      const REAL alpha = rr / dhd;
+      for (int i = 0; i < n; i++) {
+        z[i] = z[i] + alpha * cd[i];
+        r[i] = r[i] + alpha * hd[i];
+      }
+      const REAL rr_new = SFX(k_dot)(r, r, n);
+      if (SQRT(rr_new) < tol) break; /* the forcing term: z */
+      const REAL beta = rr_new / rr;
+      for (int i = 0; i < n; i++) cd[i] = -r[i] + beta * cd[i];
+      rr = rr_new;
+    }
+    memcpy(dir, answer, (size_t)n * sizeof(REAL));
+    /* ---- the step */
+    const double gtd = (double)SFX(k_dot)(g, dir, n);
+    const int no_descent = gtd > -O->tolerance_change;
+    int accepted = 0, failed = 0;
+    double t = 1.0, f_new = f;
+    if (!no_descent) {
+      failed = 1;
+      for (int k = 0; k < NEWTON_TRIALS; k++) {
+        const double ft = SFX(evaluate)(G, w, x, dir, (REAL)t, gt, NULL);
+        nfev++;
+        if (ft <= f + NEWTON_C1 * t * gtd + slack * fabs(f)) { /* false for NaN */
+          f_new = ft;
+          accepted = 1;
+          failed = 0;
+          break;
+        }
+        t *= NEWTON_BACKTRACK;
+      }
+    }
+    const double f_prev = f;
+    if (accepted) {
+      const REAL tr = (REAL)t;
+      for (int i = 0; i < n; i++) x[i] = x[i] + tr * dir[i];
+      f = f_new;
+      REAL *tmp = g; g = gt; gt = tmp;
+    }
+    gmax = (double)SFX(k_amax)(g, n);
+    const double step = (double)SFX(k_amax)(dir, n) * t;
+    if (no_descent) status = ST_CHANGE;
+    else if (failed) status = ST_LS_FAILED;
+    else if (nit >= O->max_iter) status = ST_MAX_ITER;
+    else if (gmax <= O->tolerance_grad) status = ST_GRAD;
+    else if (step <= O->tolerance_change) status = ST_CHANGE;
+    else if (fabs(f - f_prev) < O->tolerance_change) status = ST_CHANGE;
+    if (!(isfinite(f) && isfinite(gmax))) status = ST_NON_FINITE;
+  }
+  w->g = g; /* keep the buffers owned by the workspace after the swaps */
+  w->gp = gt;
+  *f_out = f;
+  *gnorm_out = gmax;
+  *nit_out = nit;
+  *nfev_out = nfev;
+  return status;
+}
+
 /* B seeds x0 [B, n_free] (columns in the order of the caller's free_index; internal free node k is
  * column perm[k]); outputs per seed. progress counts finished seeds; a non-zero *cancel stops. */
-int SFX(ff_lbfgs)(const ff_graph *G, const ff_options *O, int64_t B, const REAL *x0, const int32_t *perm, REAL *out_x, double *out_f,
+int SFX(ff_solve)(const ff_graph *G, const ff_options *O, int64_t B, const REAL *x0, const int32_t *perm, REAL *out_x, double *out_f,
                   double *out_gnorm, int64_t *out_nit, int64_t *out_nfev, int64_t *out_status, int threads, int64_t *progress,
                   const int32_t *cancel) {
   const int n = G->n_free;
@@ -792,7 +1052,8 @@ int SFX(ff_lbfgs)(const ff_graph *G, const ff_options *O, int64_t B, const REAL 
 #pragma omp parallel num_threads(threads)
   {
     SFX(work) w;
-    int have = SFX(work_alloc)(&w, G, O->history);
+    /* Adam: history 0's buffers; Newton: history 1's (its CG vectors) and the Hessian's */
+    int have = SFX(work_alloc)(&w, G, O->method == FF_ADAM ? 0 : O->method == FF_NEWTON ? 1 : O->history, O->method == FF_NEWTON);
     if (!have) {
 #pragma omp atomic write
       error = FF_NO_MEMORY;
@@ -807,7 +1068,7 @@ int SFX(ff_lbfgs)(const ff_graph *G, const ff_options *O, int64_t B, const REAL 
       for (int k = 0; k < n; k++) w.x[k] = src[perm[k]];
       double f, gnorm;
       int64_t nit, nfev;
-      int status = SFX(run)(G, O, &w, (const volatile int32_t *)cancel, &f, &gnorm, &nit, &nfev);
+      int status = (O->method == FF_ADAM ? SFX(adam_run) : O->method == FF_NEWTON ? SFX(newton_run) : SFX(run))(G, O, &w, (const volatile int32_t *)cancel, &f, &gnorm, &nit, &nfev);
       REAL *dst = out_x + b * (int64_t)n;
       for (int k = 0; k < n; k++) dst[perm[k]] = w.x[k];
       out_f[b] = f;
@@ -826,11 +1087,117 @@ int SFX(ff_lbfgs)(const ff_graph *G, const ff_options *O, int64_t B, const REAL 
   return error;
 }
 
+/* ---- smoothing (fftorch/solvers/smooth.py's algorithm, for one seed) ----------------------------
+ * A sweep takes the classes in order; every node of a class gets, from the values before the
+ * class, z = sum_j exp(4i theta_j) over its neighbours (carried over on a surface) and the step
+ * arg(z exp(-4i theta_i)) / 4 in (-pi/4, pi/4], or 0 where |z|^2 <= (64 eps deg)^2 (the average is
+ * undefined); then the class's angles and their cos and sin of 4 theta are updated. The seed stops
+ * after the sweep whose largest |step| is <= tol (converged_change; a NaN step propagates into the
+ * largest, so a field with a NaN node runs to the limit, as on the torch path) or after iters
+ * sweeps (max_iter). Sums are in double, in each row's order;
+ * atan2 is libm's (never vectorised: no fast-math), so a seed's run depends on nothing else. */
+static void SFX(sin_cos4)(const REAL *restrict th, double *restrict c4, double *restrict s4, int lo, int hi) {
+  for (int k = lo; k < hi; k++) {
+    const double a = 4.0 * (double)th[k];
+    if (fabs(a) <= REDUCE_MAX) sin_cos(a, &s4[k], &c4[k]);
+    else { s4[k] = sin(a); c4[k] = cos(a); }
+  }
+}
+
+static int SFX(smooth_run)(const ff_smooth_graph *S, int32_t iters, double tol, REAL *restrict th, double *restrict c4, double *restrict s4,
+                           REAL *restrict step, const volatile int32_t *cancel, int64_t *nit_out) {
+  const REAL eps = (REAL)(sizeof(REAL) == sizeof(double) ? DBL_EPSILON : FLT_EPSILON);
+  SFX(sin_cos4)(th, c4, s4, 0, S->n_free);
+  int64_t nit = 0;
+  int status = ST_RUNNING;
+  while (status == ST_RUNNING) {
+    if (cancel && *cancel) break;
+    nit++;
+    REAL change = 0;
+    for (int c = 0; c < S->n_classes; c++) {
+      const int lo = S->class_start[c], hi = S->class_start[c + 1];
+      for (int k = lo; k < hi; k++) {
+        double zc = 0.0, zs = 0.0;
+        const int a = S->row_start[k], b = S->row_start[k + 1];
+        if (S->rot_c) {
+          for (int e = a; e < b; e++) {
+            const int j = S->col[e];
+            zc += c4[j] * S->rot_c[e] - s4[j] * S->rot_s[e];
+            zs += s4[j] * S->rot_c[e] + c4[j] * S->rot_s[e];
+          }
+        } else {
+          for (int e = a; e < b; e++) {
+            zc += c4[S->col[e]];
+            zs += s4[S->col[e]];
+          }
+        }
+        const double re = zc * c4[k] + zs * s4[k], im = zs * c4[k] - zc * s4[k];
+        const REAL guard = (REAL)64 * eps * (REAL)(b - a);
+        /* im + 0.0: -0 -> +0, so that the half-turn case takes +pi, as the torch path's _atan2 */
+        const REAL v = (REAL)(zc * zc + zs * zs) > guard * guard ? (REAL)(atan2(im + 0.0, re) / 4.0) : (REAL)0;
+        step[k - lo] = v;
+        AMAX_STEP(change, v);
+      }
+      for (int k = lo; k < hi; k++) th[k] = th[k] + step[k - lo];
+      SFX(sin_cos4)(th, c4, s4, lo, hi);
+    }
+    if (change <= (REAL)tol) status = ST_CHANGE;
+    else if (nit >= iters) status = ST_MAX_ITER;
+  }
+  *nit_out = nit;
+  return status;
+}
+
+/* B seeds x0 [B, n_free] (caller's columns; internal free node k is column perm[k]): the smoothed
+ * angles, the sweeps and the statuses (running where cancelled). */
+int SFX(ff_smooth)(const ff_smooth_graph *S, int32_t iters, double tol, int64_t B, const REAL *x0, const int32_t *perm, REAL *out_x,
+                   int64_t *out_nit, int64_t *out_status, int threads, int64_t *progress, const int32_t *cancel) {
+  const int n = S->n_free, N = S->n_nodes;
+  int error = FF_OK;
+  if (threads < 1) threads = 1;
+  if ((int64_t)threads > B) threads = (int)B;
+#pragma omp parallel num_threads(threads)
+  {
+    REAL *th = aligned((size_t)N, sizeof(REAL)), *step = aligned((size_t)S->max_class, sizeof(REAL));
+    double *c4 = aligned((size_t)N, sizeof(double)), *s4 = aligned((size_t)N, sizeof(double));
+    const int have = th && step && c4 && s4;
+    if (!have) {
+#pragma omp atomic write
+      error = FF_NO_MEMORY;
+    } else {
+      for (int k = n; k < N; k++) th[k] = (REAL)S->theta_fixed[k - n];
+      SFX(sin_cos4)(th, c4, s4, n, N); /* the fixed nodes', once */
+    }
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t b = 0; b < B; b++) {
+      int err;
+#pragma omp atomic read
+      err = error;
+      if (!have || err != FF_OK || (cancel && *(const volatile int32_t *)cancel)) continue;
+      const REAL *src = x0 + b * (int64_t)n;
+      for (int k = 0; k < n; k++) th[k] = src[perm[k]];
+      int64_t nit;
+      const int status = SFX(smooth_run)(S, iters, tol, th, c4, s4, step, (const volatile int32_t *)cancel, &nit);
+      REAL *dst = out_x + b * (int64_t)n;
+      for (int k = 0; k < n; k++) dst[perm[k]] = th[k];
+      out_nit[b] = nit;
+      out_status[b] = status;
+      if (progress) {
+#pragma omp atomic update
+        *progress += 1;
+      }
+    }
+    free(th); free(step); free(c4); free(s4);
+  }
+  if (error == FF_OK && cancel && *(const volatile int32_t *)cancel) error = FF_CANCELLED;
+  return error;
+}
+
 /* Energy [B] and gradient [B, n_free] of the free values x [B, n_free] (caller's column order). */
 int SFX(ff_energy)(const ff_graph *G, int64_t B, const REAL *x, const int32_t *perm, double *out_f, REAL *out_g) {
   const int n = G->n_free;
   SFX(work) w;
-  if (!SFX(work_alloc)(&w, G, 1)) return FF_NO_MEMORY;
+  if (!SFX(work_alloc)(&w, G, 1, 0)) return FF_NO_MEMORY;
   for (int64_t b = 0; b < B; b++) {
     for (int k = 0; k < n; k++) w.x[k] = x[b * (int64_t)n + perm[k]];
     out_f[b] = SFX(evaluate)(G, &w, w.x, NULL, 0, w.g, NULL);

@@ -60,7 +60,7 @@ from fftorch._io import atomic_json
 __all__ = ["available", "unavailable_reason", "status", "build", "ensure_built", "build_log", "library_path", "disabled", "SOURCE", "ABI_VERSION"]
 
 SOURCE = Path(__file__).with_name("lbfgs.c")
-ABI_VERSION = 3  # lbfgs.c's FF_ABI_VERSION
+ABI_VERSION = 4  # lbfgs.c's FF_ABI_VERSION
 #: The status codes of :mod:`fftorch.solvers.base`, in the order ``lbfgs.c``'s
 #: ``ff_status_codes`` reports its own: a library whose codes differ is refused.
 STATUS_NAMES = ("RUNNING", "GRAD", "CHANGE", "MAX_ITER", "MAX_EVAL", "LS_FAILED", "NON_FINITE")
@@ -241,9 +241,12 @@ def _declare(lib) -> None:
     lib.ff_status_codes.restype = ctypes.c_int
     lib.ff_status_codes.argtypes = [p, ctypes.c_int]
     for sfx in ("f64", "f32"):
-        f = getattr(lib, f"ff_lbfgs_{sfx}")
+        f = getattr(lib, f"ff_solve_{sfx}")
         f.restype = ctypes.c_int
         f.argtypes = [p, p, i64, p, p, p, p, p, p, p, p, ctypes.c_int, p, p]
+        sm = getattr(lib, f"ff_smooth_{sfx}")
+        sm.restype = ctypes.c_int
+        sm.argtypes = [p, ctypes.c_int32, ctypes.c_double, i64, p, p, p, p, p, ctypes.c_int, p, p]
         e = getattr(lib, f"ff_energy_{sfx}")
         e.restype = ctypes.c_int
         e.argtypes = [p, i64, p, p, p, p]
