@@ -714,12 +714,14 @@ def test_damaged_library_without_a_compiler_is_refused(monkeypatch, tmp_path, fr
 def test_every_flag_set_gives_the_same_bits(tmp_path):
     """Every flag set the module knows (where the compiler takes it) builds a library whose runs
     are bitwise identical: no fast-math, no contraction, and no sum whose order the vector width,
-    -march or OpenMP picks; so a fallback set cannot change a row."""
+    -march or OpenMP picks; so a fallback set cannot change a row. For L-BFGS, Adam, smoothing
+    (Gauss-Seidel, and Jacobi on a surface) and Newton."""
     sets = library._flag_sets()
     assert all("-ffp-contract=off" in f and "-O3" in f and not any("fast" in x for x in f) for f in sets)
     cc = library._compiler()
     source = library.SOURCE.read_bytes()
     cases = [problem(name, kind, range(4)) for name, kind in (("duck_coarse", "primal"), ("rocker_coarse", "dual"))]
+    surface = problem("bumps_coarse", "dual", range(3))
     results, built = [], []
     for k, flags in enumerate(sets):
         out = tmp_path / f"set{k}.so"
@@ -731,13 +733,17 @@ def test_every_flag_set_gives_the_same_bits(tmp_path):
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(library, "_state", {"lib": lib, "path": out, "flags": flags, "built_with": cc})
             mp.setattr(_native, "ensure_built", lambda: out)
-            results.append([_native.lbfgs_field(g, x0, threads=2) for g, _, _, x0 in cases])
+            runs = [_native.lbfgs_field(g, x0, threads=2) for g, _, _, x0 in cases]
+            for g, _, _, x0 in cases:
+                runs += [_native.adam_field(g, x0, iters=100), _native.smooth_field(g, x0, tol=1e-6), _native.newton_field(g, x0, max_iter=20)]
+            runs.append(_native.smooth_field(surface[0], surface[3], mode="jacobi", iters=60))
+            results.append(runs)
         built.append(" ".join(flags))
     assert len(built) >= 2, built  # at least the default set and the plain one
     for k in range(1, len(results)):
         for a, b in zip(results[0], results[k]):
             assert_bitwise(a, b)
-    assert all(r.converged.all() for r in results[0])
+    assert all(r.converged.all() for r in results[0][:2])  # the L-BFGS runs, to the end
 
 
 @pytest.mark.parametrize(
