@@ -1102,8 +1102,8 @@ from fftorch.solvers.newton import newton as torch_newton  # noqa: E402
 @pytest.mark.parametrize("name,kind", MESH_KINDS + SURFACE_KINDS[:2])
 def test_newton_follows_the_torch_path(name, kind):
     """Native Newton against fftorch.solvers.newton: 3 iterations give the same evaluations and
-    statuses, iterates within 1e-7. (Newton's CG amplifies rounding about 30 times an iteration,
-    from 1e-14 after one: closer agreement over longer runs is not to be had.)"""
+    statuses, iterates within 1e-7, and within 1e-12 after one. (Newton's CG amplifies rounding
+    fast: closer agreement over longer runs is not to be had.)"""
     g, _, _, x0 = problem(name, kind, range(4))
     for max_iter in (1, 3):
         ours = _native.newton_field(g, x0, max_iter=max_iter)
@@ -1117,7 +1117,7 @@ def test_newton_follows_the_torch_path(name, kind):
 def test_newton_full_runs_same_topology():
     """To the end: like two implementations of any non-convex descent, a rare seed ends in a
     neighbouring minimum. Over duck and rocker, both graphs, 8 seeds each: at most one seed in
-    eight may (30 of 32 agree here), every run converges, and the iteration totals stay within 5%."""
+    eight may, every run converges, and the iteration totals stay within 5%."""
     differ, total_ours, total_ref = 0, 0, 0
     for name, kind in MESH_KINDS:
         g, _, to_full, x0 = problem(name, kind, range(8))

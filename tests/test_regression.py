@@ -90,8 +90,8 @@ CHOICE = ("lbfgs", "gd", "adam", "smooth", "newton")
 ENERGY_RTOL = {"true": 1e-9, "false": 1e-8}  # by the row's ``converged``
 
 
-#: Newton's native rows against the torch path's: its CG branches amplify rounding about 30 times
-#: an iteration (tests/test_native.py), so rows cut at ``max_iter=20`` while still descending part
+#: Newton's native rows against the torch path's: its CG branches amplify rounding fast
+#: (tests/test_native.py), so rows cut at ``max_iter=20`` while still descending part
 #: in their energies; measured against the reference: 1.6e-4 relative at most, with the same
 #: iterations, evaluations, statuses and topology.
 NEWTON_NATIVE_RTOL = 1e-3

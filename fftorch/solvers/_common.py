@@ -368,11 +368,16 @@ def torch_lbfgs_row_bytes(n: int, m: int, itemsize: int) -> int:
     return (4 * m + 40) * n * itemsize
 
 
-def native_thread_bytes(graph: Graph, m: int, itemsize: int) -> int:
-    """The native backend's buffers per thread (``lbfgs.c``'s ``work_alloc``): ``m + 1`` history
-    slots of ``S`` and ``Y``, 7 ``[n]`` vectors, and the float64 node and edge-term arrays."""
+def native_thread_bytes(graph: Graph, m: int, itemsize: int, method: str = "lbfgs") -> int:
+    """The native backend's buffers per thread for ``method`` (``lbfgs.c``'s ``work_alloc``):
+    ``m + 1`` history slots of ``S`` and ``Y`` (``lbfgs``; ``gd`` and ``adam`` keep history 0's,
+    ``newton`` history 1's for its CG vectors), 7 ``[n]`` vectors, the float64 node and edge-term
+    arrays, and for ``newton`` the edge curvatures and a product's operand; ``smooth`` (its own
+    ``ff_smooth``) is counted as ``adam`` (an overestimate)."""
     n, nodes = graph.n_free, graph.n_nodes
-    return (2 * (m + 1) + 7) * n * itemsize + (4 * (nodes + 8) + 2 * graph.n_edges + 8 * n) * 8
+    m = m if method == "lbfgs" else 1 if method == "newton" else 0
+    hessian = 8 * (2 * graph.n_edges + nodes + 16) if method == "newton" else 0
+    return (2 * (m + 1) + 7) * n * itemsize + (4 * (nodes + 8) + 2 * graph.n_edges + 8 * n) * 8 + hessian
 
 
 def init_bytes(graph: Graph, b: int) -> int:

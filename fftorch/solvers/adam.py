@@ -10,7 +10,7 @@ from fftorch.solvers._common import check_inputs, check_params, evaluate, fixed_
 from fftorch.solvers.base import GRAD, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import SOLVER_FORM, field_objective
 
-__all__ = ["adam", "ADAM_PARAMS"]
+__all__ = ["adam", "adam_params", "ADAM_PARAMS"]
 
 #: Parameters of :func:`adam` and their defaults.
 ADAM_PARAMS = dict(lr=0.01, iters=2000)
@@ -18,6 +18,13 @@ ADAM_PARAMS = dict(lr=0.01, iters=2000)
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 #: Iterations between the checks whether every seed has stopped (each check reads one value).
 CHECK_EVERY = 16
+
+
+def adam_params(params: dict) -> tuple[float, int]:
+    """``(lr, iters)`` from :func:`adam`'s parameters, checked (a ValueError names the bad one);
+    the native backend's Adam checks them here too."""
+    p = check_params("adam", ADAM_PARAMS, params)
+    return non_negative("adam", "lr", p["lr"], positive=True), positive_int("adam", "iters", p["iters"])
 
 
 def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -67,9 +74,7 @@ def adam(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **
     Uses ``options.tolerance_grad`` only.
     """
     options = check_inputs(graph, x0, options)
-    p = check_params("adam", ADAM_PARAMS, params)
-    lr = non_negative("adam", "lr", p["lr"], positive=True)
-    iters = positive_int("adam", "iters", p["iters"])
+    lr, iters = adam_params(params)
     objective, _ = field_objective(graph, SOLVER_FORM)
     if graph.n_free == 0:  # nothing to step: converged at the start
         return fixed_result(objective, x0)

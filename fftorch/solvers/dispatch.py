@@ -218,17 +218,16 @@ def _solve(graph, method, solver, init, seed_list, options, backend, threads, pa
 def _native_plan(graph: Graph, x0: torch.Tensor, options: LBFGSOptions, threads: int | None, method: str = "lbfgs"):
     """The options and thread count the native backend runs with: the history capped at
     ``max_iter`` (the same result), and at most as many threads (each holds one seed's buffers,
-    :func:`~fftorch.solvers._common.native_thread_bytes`: history 0's for ``gd``, ``adam`` and
-    ``smooth``, history 1's and the Hessian's for ``newton``) as fit in the memory available
-    (results do not depend on the thread count); refused when not even one fits."""
+    :func:`~fftorch.solvers._common.native_thread_bytes`, which knows each method's) as fit in the
+    memory available (results do not depend on the thread count); refused when not even one fits."""
     options = capped_history(options)
     b, n = x0.shape
-    m = options.history_size if method == "lbfgs" else 1 if method == "newton" else 0
+    m = options.history_size
     wanted = min(threads if threads is not None else torch.get_num_threads(), b)
-    per_thread = native_thread_bytes(graph, m, x0.element_size()) + (8 * (2 * graph.n_edges + graph.n_nodes + 16) if method == "newton" else 0)
+    per_thread = native_thread_bytes(graph, m, x0.element_size(), method)
     # x0's contiguous copy, x, fun, grad_norm, nit, nfev, status (and smoothing's final gradient)
     outputs = b * ((3 if method == "smooth" else 2) * n * x0.element_size() + 4 * 8)
-    what = (lambda k: f"history {m} x {seeds_text(k)} x {n} nodes") if method in ("lbfgs", "gd") else (lambda k: f"{seeds_text(k)} x {n} nodes")
+    what = (lambda k: f"history {m} x {seeds_text(k)} x {n} nodes") if method == "lbfgs" else (lambda k: f"{seeds_text(k)} x {n} nodes")
     threads = fit_rows(wanted, per_thread, outputs, x0.device, f"{method} (native)", what)
     return options, threads
 

@@ -11,7 +11,7 @@ from fftorch.solvers._common import Outputs, check_inputs, check_params, check_s
 from fftorch.solvers.base import CHANGE, GRAD, LS_FAILED, MAX_ITER, NON_FINITE, RUNNING, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
-__all__ = ["newton", "NEWTON_PARAMS"]
+__all__ = ["newton", "newton_params", "NEWTON_PARAMS"]
 
 #: Parameters of :func:`newton` and their defaults.
 NEWTON_PARAMS = dict(max_iter=200, cg_iter=50, schedule="auto")
@@ -23,6 +23,15 @@ _START, _CG, _LS, _DONE = 0, 1, 2, 3
 ARMIJO_C1 = 1e-4  # newton: sufficient decrease constant
 BACKTRACK = 0.5  # newton: step reduction per rejected trial
 MAX_BACKTRACK = 40  # newton: trials per line search (0.5**40 ~ 1e-12)
+
+
+def newton_params(params: dict, device) -> tuple[int, int, str]:
+    """``(max_iter, cg_iter, schedule)`` from :func:`newton`'s parameters, checked, the schedule
+    resolved for ``device``; the native backend's Newton checks them here too."""
+    p = check_params("newton", NEWTON_PARAMS, params)
+    max_iter = positive_int("newton", "max_iter", p["max_iter"])
+    cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
+    return max_iter, cg_iter, check_schedule(p["schedule"], device, "newton")
 
 
 def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -69,10 +78,8 @@ def newton(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     Uses ``options.tolerance_grad`` and ``options.tolerance_change``.
     """
     options = check_inputs(graph, x0, options)
-    p = check_params("newton", NEWTON_PARAMS, params)
-    max_iter = positive_int("newton", "max_iter", p["max_iter"])
-    cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
-    if check_schedule(p["schedule"], x0.device, "newton") == "masked":
+    max_iter, cg_iter, schedule = newton_params(params, x0.device)
+    if schedule == "masked":
         return _newton_masked(graph, x0, options, max_iter, cg_iter)
     objective, to_full = field_objective(graph)
     free = graph.free_index

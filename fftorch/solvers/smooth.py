@@ -15,10 +15,20 @@ from fftorch.solvers._common import Outputs, check_inputs, check_params, evaluat
 from fftorch.solvers.base import CHANGE, MAX_ITER, NON_FINITE, LBFGSOptions, OptimizeResult
 from fftorch.solvers.objective import field_objective
 
-__all__ = ["smooth", "SMOOTH_MODES", "SMOOTH_PARAMS"]
+__all__ = ["smooth", "smooth_params", "SMOOTH_MODES", "SMOOTH_PARAMS"]
 
 #: Parameters of :func:`smooth` and their defaults.
 SMOOTH_PARAMS = dict(mode="gauss-seidel", iters=5000, tol=1e-9)
+
+
+def smooth_params(params: dict, dtype: torch.dtype) -> tuple[str, int, float]:
+    """``(mode, iters, tol)`` from :func:`smooth`'s parameters, checked, ``tol`` floored at
+    ``10 eps`` of ``dtype``; the native backend's smoothing checks them here too."""
+    p = check_params("smooth", SMOOTH_PARAMS, params)
+    if p["mode"] not in SMOOTH_MODES:
+        raise ValueError(f'smooth: Invalid mode "{p["mode"]}". Must be one of {set(SMOOTH_MODES)}')
+    iters = positive_int("smooth", "iters", p["iters"])
+    return p["mode"], iters, max(non_negative("smooth", "tol", p["tol"]), 10 * torch.finfo(dtype).eps)
 
 
 def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **params) -> OptimizeResult:
@@ -81,15 +91,11 @@ def smooth(graph: Graph, x0: torch.Tensor, options: LBFGSOptions | None = None, 
     no sweep (``nit`` 0, ``converged_grad``, like the other solvers).
     """
     options = check_inputs(graph, x0, options)
-    p = check_params("smooth", SMOOTH_PARAMS, params)
-    if p["mode"] not in SMOOTH_MODES:
-        raise ValueError(f'smooth: Invalid mode "{p["mode"]}". Must be one of {set(SMOOTH_MODES)}')
-    iters = positive_int("smooth", "iters", p["iters"])
-    tol = max(non_negative("smooth", "tol", p["tol"]), 10 * torch.finfo(x0.dtype).eps)
+    mode, iters, tol = smooth_params(params, x0.dtype)
     objective, to_full = field_objective(graph)
     if graph.n_free == 0:  # nothing to smooth: no sweep
         return fixed_result(objective, x0)
-    classes = graph.smoothing_classes(p["mode"])
+    classes = graph.smoothing_classes(mode)
     eps = torch.finfo(x0.dtype).eps
     deg = torch.bincount(graph.edge_index.reshape(-1), minlength=graph.n_nodes).to(x0.dtype)  # [N]
     # Node-major working set, the nodes of each class in consecutive rows (class after class,

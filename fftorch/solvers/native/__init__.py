@@ -21,9 +21,9 @@ neighbour sums in double, libm's ``atan2``) and :func:`newton_field`
 They differ from the torch path by rounding only: after 40-60 steps Adam's and smoothing's fields
 agree to 1e-10, and a full Gauss-Seidel run stops at the same sweep at the same field to 1e-12 (it
 contracts near its fixed point); Adam's constant-step hovering amplifies rounding over its 2000
-steps to a few 1e-3 rad, its energies within 1e-5; Newton's CG amplifies it about 30 times an
-iteration, so full runs end like two implementations of a non-convex descent (the same topology
-for 30 of 32 seeds; ``tests/test_native.py``).
+steps to a few 1e-3 rad, its energies within 1e-5; Newton's CG amplifies it fast (within 1e-12
+after one iteration, 1e-7 after three), so full runs end like two implementations of a non-convex
+descent (at most one seed in eight in another topology; ``tests/test_native.py``).
 
 What differs from the torch path is rounding only: dot products and the per-node gradient sums
 are added in another order, and each edge's ``sin``/``cos`` of the angle difference come from
@@ -448,37 +448,28 @@ def _run(graph, x0: torch.Tensor, opts: _Options, threads: int | None, progress:
     ensure_built()
     lib = loaded_library()
     prep = _prepared(graph, x0.dtype)
-    threads = _threads(threads)
-    b, n = x0.shape
+    b = x0.shape[0]
+    out_x, out_f, out_gnorm = torch.empty(x0.shape, dtype=x0.dtype), torch.empty(b, dtype=torch.float64), torch.empty(b, dtype=torch.float64)
+    out_nit, out_nfev, out_status = (torch.empty(b, dtype=torch.int64) for _ in range(3))
+    fn = lib.ff_solve_f64 if x0.dtype == torch.float64 else lib.ff_solve_f32
+    what = {_ADAM: "Adam", _NEWTON: "Newton"}.get(opts.method, "L-BFGS")
+    _call(fn, (ctypes.byref(prep.struct), ctypes.byref(opts)), x0, prep.perm, (out_x, out_f, out_gnorm, out_nit, out_nfev, out_status), threads, progress, desc, what)
+    return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_gnorm, nit=out_nit, nfev=out_nfev, status=out_status)
+
+
+def _call(fn, lead: tuple, x0: torch.Tensor, perm: np.ndarray, outs: tuple, threads, progress: bool, desc: str, what: str) -> None:
+    """A C entry point of lbfgs.c over the seeds of ``x0``: ``fn(*lead, B, x0, perm, *outs,
+    threads, progress counter, cancel flag)``, interruptible (:func:`_call_interruptible`); its
+    return code raised as an exception."""
     x0c = x0.detach().contiguous()
-    out_x = torch.empty_like(x0c)
-    out_f = torch.empty(b, dtype=torch.float64)
-    out_gnorm = torch.empty(b, dtype=torch.float64)
-    out_nit = torch.empty(b, dtype=torch.int64)
-    out_nfev = torch.empty(b, dtype=torch.int64)
-    out_status = torch.empty(b, dtype=torch.int64)
     counter = (ctypes.c_int64 * 1)(0)
     cancel = (ctypes.c_int32 * 1)(0)
-    fn = lib.ff_solve_f64 if x0.dtype == torch.float64 else lib.ff_solve_f32
-    args = (
-        ctypes.byref(prep.struct),
-        ctypes.byref(opts),
-        b,
-        _ptr(x0c),
-        prep.perm.ctypes.data,
-        _ptr(out_x),
-        _ptr(out_f),
-        _ptr(out_gnorm),
-        _ptr(out_nit),
-        _ptr(out_nfev),
-        _ptr(out_status),
-        threads,
-        ctypes.addressof(counter),
-        ctypes.addressof(cancel),
-    )
-    rc = _call_interruptible(fn, args, counter, cancel, b, desc if progress else None)
-    _raise_for(rc, {_ADAM: "Adam", _NEWTON: "Newton"}.get(opts.method, "L-BFGS"))
-    return OptimizeResult(x=out_x, fun=out_f, grad_norm=out_gnorm, nit=out_nit, nfev=out_nfev, status=out_status)
+    args = (*lead, x0.shape[0], _ptr(x0c), perm.ctypes.data, *(_ptr(t) for t in outs), _threads(threads), ctypes.addressof(counter), ctypes.addressof(cancel))
+    rc = _call_interruptible(fn, args, counter, cancel, x0.shape[0], desc if progress else None)
+    if rc == 1:
+        raise MemoryError(f"native {what}: out of memory for the per-thread buffers")
+    if rc != 0:
+        raise RuntimeError(f"native {what} failed with code {rc}")
 
 
 def gd_field(graph, x0: torch.Tensor, options: LBFGSOptions | None = None, **kwargs) -> OptimizeResult:
@@ -507,14 +498,12 @@ def adam_field(
     bits). One seed per OpenMP task,
     so a seed gives bitwise the same run alone, in any batch, on any thread count. ``options``:
     ``tolerance_grad`` only; the other keywords as :func:`lbfgs_field`'s."""
-    from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
-    from fftorch.solvers.adam import ADAM_PARAMS
+    from fftorch.solvers._common import check_inputs
+    from fftorch.solvers.adam import adam_params
 
     options = check_inputs(graph, x0, options)
     _check_chunk_size(chunk_size)
-    p = check_params("adam", ADAM_PARAMS, params)
-    lr = non_negative("adam", "lr", p["lr"], positive=True)
-    iters = positive_int("adam", "iters", p["iters"])
+    lr, iters = adam_params(params)
     opts = _Options(0, min(iters, 2**31 - 1), 0, 0, float(options.tolerance_grad), 0.0, float(lr), _ADAM, 0)
     return _run(graph, x0, opts, threads, progress, desc)
 
@@ -537,15 +526,12 @@ def newton_field(
     OpenMP task, so a seed gives bitwise the same run alone, in any batch, on any thread count.
     ``options``: ``tolerance_grad`` and ``tolerance_change``; the other keywords as
     :func:`lbfgs_field`'s."""
-    from fftorch.solvers._common import check_inputs, check_params, check_schedule, positive_int
-    from fftorch.solvers.newton import NEWTON_PARAMS
+    from fftorch.solvers._common import check_inputs
+    from fftorch.solvers.newton import newton_params
 
     options = check_inputs(graph, x0, options)
     _check_chunk_size(chunk_size)
-    p = check_params("newton", NEWTON_PARAMS, params)
-    max_iter = positive_int("newton", "max_iter", p["max_iter"])
-    cg_iter = positive_int("newton", "cg_iter", p["cg_iter"])
-    check_schedule(p["schedule"], torch.device("cpu"), "newton")
+    max_iter, cg_iter, _ = newton_params(params, "cpu")
     opts = _Options(0, min(max_iter, 2**31 - 1), 0, 0, float(options.tolerance_grad), float(options.tolerance_change), 0.0, _NEWTON, min(cg_iter, 2**31 - 1))
     return _run(graph, x0, opts, threads, progress, desc)
 
@@ -568,49 +554,26 @@ def smooth_field(
     :func:`energy_and_grad_free` at the result. One seed per OpenMP task, so a seed gives bitwise
     the same run alone, in any batch, on any thread count. ``options`` is not used; the other
     keywords as :func:`lbfgs_field`'s."""
-    from fftorch.graph_derived import SMOOTH_MODES
-    from fftorch.solvers._common import check_inputs, check_params, non_negative, positive_int
-    from fftorch.solvers.base import GRAD, NON_FINITE
-    from fftorch.solvers.smooth import SMOOTH_PARAMS
+    from fftorch._rows import rowamax
+    from fftorch.solvers._common import check_inputs
+    from fftorch.solvers.base import NON_FINITE
+    from fftorch.solvers.smooth import smooth_params
 
     check_inputs(graph, x0, options)
     _check_chunk_size(chunk_size)
-    p = check_params("smooth", SMOOTH_PARAMS, params)
-    if p["mode"] not in SMOOTH_MODES:
-        raise ValueError(f'smooth: Invalid mode "{p["mode"]}". Must be one of {set(SMOOTH_MODES)}')
-    iters = positive_int("smooth", "iters", p["iters"])
+    mode, iters, tol = smooth_params(params, x0.dtype)
     _check(graph, x0)
-    tol = max(non_negative("smooth", "tol", p["tol"]), 10 * torch.finfo(x0.dtype).eps)
-    b, n = x0.shape
-    if n == 0:  # nothing to smooth: no sweep, as the torch path
-        f, g = energy_and_grad_free(graph, x0)
-        zeros = torch.zeros(b, dtype=torch.int64)
-        return OptimizeResult(x=x0.detach().clone(), fun=f, grad_norm=torch.zeros(b, dtype=torch.float64), nit=zeros, nfev=zeros + 1, status=torch.full((b,), GRAD, dtype=torch.int64))
     ensure_built()
     lib = loaded_library()
-    prep = _prepared(graph, x0.dtype, p["mode"])
-    threads = _threads(threads)
-    x0c = x0.detach().contiguous()
-    out_x = torch.empty_like(x0c)
-    out_nit = torch.empty(b, dtype=torch.int64)
-    out_status = torch.empty(b, dtype=torch.int64)
-    counter = (ctypes.c_int64 * 1)(0)
-    cancel = (ctypes.c_int32 * 1)(0)
+    prep = _prepared(graph, x0.dtype, mode)
+    b = x0.shape[0]
+    out_x, out_nit, out_status = torch.empty(x0.shape, dtype=x0.dtype), torch.empty(b, dtype=torch.int64), torch.empty(b, dtype=torch.int64)
     fn = lib.ff_smooth_f64 if x0.dtype == torch.float64 else lib.ff_smooth_f32
-    args = (ctypes.byref(prep.struct), min(iters, 2**31 - 1), float(tol), b, _ptr(x0c), prep.perm.ctypes.data, _ptr(out_x), _ptr(out_nit), _ptr(out_status), threads, ctypes.addressof(counter), ctypes.addressof(cancel))
-    _raise_for(_call_interruptible(fn, args, counter, cancel, b, desc if progress else None), "smoothing")
+    _call(fn, (ctypes.byref(prep.struct), min(iters, 2**31 - 1), float(tol)), x0, prep.perm, (out_x, out_nit, out_status), threads, progress, desc, "smoothing")
     f, g = energy_and_grad_free(graph, out_x)
-    gmax = g.abs().amax(1).double()  # NaN where g has one (amax propagates it, as rowamax)
+    gmax = rowamax(g)
     status = torch.where(torch.isfinite(f) & torch.isfinite(gmax), out_status, NON_FINITE)
     return OptimizeResult(x=out_x, fun=f, grad_norm=gmax, nit=out_nit, nfev=out_nit + 1, status=status)
-
-
-def _raise_for(rc: int, what: str) -> None:
-    """A C call's return code as an exception (none for 0): out of memory, or a failure."""
-    if rc == 1:
-        raise MemoryError(f"native {what}: out of memory for the per-thread buffers")
-    if rc != 0:
-        raise RuntimeError(f"native {what} failed with code {rc}")
 
 
 def _call_interruptible(fn, args, counter, cancel, total: int, desc: str | None) -> int:

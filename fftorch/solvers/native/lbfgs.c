@@ -1109,7 +1109,7 @@ static int SFX(smooth_run)(const ff_smooth_graph *S, int32_t iters, double tol, 
   const REAL eps = (REAL)(sizeof(REAL) == sizeof(double) ? DBL_EPSILON : FLT_EPSILON);
   SFX(sin_cos4)(th, c4, s4, 0, S->n_free);
   int64_t nit = 0;
-  int status = ST_RUNNING;
+  int status = S->n_free == 0 ? ST_GRAD : ST_RUNNING; /* nothing to smooth: no sweep, as the torch path */
   while (status == ST_RUNNING) {
     if (cancel && *cancel) break;
     nit++;
@@ -1149,7 +1149,8 @@ static int SFX(smooth_run)(const ff_smooth_graph *S, int32_t iters, double tol, 
 }
 
 /* B seeds x0 [B, n_free] (caller's columns; internal free node k is column perm[k]): the smoothed
- * angles, the sweeps and the statuses (running where cancelled). */
+ * angles, the sweeps and the statuses (running where cancelled; converged_grad with no sweep on a
+ * graph with no free node). */
 int SFX(ff_smooth)(const ff_smooth_graph *S, int32_t iters, double tol, int64_t B, const REAL *x0, const int32_t *perm, REAL *out_x,
                    int64_t *out_nit, int64_t *out_status, int threads, int64_t *progress, const int32_t *cancel) {
   const int n = S->n_free, N = S->n_nodes;
