@@ -446,11 +446,21 @@ def test_an_address_space_limit_counts_as_a_memory_limit():
     import subprocess
     import sys
 
-    cap = 3 * 2**30
+    code = (
+        "from fftorch.solvers._common import available_memory\n"
+        "room = available_memory('cpu')\n"
+        "size = next(int(line.split()[1]) * 1024 for line in open('/proc/self/status') if line.startswith('VmSize:'))\n"
+        "print(room, size)"
+    )
+    # The cap leaves 1 GiB above what the process maps once torch is imported (a fixed cap would
+    # depend on the torch build: a CUDA build maps about 3 GiB at import).
+    _, size = map(int, subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split())
+    cap = size + 2**30
 
     def limit():
         resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 
-    code = "from fftorch.solvers._common import available_memory; print(available_memory('cpu'))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=limit, check=True)
-    assert 0 < int(out.stdout) < cap
+    room, size = map(int, out.stdout.split())
+    assert 0 < room <= cap - size + 2**20  # the limit minus what is mapped (no more than 1 MiB mapped between the reads)
+    assert room >= min(cap - size - 2**26, 2**29)  # that room, not less (unless memory is that short)
