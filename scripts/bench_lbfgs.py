@@ -1,6 +1,6 @@
 """Benchmark of the L-BFGS paths: seeds per second, whole-process comparison, profile, chunk sizes.
 
-    python scripts/bench_lbfgs.py [--section paths,schedules,throughput,process,profile,chunks,evals,native,agreement,sources] [--device cpu]
+    python scripts/bench_lbfgs.py [--section paths,schedules,throughput,process,profile,chunks,evals,native,agreement,sources,heap] [--device cpu]
 
 Meshes: ../shared/meshes/rocker_arm_profile.obj (2,810 vertices / 5,184 triangles) and its
 midpoint subdivisions once (11k / 21k) and twice (44k / 83k): about 2k, 10k and 50k nodes per
@@ -50,6 +50,13 @@ Sections:
               loader refuses a library whose ABI version is not this one's (2: lbfgs.c with
               ff_status_codes), so a baseline source older than ABI 2 (FF_ABI_VERSION 1, e.g. every
               fftorch/_native/lbfgs.c) cannot be timed: the section says so and stops.
+  heap        the torch path with the C heap kept during a solve (fftorch._heap, the default) and
+              with glibc's own settings (FFTORCH_KEEP_HEAP=0), in fresh processes, --repeat
+              alternating runs each (best): solving time, minor page faults during the solve and
+              peak RSS, for L-BFGS at the largest of --batches on both graphs, and the other
+              optimisers of the torch path on 64 seeds (Adam and smoothing 300 steps, Newton 8
+              iterations, gd and torch.optim.LBFGS seed by seed in full), with whether the fields
+              are bitwise the same.
 """
 
 from __future__ import annotations
@@ -392,6 +399,46 @@ print(ok, time.perf_counter() - t, why)
 """
 
 
+HEAP_CHILD = """
+import hashlib, resource, sys, time, fftorch
+g = fftorch.build_graph(fftorch.load_mesh({mesh!r}), {kind!r})
+usage = lambda: resource.getrusage(resource.RUSAGE_SELF)
+before = usage().ru_minflt
+t = time.perf_counter()
+r = fftorch.solve(g, {method!r}, "random", range({b}), backend={backend!r}, **{params!r})
+t = time.perf_counter() - t
+print("HEAP", t, usage().ru_minflt - before, usage().ru_maxrss, hashlib.sha256(r.theta.numpy().tobytes()).hexdigest())
+"""
+
+
+def section_heap(args):
+    from fftorch._heap import heap_tuning
+
+    print("\n## The C heap kept during a solve (fftorch._heap) against glibc's own settings, torch path, 2k-node mesh\n")
+    why = heap_tuning()
+    print(f"kept heap: {'active' if why is None else 'inactive here: ' + why}; best of {args.repeat} alternating runs, fresh processes\n")
+    mesh = str(SHARED / "rocker_arm_profile.obj")
+    runs = [("lbfgs", max(args.batches), {})]
+    runs += [("gd", 64, {}), ("adam", 64, dict(iters=300)), ("smooth", 64, dict(iters=300)), ("newton", 64, dict(max_iter=8)), ("torch-lbfgs-seedwise", 64, {})]
+    print("| graph | method | B | glibc s | kept s | glibc / kept | glibc minor faults | kept minor faults | glibc peak RSS MiB | kept peak RSS MiB | same bits |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    base = {k: v for k, v in os.environ.items() if k != "FFTORCH_KEEP_HEAP"}
+    for kind in ("primal", "dual"):
+        for method, b, params in runs:
+            backend = "auto" if method.startswith("torch-") else "torch"
+            code = HEAP_CHILD.format(mesh=mesh, kind=kind, method=method, b=b, backend=backend, params=params)
+            best = {}
+            for _ in range(args.repeat):
+                for name, env in (("glibc", {**base, "FFTORCH_KEEP_HEAP": "0"}), ("kept", base)):
+                    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True).stdout
+                    _, t, faults, rss, bits = next(line for line in out.splitlines() if line.startswith("HEAP")).split()
+                    row = (float(t), int(faults), int(rss) / 1024, bits)
+                    best[name] = min(best.get(name, row), row)
+            g, k = best["glibc"], best["kept"]
+            print(f"| {kind} | {method} | {b} | {g[0]:.2f} | {k[0]:.2f} | {g[0] / k[0]:.2f} | {g[1]} | {k[1]} | {g[2]:.0f} | {k[2]:.0f} | {'yes' if g[3] == k[3] else 'NO'} |")
+            sys.stdout.flush()
+
+
 def section_native(args):
     print("\n## Native backend (fftorch.solvers.native): whole processes and throughput, 2k-node mesh\n")
     with tempfile.TemporaryDirectory() as tmp:  # build time, in an empty cache
@@ -596,6 +643,7 @@ def main(argv=None) -> int:
         "native": section_native,
         "agreement": section_agreement,
         "sources": section_sources,
+        "heap": section_heap,
     }
     for name in args.section.split(","):
         if name not in sections:

@@ -8,6 +8,7 @@ from typing import Iterable
 
 import torch
 
+from fftorch._heap import kept_heap
 from fftorch.energy import check_graph, energy
 from fftorch.graph import Graph
 from fftorch.init import INITS, _seeds_list, initial_field
@@ -166,7 +167,7 @@ def solve(
     b = len(seed_list)
     device = graph.device
     check_memory(solve_bytes(graph, b), method, f"{seeds_text(b)} x {graph.n_nodes} nodes", device)
-    with memory_guard(method):
+    with memory_guard(method), kept_heap(device):
         return _solve(graph, method, solver, init, seed_list, options, backend, threads, params, runtime, progress)
 
 

@@ -42,6 +42,7 @@ from dataclasses import replace
 
 import torch
 
+from fftorch._heap import kept_heap
 from fftorch._rows import rowamax, rowdot, rowsum
 from fftorch.solvers._common import (
     capped_history,
@@ -224,7 +225,7 @@ def _minimise(objective, x0: torch.Tensor, options: LBFGSOptions, chunk_size, pr
     capacity = fit_rows(capacity, per_row, outputs, x0.device, desc, lambda k: f"history {m} x {seeds_text(k)} x {n} nodes")
     bar = _Progress(b, desc) if progress else None
     try:
-        with memory_guard(desc):
+        with memory_guard(desc), kept_heap(x0.device):
             return (_Run if schedule == "compact" else _MaskedRun)(objective, x0, options, capacity, bar).result()
     finally:
         if bar is not None:
@@ -401,13 +402,30 @@ class _Run:
         """Hook: the rows ``use`` now hold new seeds (their state above is set)."""
 
     def _drop(self, slots: torch.Tensor) -> None:
-        """Remove physical rows (the queue is empty): the working set shrinks."""
-        keep = torch.ones(self.rows.numel(), dtype=torch.bool, device=self.device)
-        keep[slots] = False
-        keep = torch.nonzero(keep).reshape(-1)
+        """Remove physical rows (the queue is empty): the working set shrinks to its first
+        ``W - k`` rows, the surviving rows past them moving into the freed rows below.
+
+        The history buffers (``HISTORY``, the bulk of the state: ``2 (m + 1)`` rows of ``n`` per
+        seed) are updated in place, copying the moved rows only, and narrowed to a view of their
+        leading rows: no new buffer, where selecting the survivors would copy the whole history
+        (a fresh allocation, page-faulted in, each time a seed finishes in the run's tail). The
+        other state is selected, ``[W, n]`` at most. A row's values are unchanged wherever it sits.
+        """
+        w, k = self.rows.numel(), slots.numel()
+        kept = w - k
+        dropped = torch.zeros(w, dtype=torch.bool, device=self.device)
+        dropped[slots] = True
+        holes = torch.nonzero(dropped[:kept]).reshape(-1)  # freed rows that stay in the working set
+        movers = torch.nonzero(~dropped[kept:]).reshape(-1) + kept  # survivors past them, as many
+        order = torch.arange(kept, device=self.device).index_copy_(0, holes, movers)  # new row i = old row order[i]
         for name in self.STATE:
-            setattr(self, name, getattr(self, name).index_select(0, keep))
-        self._kept(keep)
+            value = getattr(self, name)
+            if name in self.HISTORY:
+                value.index_copy_(0, holes, value.index_select(0, movers))
+                setattr(self, name, value[:kept])
+            else:
+                setattr(self, name, value.index_select(0, order))
+        self._kept(order)
 
     def _kept(self, keep: torch.Tensor) -> None:
         """Hook: the working set now holds the rows ``keep`` (indices, in order) of before."""
