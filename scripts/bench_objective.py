@@ -4,11 +4,14 @@
 
 For each graph: the time of one evaluation (energy and gradient) at 16, 45 and 128 rows, and the
 torch path's batched L-BFGS (default options but --max-iter, the default working set) from the
-same random starts, in microseconds per seed-iteration. Then the per-node form's one kernel
-choice, its neighbour sums `A c`, `A s`, three ways: the CSR product it uses, and a gather-only
-alternative over padded neighbour lists (deterministic on any device; the issue's candidate) by
-advanced indexing (`c[:, nbr].sum(-1)`) and by `torch.gather` (the CPU's faster column gather,
-`fftorch._rows.take_columns`), at 45 and 128 rows. Runs alternate between the forms and
+same random starts, in microseconds per seed-iteration; the per-node form twice, with its
+neighbour sums as it chooses them (column gathers on a graph with at most
+`fftorch.solvers.objective.GATHER_DEGREE` free neighbours per node, the CSR product above) and
+with the CSR product on every graph. Then the per-node form's one kernel choice, its neighbour
+sums `A c`, `A s`, four ways: the CSR product, one column gather per neighbour slot from a
+table padded with a zero column (`fftorch._rows.take_columns`, added in place in the CSR's
+order: the product's bits), and a gather of all slots at once summed over them, by advanced
+indexing (`c[:, nbr].sum(-1)`) and by `torch.gather`, at 45 and 128 rows. Runs alternate between the forms and
 the best of --repeats is shown, so that a busy moment of a shared machine does not pick the
 winner. Float64, the CPU's threads as torch sets them.
 """
@@ -24,7 +27,21 @@ import fftorch
 from fftorch.solvers._common import field_eval_bytes
 from fftorch.solvers.base import LBFGSOptions
 from fftorch.solvers.lbfgs import _minimise
+from fftorch._rows import take_columns
+from fftorch.solvers import objective as objective_module
 from fftorch.solvers.objective import OBJECTIVE_FORMS, field_objective
+
+
+def csr_only(g):
+    """The per-node objective with the CSR product for its neighbour sums on every graph."""
+    saved = objective_module.GATHER_DEGREE
+    objective_module.GATHER_DEGREE = 0
+    try:
+        obj = field_objective(g, "free")[0]
+        obj._constants(torch.float64)  # built now, with the CSR product
+    finally:
+        objective_module.GATHER_DEGREE = saved
+    return obj
 
 
 def best_ms(fn, repeats: int, inner: int = 20) -> float:
@@ -64,7 +81,7 @@ def main() -> None:
         options = LBFGSOptions(max_iter=args.max_iter)
         per = {}
         for _ in range(args.repeats):
-            for form, obj in objectives.items():
+            for form, obj in {**objectives, "free, CSR": csr_only(g)}.items():
                 t0 = time.perf_counter()
                 r = _minimise(obj, x0, options, "auto", False, "bench", field_eval_bytes(g, 8))
                 dt = time.perf_counter() - t0
@@ -72,14 +89,14 @@ def main() -> None:
         loops.append((kind, g.n_free, per))
     print()
     print(f"Batched L-BFGS, torch path, {args.seeds} seeds, max_iter {args.max_iter}, default working set:")
-    print("| graph | free nodes | gather us/seed-iteration | free us/seed-iteration | gather / free |")
-    print("|---|---|---|---|---|")
+    print("| graph | free nodes | gather us/seed-iteration | free us/seed-iteration | gather / free | free with the CSR product | CSR / free |")
+    print("|---|---|---|---|---|---|---|")
     for kind, n, per in loops:
-        print(f"| {kind} | {n} | {per['gather']:.0f} | {per['free']:.0f} | {per['gather'] / per['free']:.2f} |")
+        print(f"| {kind} | {n} | {per['gather']:.0f} | {per['free']:.0f} | {per['gather'] / per['free']:.2f} | {per['free, CSR']:.0f} | {per['free, CSR'] / per['free']:.2f} |")
     print()
     print("The per-node form's neighbour sums (A c and A s), us per row:")
-    print("| graph | free nodes | most neighbours | rows | CSR product | padded gather | gather / CSR | padded torch.gather | torch.gather / CSR | same values |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| graph | free nodes | most neighbours | rows | CSR product | column gathers | columns / CSR | columns: the same bits | padded gather | gather / CSR | padded torch.gather | torch.gather / CSR | same values |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for kind in ("primal", "dual"):
         neighbour_sums(fftorch.build_graph(mesh, kind), args.repeats)
 
@@ -107,6 +124,14 @@ def neighbour_sums(g, repeats: int) -> None:
             return torch.cat([c, zero], 1)[:, nbr].sum(-1), torch.cat([s, zero], 1)[:, nbr].sum(-1)
 
         flat = nbr.reshape(-1).expand(2 * rows, -1)
+        table = nbr.T.contiguous()
+
+        def columns():  # the objective's kernel at most GATHER_DEGREE neighbours: one gather per slot
+            z = torch.cat([torch.cat([c, s]), torch.zeros(2 * rows, 1, dtype=c.dtype)], 1)
+            sums = take_columns(z, table[0])
+            for column in table[1:]:
+                sums += take_columns(z, column)
+            return sums[:rows], sums[rows:]
 
         def torch_gather():  # the same sums with torch.gather, the CPU's fast column gather
             sums = torch.gather(torch.cat([torch.cat([c, s]), torch.zeros(2 * rows, 1, dtype=c.dtype)], 1), 1, flat)
@@ -115,11 +140,12 @@ def neighbour_sums(g, repeats: int) -> None:
 
         t = {}
         for _ in range(repeats):
-            for name, fn in (("csr", csr), ("gather", gather), ("torch_gather", torch_gather)):
+            for name, fn in (("csr", csr), ("columns", columns), ("gather", gather), ("torch_gather", torch_gather)):
                 t[name] = min(t.get(name, float("inf")), best_ms(fn, 1, 5))
         same = all(torch.allclose(a, b, rtol=0, atol=1e-12) for other in (gather(), torch_gather()) for a, b in zip(csr(), other))
+        bits = all(torch.equal(a, b) for a, b in zip(csr(), columns()))
         us = {k: 1e3 * v / rows for k, v in t.items()}
-        print(f"| {g.kind} | {n} | {nbr.shape[1]} | {rows} | {us['csr']:.1f} | {us['gather']:.1f} | {us['gather'] / us['csr']:.2f} | {us['torch_gather']:.1f} | {us['torch_gather'] / us['csr']:.2f} | {'yes' if same else 'no'} |")
+        print(f"| {g.kind} | {n} | {nbr.shape[1]} | {rows} | {us['csr']:.1f} | {us['columns']:.1f} | {us['columns'] / us['csr']:.2f} | {'yes' if bits else 'no'} | {us['gather']:.1f} | {us['gather'] / us['csr']:.2f} | {us['torch_gather']:.1f} | {us['torch_gather'] / us['csr']:.2f} | {'yes' if same else 'no'} |")
 
 
 if __name__ == "__main__":

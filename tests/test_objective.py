@@ -10,6 +10,7 @@ import torch
 
 import fftorch
 from fftorch.mesh import mesh_from_arrays
+from fftorch.solvers import objective as objective_module
 from fftorch.solvers.objective import OBJECTIVE_FORMS, field_objective
 from _meshes import annulus, disk, grid
 from test_energy import naive_energy, naive_full, naive_grad
@@ -43,8 +44,9 @@ def test_the_forms_agree_on_the_shipped_models_near_minima_too(name, kind):
         assert (g1 - g2).abs().max() <= 1e-13
 
 
-def test_free_form_rows_are_independent_bitwise():
-    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), "primal")
+@pytest.mark.parametrize("kind", ["primal", "dual"])  # the CSR product's sums and the column gathers'
+def test_free_form_rows_are_independent_bitwise(kind):
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), kind)
     objective = field_objective(g, "free")[0]
     x = fftorch.initial_field(g, "random", range(9))[:, g.free_index]
     e, grad = objective(x)
@@ -55,6 +57,51 @@ def test_free_form_rows_are_independent_bitwise():
     ep, gp = objective(x[perm])
     assert torch.equal(ep, e[perm]) and torch.equal(gp, grad[perm])
     assert torch.equal(objective.gradient(x), grad)  # the gradient alone is the same bits
+
+
+def _csr_sums_objective(g, monkeypatch):
+    """The per-node objective with the CSR product for the neighbour sums, whatever the degree."""
+    monkeypatch.setattr(objective_module, "GATHER_DEGREE", 0)
+    obj = field_objective(g, "free")[0]
+    obj._constants(g.boundary_angle.dtype)
+    monkeypatch.undo()
+    return obj
+
+
+@pytest.mark.parametrize("name", ["duck_coarse", "annulus030_coarse", "gear_coarse"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_column_gathers_give_the_csr_products_bits(name, dtype, monkeypatch):
+    """On a dual graph (at most 3 free neighbours per node) the neighbour sums are column gathers
+    from a padded table, in the CSR's order: the energy and gradient are the product's, bit for bit."""
+    g = fftorch.build_graph(fftorch.load_mesh(name), "dual").to(dtype=dtype)
+    gathers = field_objective(g, "free")[0]
+    csr = _csr_sums_objective(g, monkeypatch)
+    assert gathers._constants(dtype)[5] is not None and csr._constants(dtype)[5] is None
+    x = fftorch.initial_field(g, "random", range(5))[:, g.free_index].to(dtype)
+    for point in (x, x[2:3], torch.zeros_like(x)):
+        (e1, g1), (e2, g2) = gathers(point), csr(point)
+        assert torch.equal(e1, e2) and torch.equal(g1, g2)
+
+
+@pytest.mark.parametrize("kind", ["primal", "dual"])
+def test_the_neighbour_table_lists_each_nodes_free_neighbours(kind):
+    g = fftorch.build_graph(fftorch.load_mesh("duck_coarse"), kind)
+    table = field_objective(g, "free")[0]._constants(torch.float64)[5]
+    local = {int(v): k for k, v in enumerate(g.free_index)}
+    naive = [set() for _ in local]
+    for a, b in g.edge_index.T.tolist():
+        if a in local and b in local:
+            naive[local[a]].add(local[b])
+            naive[local[b]].add(local[a])
+    most = max(map(len, naive))
+    if most > objective_module.GATHER_DEGREE:  # a primal graph: the CSR product
+        assert kind == "primal" and table is None
+        return
+    assert kind == "dual" and table.shape == (most, len(naive))
+    for node, expected in enumerate(naive):
+        listed = [int(v) for v in table[:, node]]
+        real = [v for v in listed if v != len(naive)]
+        assert real == sorted(expected) and listed == real + [len(naive)] * (most - len(real))
 
 
 @pytest.mark.parametrize("name,kind", [("duck_coarse", "primal"), ("duck_coarse", "dual"), ("torus_coarse", "primal"), ("bumps_coarse", "dual")])

@@ -23,6 +23,13 @@ Two forms compute the same function (up to rounding):
   subtracting once would lose a hundred times more: about ``|edges| * eps``, 3e-12 on 13k edges,
   enough to stop a Newton line search near ``max |grad|`` 1e-9).
 
+The neighbour sums ``A c, A s`` are one sparse CSR product on ``[n, 2W]`` (the rows transposed
+to it and back), or, on a graph whose free nodes have at most :data:`GATHER_DEGREE` free
+neighbours each (the dual graph of a triangle mesh), ``GATHER_DEGREE`` column gathers of the rows
+in place, from a table of each node's neighbours in the CSR's order, padded with a column of zeros:
+the same sums in the same order, so the same bits, without the two transposes
+(``scripts/bench_objective.py`` measures both on both graphs).
+
 On a surface the neighbour sums are those of the connection, ``P + i Q = W z`` with ``W_ij =
 exp(4i rho_ij)`` (:func:`fftorch.graph_derived.connection_csr`, one CSR product on ``[2n, W]``), and
 the fixed neighbours' phases are ``4 (phi_j + rho_ij)``: the same formulas with ``P, Q`` for
@@ -48,6 +55,10 @@ OBJECTIVE_FORMS = ("gather", "free")
 #: form, whose energy keeps its relative precision near a zero-energy minimum (its line search to
 #: ``max |grad|`` 1e-9 needs it; ``tests/test_optimizers.py``).
 SOLVER_FORM = "free"
+#: Most free neighbours per free node for which the ``"free"`` form sums by column gathers rather
+#: than the CSR product (module docstring): 1.25 times faster on the dual graph (3 neighbours),
+#: slower on a primal one (up to 9 here), ``scripts/bench_objective.py``.
+GATHER_DEGREE = 3
 
 
 def field_objective(graph: Graph, form: str = "gather"):
@@ -106,8 +117,10 @@ class _FreeObjective:
             # (free end, fixed end, the fixed end's phase seen from the free one: phi_b + rho_ab)
             ends = ((i[fb], phi[j[fb]] + rho[fb]), (j[bf], phi[i[bf]] - rho[bf]))
             fixed_pairs = phi[i[bb]] - phi[j[bb]] - rho[bb]
+            neighbours = None
         else:
             adjacency = adjacency_csr(ff_edges, n, dtype)
+            neighbours = _neighbour_table(adjacency, GATHER_DEGREE)
             ends = ((i[fb], phi[j[fb]]), (j[bf], phi[i[bf]]))
             fixed_pairs = phi[i[bb]] - phi[j[bb]]
         # sums over each free node's fixed neighbours, in float64, then in the field's dtype. They
@@ -125,10 +138,11 @@ class _FreeObjective:
         k = torch.zeros(n, dtype=torch.float64, device=i.device)  # free neighbours + 2 fixed ones
         for ends, weight in ((local[i[ff]], 1.0), (local[j[ff]], 1.0), (local[i[fb]], 2.0), (local[j[bf]], 2.0)):
             k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
-        return adjacency, bc.to(dtype), bs.to(dtype), k.to(dtype), const
+        return adjacency, bc.to(dtype), bs.to(dtype), k.to(dtype), const, neighbours
 
     def _constants(self, dtype: torch.dtype):
-        """``(adjacency, b_c, b_s, k, const)`` in ``dtype``, built on first use."""
+        """``(adjacency, b_c, b_s, k, const, neighbours)`` in ``dtype``, built on first use
+        (``neighbours``: :func:`_neighbour_table`, or None where the sums are the CSR product)."""
         parts = self._parts.get(dtype)
         if parts is None:
             parts = self._parts[dtype] = self._build(dtype)
@@ -137,9 +151,17 @@ class _FreeObjective:
     def _node_sums(self, x: torch.Tensor):
         """``(parts, c, s, A c, A s)`` at ``x [W, n]`` (a surface: the connection's ``P, Q``)."""
         parts = self._constants(x.dtype)
-        adjacency = parts[0]
-        w = x.shape[0]
+        adjacency, neighbours = parts[0], parts[5]
+        w, n = x.shape
         x4 = 4.0 * x
+        if neighbours is not None:  # [2W, n + 1]: c over s, a zero column for the table's padding
+            z = torch.empty(2 * w, n + 1, dtype=x.dtype, device=x.device)
+            z[:, n] = 0.0
+            c, s = torch.cos(x4, out=z[:w, :n]), torch.sin(x4, out=z[w:, :n])
+            sums = take_columns(z, neighbours[0])
+            for column in neighbours[1:]:  # in the CSR's order: the product's sums, bit for bit
+                sums += take_columns(z, column)
+            return parts, c, s, sums[:w], sums[w:]
         c, s = torch.cos(x4), torch.sin(x4)
         if self.graph.is_surface:  # [W, 2n]: P and Q per row
             sums = (adjacency @ torch.cat([c, s], dim=1).T.contiguous()).T
@@ -148,7 +170,7 @@ class _FreeObjective:
         return parts, c, s, sums[:w], sums[w:]
 
     def __call__(self, x: torch.Tensor):
-        (_, bc, bs, k, const), c, s, ac, as_ = self._node_sums(x)
+        (_, bc, bs, k, const, _), c, s, ac, as_ = self._node_sums(x)
         e = rowsum(k - c * (ac + 2.0 * bc) - s * (as_ + 2.0 * bs)) + const
         grad = 8.0 * (s * (ac + bc) - c * (as_ + bs))
         return e, grad
@@ -156,7 +178,7 @@ class _FreeObjective:
     def gradient(self, x: torch.Tensor) -> torch.Tensor:
         """The gradient alone, bit for bit ``self(x)[1]``, for a solver that steps without the
         energy."""
-        (_, bc, bs, _, _), c, s, ac, as_ = self._node_sums(x)
+        (_, bc, bs, _, _, _), c, s, ac, as_ = self._node_sums(x)
         return 8.0 * (s * (ac + bc) - c * (as_ + bs))
 
     def gradient_t(self, xt: torch.Tensor) -> torch.Tensor:
@@ -179,3 +201,18 @@ class _FreeObjective:
             sums = adjacency @ torch.cat([c, s], dim=1)
             ac, as_ = sums[:, :w], sums[:, w:]
         return 8.0 * (s * (ac + bc[:, None]) - c * (as_ + bs[:, None]))
+
+
+def _neighbour_table(adjacency: torch.Tensor, max_degree: int) -> torch.Tensor | None:
+    """long ``[K, n]``: row ``k`` holds each node's ``k``-th neighbour in the CSR's column order,
+    ``n`` (a zero column) past its degree; ``K`` the largest degree. None where ``K`` exceeds
+    ``max_degree``, or is 0."""
+    crow, col = adjacency.crow_indices(), adjacency.col_indices()
+    n = crow.numel() - 1
+    degree = crow[1:] - crow[:-1]
+    if n == 0 or not 0 < int(degree.max()) <= max_degree:
+        return None
+    node = torch.repeat_interleave(torch.arange(n, device=col.device), degree)
+    table = torch.full((int(degree.max()), n), n, dtype=torch.int64, device=col.device)
+    table[torch.arange(col.numel(), device=col.device) - crow[node], node] = col
+    return table
