@@ -415,8 +415,10 @@ class _Run:
         kept = w - k
         dropped = torch.zeros(w, dtype=torch.bool, device=self.device)
         dropped[slots] = True
-        holes = torch.nonzero(dropped[:kept]).reshape(-1)  # freed rows that stay in the working set
-        movers = torch.nonzero(~dropped[kept:]).reshape(-1) + kept  # survivors past them, as many
+        # freed rows that stay in the working set, then the survivors past them (as many): one
+        # nonzero, one read from the device, over the rows that move either way
+        moving = torch.nonzero(torch.cat([dropped[:kept], ~dropped[kept:]])).reshape(-1)
+        holes, movers = moving.chunk(2) if moving.numel() else (moving, moving)
         order = torch.arange(kept, device=self.device).index_copy_(0, holes, movers)  # new row i = old row order[i]
         for name in self.STATE:
             value = getattr(self, name)

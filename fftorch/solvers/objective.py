@@ -134,7 +134,7 @@ class _FreeObjective:
             index, trig = index.cpu(), trig.cpu()
         bc = torch.zeros(n, dtype=torch.float64).index_add_(0, index, trig[0]).to(i.device)
         bs = torch.zeros(n, dtype=torch.float64).index_add_(0, index, trig[1]).to(i.device)
-        const = float(2.0 * (1.0 - torch.cos(4.0 * fixed_pairs)).sum()) if bool(bb.any()) else 0.0
+        const = float(2.0 * (1.0 - torch.cos(4.0 * fixed_pairs)).sum())  # 0.0 without fixed-fixed edges
         k = torch.zeros(n, dtype=torch.float64, device=i.device)  # free neighbours + 2 fixed ones
         for ends, weight in ((local[i[ff]], 1.0), (local[j[ff]], 1.0), (local[i[fb]], 2.0), (local[j[bf]], 2.0)):
             k.index_add_(0, ends, torch.full(ends.shape, weight, dtype=torch.float64, device=i.device))
@@ -210,9 +210,10 @@ def _neighbour_table(adjacency: torch.Tensor, max_degree: int) -> torch.Tensor |
     crow, col = adjacency.crow_indices(), adjacency.col_indices()
     n = crow.numel() - 1
     degree = crow[1:] - crow[:-1]
-    if n == 0 or not 0 < int(degree.max()) <= max_degree:
+    most = int(degree.max()) if n else 0
+    if not 0 < most <= max_degree:
         return None
     node = torch.repeat_interleave(torch.arange(n, device=col.device), degree)
-    table = torch.full((int(degree.max()), n), n, dtype=torch.int64, device=col.device)
+    table = torch.full((most, n), n, dtype=torch.int64, device=col.device)
     table[torch.arange(col.numel(), device=col.device) - crow[node], node] = col
     return table
