@@ -617,7 +617,7 @@ def main(argv=None) -> int:
     p.add_argument("--baseline-seeds", type=int, default=8)
     p.add_argument("--max-work", type=float, default=3e6)
     p.add_argument("--repeat", type=int, default=2, help="schedules and chunks sections: alternating runs of each variant")
-    p.add_argument("--history-mib", default="8,16,32,48,64,96", help="chunks section: MiB of history in flight to try")
+    p.add_argument("--history-mib", default="16,32,64,96,128,192", help="chunks section: MiB of history in flight to try")
     p.add_argument("--process-repeat", type=int, default=3, help="native section: runs of the SciPy and command-line processes (medians)")
     p.add_argument("--baseline-source", help="sources section: another lbfgs.c to time against this one")
     p.add_argument("--agreement-seeds", type=int, default=32, help="agreement section: seeds per mesh and graph")

@@ -66,7 +66,7 @@ __all__ = ["lbfgs", "auto_chunk_size", "compact_direction", "lbfgs_field", "gd",
 
 #: Steps between the fixed-shape schedule's reads from the device (finished rows wait that long).
 CHECK_EVERY = 16
-CACHE_BYTES = 64 * 2**20  # history budget of the CPU working set, chosen by scripts/bench_lbfgs.py --section chunks
+CACHE_BYTES = 128 * 2**20  # history budget of the CPU working set, chosen by scripts/bench_lbfgs.py --section chunks
 def pair_dots(pair: torch.Tensor, hist: torch.Tensor) -> torch.Tensor:
     """float64 ``[W, 2, 2 (m + 1)]``: the rows of ``pair [W, 2, n_pad]`` against every slot of
     ``hist [W, 2 (m + 1), n_pad]``, one batched product (one matrix per row)."""
