@@ -6,9 +6,10 @@ request above its mmap threshold with a new mapping and unmaps it on free, and g
 its heap back to the OS whenever more than its trim threshold is free there. Its own adjustment
 of both (up to the largest block freed so far) lags behind a working set that changes size as
 seeds finish, so the next temporaries fault their pages in again, each page zeroed by the kernel:
-two to four million minor page faults (8 to 16 GB) in one 256-seed L-BFGS run on the rocker
-profile's graphs (2.4k and 4.7k free nodes), which ran about 1.45 times faster with the heap kept
-(``python scripts/bench_lbfgs.py --section heap`` measures it per optimiser; the README quotes it).
+1.8 to 4 million minor page faults (7 to 16 GB) in one 256-seed L-BFGS run on the rocker
+profile's graphs (2.4k and 4.7k free nodes), which ran 1.04 to 1.47 times faster with the heap
+kept, by the hour and the kernels (``python scripts/bench_lbfgs.py --section heap`` measures it
+per optimiser; the README quotes it).
 
 :func:`kept_heap` wraps every solve (:func:`fftorch.solve`, :func:`fftorch.lbfgs`). On its first
 CPU use in a process it sets glibc's ``M_MMAP_THRESHOLD`` to 32 MiB, glibc's cap (larger requests

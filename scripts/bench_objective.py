@@ -10,8 +10,10 @@ neighbour sums as it chooses them (column gathers on a graph with at most
 with the CSR product on every graph. Then the per-node form's one kernel choice, its neighbour
 sums `A c`, `A s`, four ways: the CSR product, one column gather per neighbour slot from a
 table padded with a zero column (`fftorch._rows.take_columns`, added in place in the CSR's
-order: the product's bits), and a gather of all slots at once summed over them, by advanced
-indexing (`c[:, nbr].sum(-1)`) and by `torch.gather`, at 45 and 128 rows. Runs alternate between the forms and
+order: the product's bits; timed from the padded rows the objective writes its cos and sin
+into, where the product's time includes the stacking and transposed copy it needs), and a gather
+of all slots at once summed over them, by advanced indexing (`c[:, nbr].sum(-1)`) and by
+`torch.gather`, at 45 and 128 rows. Runs alternate between the forms and
 the best of --repeats is shown, so that a busy moment of a shared machine does not pick the
 winner. Float64, the CPU's threads as torch sets them.
 """
@@ -126,8 +128,10 @@ def neighbour_sums(g, repeats: int) -> None:
         flat = nbr.reshape(-1).expand(2 * rows, -1)
         table = nbr.T.contiguous()
 
+        # the objective writes cos and sin straight into z (torch.cos(..., out=)): no copy to time
+        z = torch.cat([torch.cat([c, s]), torch.zeros(2 * rows, 1, dtype=c.dtype)], 1)
+
         def columns():  # the objective's kernel at most GATHER_DEGREE neighbours: one gather per slot
-            z = torch.cat([torch.cat([c, s]), torch.zeros(2 * rows, 1, dtype=c.dtype)], 1)
             sums = take_columns(z, table[0])
             for column in table[1:]:
                 sums += take_columns(z, column)

@@ -56,8 +56,9 @@ OBJECTIVE_FORMS = ("gather", "free")
 #: ``max |grad|`` 1e-9 needs it; ``tests/test_optimizers.py``).
 SOLVER_FORM = "free"
 #: Most free neighbours per free node for which the ``"free"`` form sums by column gathers rather
-#: than the CSR product (module docstring): 1.25 times faster on the dual graph (3 neighbours),
-#: slower on a primal one (up to 9 here), ``scripts/bench_objective.py``.
+#: than the CSR product (module docstring): 1.12 to 1.17 times faster in the L-BFGS loop on the dual
+#: graph (3 neighbours), twice the product's time on a primal one (up to 7 on duck_fine),
+#: ``scripts/bench_objective.py``.
 GATHER_DEGREE = 3
 
 
