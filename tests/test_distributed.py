@@ -10,6 +10,7 @@ import time
 from itertools import product
 from pathlib import Path
 
+import pytest
 
 from fftorch.experiments import distributed as D
 from fftorch.experiments import sweep as S
@@ -63,6 +64,7 @@ def test_unit_costs(tmp_path):
     assert costs == [m.n_vertices * 1, m.n_vertices * 3, m.n_faces * 1, m.n_faces * 3]
 
 
+@pytest.mark.slow  # about 45 s: runs in CI's `-m slow` step
 def test_two_ranks_equal_one_process(tmp_path):
     meshes = [_write(tmp_path, "ann.obj", annulus(6)), _write(tmp_path, "dsk.obj", disk(5))]
     args = [*meshes, "--runs", "dedicated,lbfgs:random,lbfgs:zero,torch-lbfgs[stack=2]:random", "--seeds", "5", "--batch", "2", "--backend", "torch", "--quiet"]
@@ -93,6 +95,7 @@ def _children(pid):
     return out
 
 
+@pytest.mark.slow  # about 45 s: runs in CI's `-m slow` step
 def test_kill_a_rank_then_resume_with_other_counts(tmp_path):
     mesh = _write(tmp_path, "big.obj", disk(10))
     args = [mesh, "--runs", "dedicated,lbfgs:random", "--seeds", "20", "--batch", "1", "--quiet"]

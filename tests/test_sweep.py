@@ -386,6 +386,7 @@ def test_strict_inputs(meshes, tmp_path):
         S.config_from_folder(tmp_path)
 
 
+@pytest.mark.slow  # about 45 s: runs in CI's `-m slow` step
 def test_cli_stats_and_figure(meshes, tmp_path):
     import json
 
