@@ -30,20 +30,7 @@ from fftorch.solvers._common import field_eval_bytes
 from fftorch.solvers.base import LBFGSOptions
 from fftorch.solvers.lbfgs import _minimise
 from fftorch._rows import take_columns
-from fftorch.solvers import objective as objective_module
-from fftorch.solvers.objective import OBJECTIVE_FORMS, field_objective
-
-
-def csr_only(g):
-    """The per-node objective with the CSR product for its neighbour sums on every graph."""
-    saved = objective_module.GATHER_DEGREE
-    objective_module.GATHER_DEGREE = 0
-    try:
-        obj = field_objective(g, "free")[0]
-        obj._constants(torch.float64)  # built now, with the CSR product
-    finally:
-        objective_module.GATHER_DEGREE = saved
-    return obj
+from fftorch.solvers.objective import OBJECTIVE_FORMS, _FreeObjective, field_objective
 
 
 def best_ms(fn, repeats: int, inner: int = 20) -> float:
@@ -82,8 +69,10 @@ def main() -> None:
         x0 = fftorch.initial_field(g, "random", range(args.seeds))[:, g.free_index]
         options = LBFGSOptions(max_iter=args.max_iter)
         per = {}
+        looped = {**objectives, "free, CSR": _FreeObjective(g, gather_degree=0)}
+        looped["free, CSR"](x0[:1])  # its constants built before the timing, as the others' are
         for _ in range(args.repeats):
-            for form, obj in {**objectives, "free, CSR": csr_only(g)}.items():
+            for form, obj in looped.items():
                 t0 = time.perf_counter()
                 r = _minimise(obj, x0, options, "auto", False, "bench", field_eval_bytes(g, 8))
                 dt = time.perf_counter() - t0
@@ -104,8 +93,6 @@ def main() -> None:
 
 
 def neighbour_sums(g, repeats: int) -> None:
-    from fftorch.solvers.objective import _FreeObjective
-
     adjacency = _FreeObjective(g)._build(torch.float64)[0]
     n = adjacency.shape[0]
     crow, col = adjacency.crow_indices(), adjacency.col_indices()

@@ -59,23 +59,14 @@ def test_free_form_rows_are_independent_bitwise(kind):
     assert torch.equal(objective.gradient(x), grad)  # the gradient alone is the same bits
 
 
-def _csr_sums_objective(g, monkeypatch):
-    """The per-node objective with the CSR product for the neighbour sums, whatever the degree."""
-    monkeypatch.setattr(objective_module, "GATHER_DEGREE", 0)
-    obj = field_objective(g, "free")[0]
-    obj._constants(g.boundary_angle.dtype)
-    monkeypatch.undo()
-    return obj
-
-
 @pytest.mark.parametrize("name", ["duck_coarse", "annulus030_coarse", "gear_coarse"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_column_gathers_give_the_csr_products_bits(name, dtype, monkeypatch):
+def test_column_gathers_give_the_csr_products_bits(name, dtype):
     """On a dual graph (at most 3 free neighbours per node) the neighbour sums are column gathers
     from a padded table, in the CSR's order: the energy and gradient are the product's, bit for bit."""
     g = fftorch.build_graph(fftorch.load_mesh(name), "dual").to(dtype=dtype)
     gathers = field_objective(g, "free")[0]
-    csr = _csr_sums_objective(g, monkeypatch)
+    csr = objective_module._FreeObjective(g, gather_degree=0)  # the CSR product, whatever the degree
     assert gathers._constants(dtype)[5] is not None and csr._constants(dtype)[5] is None
     x = fftorch.initial_field(g, "random", range(5))[:, g.free_index].to(dtype)
     for point in (x, x[2:3], torch.zeros_like(x)):

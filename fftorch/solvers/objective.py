@@ -93,10 +93,13 @@ def field_objective(graph: Graph, form: str = "gather"):
 
 
 class _FreeObjective:
-    """The ``"free"`` form: its constants are built once per dtype, on the graph's device."""
+    """The ``"free"`` form: its constants are built once per dtype, on the graph's device.
+    ``gather_degree``: the most free neighbours per node for column-gather sums (0: the CSR
+    product on every graph, as the tests and ``scripts/bench_objective.py`` compare)."""
 
-    def __init__(self, graph: Graph):
+    def __init__(self, graph: Graph, gather_degree: int = GATHER_DEGREE):
         self.graph = graph
+        self.gather_degree = gather_degree
         self._parts = {}
 
     def _build(self, dtype: torch.dtype):
@@ -121,7 +124,7 @@ class _FreeObjective:
             neighbours = None
         else:
             adjacency = adjacency_csr(ff_edges, n, dtype)
-            neighbours = _neighbour_table(adjacency, GATHER_DEGREE)
+            neighbours = _neighbour_table(adjacency, self.gather_degree)
             ends = ((i[fb], phi[j[fb]]), (j[bf], phi[i[bf]]))
             fixed_pairs = phi[i[bb]] - phi[j[bb]]
         # sums over each free node's fixed neighbours, in float64, then in the field's dtype. They
